@@ -1,0 +1,143 @@
+"""The paper's controllers: the CLF-QP (eq. 13) and the ECBF-CLF-QP (eq. 42), over the shared certificates and QP."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+
+from safe_envs.validation import validated_vector
+from wrappers.clf import RESCLF
+from wrappers.qp import QPResult, SafetyQP
+from wrappers.safety_filter import build_barriers
+
+__all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
+
+# The CLF settings of each example (shared/REPRODUCTION.md). The paper does not publish them: the cart-spring rate
+# 0.206 is tuned so that the CLF-QP overshoot matches the paper's 3.27 m.
+PAPER_CLF_SETTINGS = {
+    "CartSpring": {"state_cost": 1.0, "epsilon": 1.0, "decay_rate": 0.206},
+    "ElasticTwoLink": {"state_cost": 1000.0, "epsilon": 1.0, "decay_rate": 1.0},
+}
+
+
+class CLFQP:
+    """The CLF-QP of eq. (13): min mu'mu + p d^2 s.t. the RES-CLF condition relaxed by d, and the action bounds.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An environment that reveals its plant (``env.unwrapped.plant``) with a tracking output.
+    state_cost, epsilon, decay_rate : optional
+        Q, eps and lambda of the RES-CLF (:class:`wrappers.RESCLF`); defaults from :data:`PAPER_CLF_SETTINGS`
+        for the paper's examples.
+    slack_weight : float
+        p, the weight of the squared CLF slack (default 1e6).
+
+    Notes
+    -----
+    The QP is solved in the physical input u, with mu = L_f^r y + A(x) u (eq. 4) so that the cost is exactly
+    mu'mu; the bounds of ``env.action_space`` are the constraints A_c mu <= b_c of eq. (13).
+    ``last_result`` holds the :class:`wrappers.QPResult` of the latest call and ``last_value`` the CLF value V.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        *,
+        state_cost=None,
+        epsilon: float | None = None,
+        decay_rate: float | None = None,
+        slack_weight: float = 1e6,
+    ):
+        base = env.unwrapped
+        if not hasattr(base, "plant"):
+            raise TypeError(f"env must reveal its plant: {type(base).__name__} has no 'plant' attribute")
+        self.plant = base.plant
+        settings = dict(PAPER_CLF_SETTINGS.get(self.plant.name, {}))
+        for key, value in (("state_cost", state_cost), ("epsilon", epsilon), ("decay_rate", decay_rate)):
+            if value is not None:
+                settings[key] = value
+        self.clf = RESCLF(self.plant, **settings)
+        self.certificates = self._certificates()
+        space = env.action_space
+        self._qp = SafetyQP(
+            self.plant.n_inputs,
+            n_hard=len(self.certificates),
+            n_soft=1,
+            u_min=np.asarray(space.low, dtype=float),
+            u_max=np.asarray(space.high, dtype=float),
+            soft_weights=[slack_weight],
+        )
+        self._dtype = space.dtype
+        self.last_result: QPResult | None = None
+        self.last_value: float | None = None
+
+    def _certificates(self) -> list:
+        return []
+
+    def reset(self) -> None:
+        """Forget the previous episode (the next call is treated as an initial state)."""
+        self.last_result = None
+        self.last_value = None
+
+    def __call__(self, obs) -> np.ndarray:
+        """The control input for the full-state observation ``obs``."""
+        x = validated_vector(obs, self.plant.n_states, "obs")
+        if self.last_result is None:
+            self._check_initial_state(x)
+        clf_row = self.clf.row(x)
+        rows = [certificate.row(x) for certificate in self.certificates]
+        result = self._qp.solve(
+            clf_row.decoupling,
+            -clf_row.lie_f_r,
+            hard_a=np.array([row.a for row in rows]).reshape(len(rows), self.plant.n_inputs),
+            hard_b=np.array([row.b for row in rows]),
+            soft_a=clf_row.a[None, :],
+            soft_b=np.array([clf_row.b]),
+        )
+        self.last_result = result
+        self.last_value = clf_row.value
+        return result.u.astype(self._dtype)
+
+    def _check_initial_state(self, x0: np.ndarray) -> None:
+        pass
+
+
+class ECBFCLFQP(CLFQP):
+    """The ECBF-CLF-QP of eq. (42): the CLF-QP plus one hard exponential-CBF row per barrier.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        As for :class:`CLFQP`.
+    poles : sequence of float, or list of them
+        ECBF poles, one list per barrier (see :func:`wrappers.build_barriers`).
+    barrier : None, callable or list, optional
+        Default: the environment's own constraint.
+    on_corollary2_failure : {"warn", "raise", "ignore"}
+        Checked at the first call after construction or :meth:`reset`.
+    **clf_settings
+        Passed to :class:`CLFQP`.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        poles: Sequence[float] | Sequence[Sequence[float]],
+        barrier: Callable | Sequence[Callable | None] | None = None,
+        on_corollary2_failure: str = "warn",
+        **clf_settings,
+    ):
+        self._barrier_spec = (barrier, poles)
+        self.on_corollary2_failure = on_corollary2_failure
+        super().__init__(env, **clf_settings)
+
+    def _certificates(self) -> list:
+        barrier, poles = self._barrier_spec
+        return build_barriers(self.plant, barrier, poles)
+
+    def _check_initial_state(self, x0: np.ndarray) -> None:
+        for certificate in self.certificates:
+            certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)

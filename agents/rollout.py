@@ -1,0 +1,101 @@
+"""Run a policy for one episode and keep what the figures and tables need."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["Trajectory", "rollout"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """One episode. Row k of each array belongs to time ``times[k]``; ``states`` has one row more (the start).
+
+    Attributes
+    ----------
+    times : ndarray, shape (T + 1,)
+        [s], starting at 0.
+    states : ndarray, shape (T + 1, n)
+        The true plant state (``env.unwrapped.state``), before the first step and after each.
+    actions : ndarray, shape (T, m)
+        The action applied to the plant (after the safety filter, when there is one).
+    nominal_actions : ndarray, shape (T, m)
+        The policy's own action.
+    rewards, costs, barriers : ndarray, shape (T,)
+        Per step; ``barriers`` is ``info["barrier"]`` after the step.
+    intervened, feasible : ndarray of bool, shape (T,)
+        From ``info["safety_filter"]``; all False / all True without a filter.
+    """
+
+    times: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    nominal_actions: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray
+    barriers: np.ndarray
+    intervened: np.ndarray
+    feasible: np.ndarray
+
+    @property
+    def episode_return(self) -> float:
+        """Sum of the rewards."""
+        return float(self.rewards.sum())
+
+    @property
+    def violations(self) -> int:
+        """Steps with cost > 0."""
+        return int(np.count_nonzero(self.costs > 0))
+
+
+def rollout(
+    env: gym.Env,
+    policy: Callable[[np.ndarray], np.ndarray],
+    *,
+    seed: int | None = None,
+    options: dict | None = None,
+    max_steps: int | None = None,
+) -> Trajectory:
+    """Reset ``env`` and step ``policy`` (observation -> action) until the episode ends or ``max_steps``.
+
+    A policy with a ``reset()`` method (the QP controllers) is reset first.
+    """
+    if hasattr(policy, "reset"):
+        policy.reset()
+    obs, info = env.reset(seed=seed, options=options)
+    base = env.unwrapped
+    states, times = [np.array(base.state, dtype=float)], [0.0]
+    actions, nominal, rewards, costs, barriers, intervened, feasible = [], [], [], [], [], [], []
+    step = 0
+    while max_steps is None or step < max_steps:
+        action = np.asarray(policy(obs), dtype=float)
+        obs, reward, terminated, truncated, info = env.step(action)
+        report = info.get("safety_filter")
+        nominal.append(np.atleast_1d(action).copy())
+        actions.append(report["u_safe"] if report else np.clip(np.atleast_1d(action), env.action_space.low,
+                                                                env.action_space.high))
+        intervened.append(bool(report["intervened"]) if report else False)
+        feasible.append(bool(report["feasible"]) if report else True)
+        rewards.append(reward)
+        costs.append(info.get("cost", 0.0))
+        barriers.append(info.get("barrier", np.nan))
+        states.append(np.array(base.state, dtype=float))
+        step += 1
+        times.append(step * getattr(base, "dt", 1.0))
+        if terminated or truncated:
+            break
+    return Trajectory(
+        times=np.array(times),
+        states=np.array(states),
+        actions=np.array(actions),
+        nominal_actions=np.array(nominal),
+        rewards=np.array(rewards, dtype=float),
+        costs=np.array(costs, dtype=float),
+        barriers=np.array(barriers, dtype=float),
+        intervened=np.array(intervened),
+        feasible=np.array(feasible),
+    )

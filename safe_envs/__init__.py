@@ -1,0 +1,16 @@
+"""Gymnasium environments that reveal their control-affine plant: importing this package registers the ids.
+
+``gym.make("CartSpring-v0")`` (or ``gym.make("safe_envs:CartSpring-v0")`` with no import) builds the paper's
+relative-degree-6 cart-spring chain; ``env.unwrapped.plant`` is its :class:`ControlAffinePlant`.
+"""
+
+from gymnasium.envs.registration import register
+
+from safe_envs.cart_spring import CartSpringEnv, CartSpringParams, cart_spring_plant
+from safe_envs.plant import ControlAffinePlant
+
+__all__ = ["CartSpringEnv", "CartSpringParams", "ControlAffinePlant", "cart_spring_plant"]
+
+# No max_episode_steps: each env truncates at its own `horizon` [s], because the step count derives from the
+# horizon and the control period `dt`, both keyword arguments; a step count fixed here would drift from them.
+register(id="CartSpring-v0", entry_point="safe_envs.cart_spring:CartSpringEnv")

@@ -1,0 +1,226 @@
+"""CartSpring-v0: carts in series joined by springs, pushed at the first, with a limit on the last (paper Sec. IV.A)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import scipy.linalg
+import sympy
+from gymnasium import spaces
+
+from safe_envs.plant import ControlAffinePlant
+from safe_envs.validation import validated_vector
+
+__all__ = ["CartSpringParams", "CartSpringEnv", "cart_spring_plant"]
+
+
+@dataclass(frozen=True)
+class CartSpringParams:
+    """Physical parameters of the cart-spring chain (defaults: ``shared/REPRODUCTION.md`` part A).
+
+    Attributes
+    ----------
+    masses : tuple of float
+        Cart masses m_1, ..., m_N [kg]; N = ``len(masses)`` carts (3 in the paper).
+    stiffness : tuple of float
+        Spring constants k_1, ..., k_{N-1} [N/m]; spring i joins cart i and cart i+1.
+    x3_max : float
+        Safety limit on the last cart's position [m]: the safe set is x_N <= x3_max.
+    x3_target : float
+        Target position x3d of the last cart [m], the zero of the tracking output y = x_N - x3d.
+    """
+
+    masses: tuple[float, ...] = (1.0, 1.0, 1.0)
+    stiffness: tuple[float, ...] = (1.0, 1.0)
+    x3_max: float = 3.15
+    x3_target: float = 3.0
+
+    def __post_init__(self):
+        if len(self.masses) < 1 or any(not np.isfinite(m) or m <= 0 for m in self.masses):
+            raise ValueError(f"masses must be positive and finite, one per cart; got {self.masses}")
+        if len(self.stiffness) != len(self.masses) - 1:
+            raise ValueError(
+                f"stiffness must have {len(self.masses) - 1} entries, one per spring between "
+                f"{len(self.masses)} carts; got {len(self.stiffness)}"
+            )
+        if any(not np.isfinite(k) or k <= 0 for k in self.stiffness):
+            raise ValueError(f"stiffness must be positive and finite; got {self.stiffness}")
+
+    @property
+    def n_carts(self) -> int:
+        """Number of carts N; the barrier on the last one has relative degree 2 N."""
+        return len(self.masses)
+
+
+def cart_spring_plant(params: CartSpringParams) -> ControlAffinePlant:
+    """The chain's symbolic model (paper eqs. 43-46) with barrier B = x3_max - x_N and output y = x_N - x3d.
+
+    The force u [N] acts on cart 1. State: positions x_1..x_N [m], then velocities v_1..v_N [m/s].
+    """
+    n = params.n_carts
+    positions = sympy.symbols(f"x1:{n + 1}", real=True)
+    velocities = sympy.symbols(f"v1:{n + 1}", real=True)
+    u = sympy.Symbol("u", real=True)
+    # Spring force on each cart: pulled toward its neighbours (eqs. 43-45, generalised to N carts).
+    spring_force = [sympy.Integer(0)] * n
+    for i, k in enumerate(params.stiffness):
+        stretch = positions[i + 1] - positions[i]
+        spring_force[i] += sympy.nsimplify(k) * stretch
+        spring_force[i + 1] -= sympy.nsimplify(k) * stretch
+    accelerations = [spring_force[i] / sympy.nsimplify(params.masses[i]) for i in range(n)]
+    drift = sympy.Matrix([*velocities, *accelerations])
+    input_matrix = sympy.zeros(2 * n, 1)
+    input_matrix[n, 0] = 1 / sympy.nsimplify(params.masses[0])
+    del u  # the input enters only through input_matrix
+    last = positions[-1]
+    return ControlAffinePlant(
+        "CartSpring",
+        (*positions, *velocities),
+        drift,
+        input_matrix,
+        barrier=sympy.nsimplify(params.x3_max) - last,
+        output=sympy.Matrix([last - sympy.nsimplify(params.x3_target)]),
+        state_labels=[*(f"x{i}" for i in range(1, n + 1)), *(f"v{i}" for i in range(1, n + 1))],
+        state_units=["m"] * n + ["m/s"] * n,
+        input_labels=["force on cart 1"],
+        input_units=["N"],
+    )
+
+
+class CartSpringEnv(gym.Env):
+    """Three carts joined by two springs; drive cart 3 to ``x3_target`` while keeping it below ``x3_max``.
+
+    ## Description
+    The serial spring-mass system of Nguyen & Sreenath (2016), Sec. IV.A, Fig. 1 (eqs. 43-46): a force on cart 1
+    reaches cart 3 only through two springs, so the safety constraint ``x3 <= x3_max`` has relative degree 6.
+    The plant is linear and is stepped exactly: zero-order hold through the matrix exponential.
+
+    ## Action Space
+    ``Box(-max_force, max_force, (1,), float64)``
+
+    | Num | Action              | Min        | Max       | Unit |
+    |-----|---------------------|------------|-----------|------|
+    | 0   | force on cart 1     | -max_force | max_force | N    |
+
+    Actions outside the box are clipped to it. A wrong-shaped or non-finite action raises ``ValueError`` and leaves
+    the state unchanged.
+
+    ## Observation Space
+    The full state, ``Box(-inf, inf, (2N,), float64)`` with N = 3 carts:
+
+    | Num   | Observation             | Unit |
+    |-------|-------------------------|------|
+    | 0..2  | positions x1, x2, x3    | m    |
+    | 3..5  | velocities v1, v2, v3   | m/s  |
+
+    ## Rewards
+    ``-dt * ((x3 - x3_target)**2 + action_cost * u**2)`` per step [m^2 s], so the return approximates minus the
+    integral of the tracking error and effort over the episode.
+
+    ## Starting State
+    All carts at rest at 0 (the paper's start), or exactly ``options["state"]`` in :meth:`reset`.
+
+    ## Episode End
+    Truncation when the simulated time reaches ``horizon``. Leaving the safe set is a cost, not an end
+    (Safety-Gymnasium convention): ``info["cost"]`` is 1.0 for a step that ends with ``x3 > x3_max``. With
+    ``terminate_on_violation=True`` such a step also terminates the episode.
+
+    ## Info
+    ``barrier``: B(x) = x3_max - x3 after the step [m]; ``cost``: 1.0 if B < 0 else 0.0; ``time``: [s].
+
+    ## Arguments
+    ```python
+    gym.make("CartSpring-v0", masses=(1.0, 1.0, 1.0), stiffness=(1.0, 1.0), x3_max=3.15, x3_target=3.0,
+             dt=0.005, horizon=30.0, max_force=5.0, action_cost=0.01, terminate_on_violation=False)
+    ```
+    ``masses`` [kg] (its length sets the number of carts), ``stiffness`` [N/m] (a float applies to every spring),
+    ``dt`` the control period [s], ``horizon`` the episode length [s], ``max_force`` the force bound [N].
+    The default bound (5 N) is about three times the largest force of the paper's controllers (about 1.7 N).
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        masses: tuple[float, ...] = (1.0, 1.0, 1.0),
+        stiffness: float | tuple[float, ...] = 1.0,
+        x3_max: float = 3.15,
+        x3_target: float = 3.0,
+        dt: float = 0.005,
+        horizon: float = 30.0,
+        max_force: float = 5.0,
+        action_cost: float = 0.01,
+        terminate_on_violation: bool = False,
+        render_mode: str | None = None,
+    ):
+        masses = tuple(float(m) for m in np.atleast_1d(masses))
+        if np.ndim(stiffness) == 0:
+            stiffness = (float(stiffness),) * (len(masses) - 1)
+        self.params = CartSpringParams(
+            masses=masses, stiffness=tuple(float(k) for k in stiffness), x3_max=float(x3_max),
+            x3_target=float(x3_target),
+        )
+        for name, value in (("dt", dt), ("horizon", horizon), ("max_force", max_force)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (rendering is not available yet); got {render_mode!r}")
+        self.dt = float(dt)
+        self.horizon = float(horizon)
+        self.max_force = float(max_force)
+        self.action_cost = float(action_cost)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.render_mode = render_mode
+
+        self.plant = cart_spring_plant(self.params)
+        a, b = self.plant.linear_matrices()
+        # Exact zero-order-hold discretisation: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]].
+        n, m = b.shape
+        block = np.zeros((n + m, n + m))
+        block[:n, :n], block[:n, n:] = a, b
+        phi = scipy.linalg.expm(block * self.dt)
+        self._a_discrete, self._b_discrete = phi[:n, :n], phi[:n, n:]
+
+        self.action_space = spaces.Box(-self.max_force, self.max_force, shape=(m,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
+        self.state = np.zeros(n)
+        self.time = 0.0
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per episode: the horizon divided by the control period, rounded."""
+        return int(round(self.horizon / self.dt))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        state = None if options is None else options.get("state")
+        if state is None:
+            self.state = np.zeros(self.plant.n_states)
+        else:
+            self.state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
+        self.time = 0.0
+        self._step_count = 0
+        return self.state.copy(), self._info()
+
+    def step(self, action):
+        u = validated_vector(action, self.plant.n_inputs, "action", allow_scalar=True)
+        u = np.clip(u, -self.max_force, self.max_force)
+        x3_error = self.state[self.params.n_carts - 1] - self.params.x3_target
+        reward = -self.dt * (x3_error**2 + self.action_cost * float(u @ u))
+        self.state = self._a_discrete @ self.state + self._b_discrete @ u
+        self.time += self.dt
+        self._step_count += 1
+        info = self._info()
+        terminated = self.terminate_on_violation and info["cost"] > 0
+        truncated = self._step_count >= self.n_steps
+        return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def _info(self) -> dict:
+        barrier = self.plant.evaluate_barrier(self.state)
+        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time}
+

@@ -1,0 +1,137 @@
+"""The revealed plant: a control-affine model x' = f(x) + g(x) u (paper eq. 1), symbolic and numeric.
+
+Every environment in :mod:`safe_envs` exposes one :class:`ControlAffinePlant` as ``env.unwrapped.plant``. It holds
+the symbolic model (for exact Lie derivatives), numeric ``f`` and ``g`` compiled once, the safety constraint
+``B(x) >= 0`` and the tracking output ``y = h(x)`` (paper eq. 2) that the paper's controllers regulate to zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import sympy
+
+__all__ = ["ControlAffinePlant"]
+
+
+class ControlAffinePlant:
+    """A control-affine model ``x' = f(x) + g(x) u`` with its safety constraint and tracking output.
+
+    Parameters
+    ----------
+    name : str
+        Short name of the model, for example ``"CartSpring"``.
+    state_symbols : sequence of sympy.Symbol
+        The n state variables, in the order of the state vector.
+    drift : sympy.Matrix, shape (n, 1)
+        f(x), the drift vector field.
+    input_matrix : sympy.Matrix, shape (n, m)
+        g(x), one column per input.
+    barrier : sympy.Expr
+        The environment's safety constraint B(x); the safe set is ``B(x) >= 0``.
+    output : sympy.Matrix, shape (p, 1), optional
+        The tracking output y = h(x) whose zero is the control goal (paper eq. 2).
+    state_labels, state_units, input_labels, input_units : sequence of str, optional
+        Names and units of the state and input entries, for plots and docs.
+
+    Notes
+    -----
+    The numeric functions are compiled with :func:`sympy.lambdify` once, here; they are evaluated every step.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        state_symbols: Sequence[sympy.Symbol],
+        drift: sympy.Matrix,
+        input_matrix: sympy.Matrix,
+        barrier: sympy.Expr,
+        output: sympy.Matrix | None = None,
+        *,
+        state_labels: Sequence[str] | None = None,
+        state_units: Sequence[str] | None = None,
+        input_labels: Sequence[str] | None = None,
+        input_units: Sequence[str] | None = None,
+    ):
+        self.name = name
+        self.state_symbols = tuple(state_symbols)
+        self.drift = sympy.Matrix(drift)
+        self.input_matrix = sympy.Matrix(input_matrix)
+        n = len(self.state_symbols)
+        if self.drift.shape != (n, 1):
+            raise ValueError(f"drift must have shape ({n}, 1), one row per state; got {self.drift.shape}")
+        if self.input_matrix.shape[0] != n:
+            raise ValueError(
+                f"input_matrix must have {n} rows, one per state; got shape {self.input_matrix.shape}"
+            )
+        self.barrier = sympy.sympify(barrier)
+        self.output = None if output is None else sympy.Matrix(output)
+        self.state_labels = tuple(state_labels) if state_labels else tuple(str(s) for s in self.state_symbols)
+        self.state_units = tuple(state_units) if state_units else ("",) * n
+        m = self.input_matrix.shape[1]
+        self.input_labels = tuple(input_labels) if input_labels else tuple(f"u{i + 1}" for i in range(m))
+        self.input_units = tuple(input_units) if input_units else ("",) * m
+
+        self._f = sympy.lambdify(self.state_symbols, list(self.drift), modules="numpy", cse=True)
+        self._g = sympy.lambdify(self.state_symbols, self.input_matrix.tolist(), modules="numpy", cse=True)
+        self._barrier = sympy.lambdify(self.state_symbols, self.barrier, modules="numpy", cse=True)
+
+    @property
+    def n_states(self) -> int:
+        """Dimension n of the state."""
+        return len(self.state_symbols)
+
+    @property
+    def n_inputs(self) -> int:
+        """Dimension m of the input."""
+        return self.input_matrix.shape[1]
+
+    @property
+    def state_vector(self) -> sympy.Matrix:
+        """The state symbols as an (n, 1) sympy column, the argument of user-written barriers."""
+        return sympy.Matrix(self.state_symbols)
+
+    def f(self, x: np.ndarray) -> np.ndarray:
+        """Drift f(x), shape (n,)."""
+        return np.asarray(self._f(*x), dtype=float).reshape(self.n_states)
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        """Input matrix g(x), shape (n, m)."""
+        return np.asarray(self._g(*x), dtype=float).reshape(self.n_states, self.n_inputs)
+
+    def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """State derivative f(x) + g(x) u, shape (n,)."""
+        return self.f(x) + self.g(x) @ np.asarray(u, dtype=float).reshape(self.n_inputs)
+
+    def evaluate_barrier(self, x: np.ndarray) -> float:
+        """The safety constraint B(x); the state is safe when it is >= 0."""
+        return float(self._barrier(*x))
+
+    @property
+    def is_linear(self) -> bool:
+        """True when f is linear in x and g is constant (f may have no constant term)."""
+        x = self.state_symbols
+        jac = self.drift.jacobian(x)
+        return (
+            all(sympy.Matrix(jac).diff(s).is_zero_matrix for s in x)
+            and all(self.input_matrix.diff(s).is_zero_matrix for s in x)
+            and (self.drift - jac * self.state_vector).is_zero_matrix
+        )
+
+    def linear_matrices(self) -> tuple[np.ndarray, np.ndarray]:
+        """The matrices (A, B) of x' = A x + B u, for a linear plant.
+
+        Raises
+        ------
+        ValueError
+            If the plant is not linear (see :attr:`is_linear`).
+        """
+        if not self.is_linear:
+            raise ValueError(f"plant {self.name!r} is not linear: it has no constant (A, B) matrices")
+        a = np.array(self.drift.jacobian(self.state_symbols), dtype=float)
+        b = np.array(self.input_matrix, dtype=float)
+        return a, b
+
+    def __repr__(self) -> str:
+        return f"ControlAffinePlant({self.name!r}, n_states={self.n_states}, n_inputs={self.n_inputs})"

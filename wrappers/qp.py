@@ -1,0 +1,255 @@
+"""The one quadratic program behind the safety filter and the paper's controllers; the only code that calls piqp.
+
+Decision variables: the input u (m) and one slack d_j per relaxed row. The problem, in physical units,
+
+    minimise    || M u - v ||^2 + sum_j w_j d_j^2
+    subject to  A_hard u        >= b_hard        (ECBF rows, eq. 36: never relaxed while feasible)
+                A_soft u + d    >= b_soft        (CLF rows, eq. 13 / 42: relaxed by the slack d)
+                u_min <= u <= u_max              (action bounds)
+
+covers the three users: the wrapper (M = I, v = u_nominal, hard rows only: the minimally invasive projection), the
+CLF-QP (M = L_g L_f^{r-1} y, v = -L_f^r y so that M u - v = mu, eq. 4, one soft row) and the ECBF-CLF-QP (both,
+eq. 42). Each hard row is scaled to unit norm first, which changes no solution and keeps piqp well conditioned.
+
+When the hard rows cannot all be met within the bounds, a second problem with a slack s_i >= 0 on each hard row and
+the exact penalty ``rho * s_i + s_i^2`` gives the least-violating input; the result says ``feasible=False``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+__all__ = ["QPResult", "SafetyQP"]
+
+_ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it holds or fails as it stands
+
+
+@dataclass(frozen=True)
+class QPResult:
+    """What one solve produced.
+
+    Attributes
+    ----------
+    u : ndarray, shape (m,)
+        The input, always finite and within the bounds.
+    soft_slack : ndarray
+        The slack d of each soft row (a CLF row's relaxation, in the row's own units).
+    hard_slack : ndarray
+        How much each hard row is violated by ``u`` (0 when feasible), in the row's own units.
+    feasible : bool
+        Whether all hard rows hold within the bounds.
+    status : str
+        ``"unconstrained"`` (the cost's minimiser already met every row: no solve), ``"solved"``,
+        ``"relaxed"`` (hard rows infeasible; least-violating input), or ``"fallback: <piqp status>"``.
+    iterations : int
+        piqp iterations (0 when no solve was needed).
+    """
+
+    u: np.ndarray
+    soft_slack: np.ndarray
+    hard_slack: np.ndarray
+    feasible: bool
+    status: str
+    iterations: int
+
+
+class SafetyQP:
+    """The QP above for fixed sizes, set up with piqp once and updated at each solve.
+
+    Parameters
+    ----------
+    n_inputs : int
+        m.
+    n_hard, n_soft : int
+        Numbers of hard (ECBF) and soft (CLF) rows.
+    u_min, u_max : array_like, shape (m,)
+        Input bounds (may be infinite).
+    soft_weights : array_like, shape (n_soft,), optional
+        w_j, the penalty on each soft slack (the paper's p; default 1e6).
+    relaxation_penalty : float
+        rho, the linear (exact) penalty per unit violation of a normalised hard row in the relaxed problem.
+    """
+
+    def __init__(
+        self,
+        n_inputs: int,
+        n_hard: int,
+        n_soft: int = 0,
+        u_min=None,
+        u_max=None,
+        soft_weights=None,
+        relaxation_penalty: float = 1e6,
+    ):
+        self.n_inputs, self.n_hard, self.n_soft = int(n_inputs), int(n_hard), int(n_soft)
+        m = self.n_inputs
+        self.u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, dtype=float).reshape(m)
+        self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, dtype=float).reshape(m)
+        if np.any(self.u_min > self.u_max):
+            raise ValueError(f"u_min must not exceed u_max; got {self.u_min} and {self.u_max}")
+        self.soft_weights = (
+            np.full(self.n_soft, 1e6) if soft_weights is None else np.asarray(soft_weights, float).reshape(self.n_soft)
+        )
+        if np.any(self.soft_weights <= 0):
+            raise ValueError(f"soft_weights must be positive; got {self.soft_weights}")
+        self.relaxation_penalty = float(relaxation_penalty)
+        self._solver = self._new_solver()
+        self._relaxed_solver = self._new_solver()
+        self._is_set_up = False
+        self._relaxed_is_set_up = False
+
+    @staticmethod
+    def _new_solver() -> piqp.DenseSolver:
+        solver = piqp.DenseSolver()
+        solver.settings.eps_abs = 1e-10
+        solver.settings.eps_rel = 1e-10
+        solver.settings.max_iter = 200
+        return solver
+
+    def solve(
+        self,
+        cost_matrix: np.ndarray,
+        cost_target: np.ndarray,
+        hard_a: np.ndarray | None = None,
+        hard_b: np.ndarray | None = None,
+        soft_a: np.ndarray | None = None,
+        soft_b: np.ndarray | None = None,
+    ) -> QPResult:
+        """Solve for the rows at the current state.
+
+        Parameters
+        ----------
+        cost_matrix : ndarray, shape (k, m)
+            M.
+        cost_target : ndarray, shape (k,)
+            v.
+        hard_a, hard_b : ndarray, shapes (n_hard, m) and (n_hard,)
+            The rows A_hard u >= b_hard.
+        soft_a, soft_b : ndarray, shapes (n_soft, m) and (n_soft,)
+            The rows A_soft u + d >= b_soft.
+        """
+        m = self.n_inputs
+        cost_matrix = np.atleast_2d(np.asarray(cost_matrix, dtype=float))
+        cost_target = np.asarray(cost_target, dtype=float).reshape(-1)
+        if cost_matrix.shape[1] != m or cost_matrix.shape[0] != cost_target.shape[0]:
+            raise ValueError(
+                f"cost_matrix must have shape (k, {m}) and cost_target shape (k,); got {cost_matrix.shape} "
+                f"and {cost_target.shape}"
+            )
+        hard_a, hard_b, hard_norms = self._rows(hard_a, hard_b, self.n_hard, "hard")
+        # Soft rows keep their own scale: their slack is weighed in the cost (the paper's p d^2).
+        soft_a, soft_b, soft_norms = self._rows(soft_a, soft_b, self.n_soft, "soft", normalise=False)
+        self._norms = hard_norms, soft_norms
+
+        # The cost's own minimiser, if it already satisfies every row with zero slack, is the answer: returning it
+        # exactly keeps the filter minimally invasive (a safe nominal action passes bit for bit).
+        u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
+        if (
+            np.all(u_free >= self.u_min)
+            and np.all(u_free <= self.u_max)
+            and np.all(hard_a @ u_free >= hard_b)
+            and np.all(soft_a @ u_free >= soft_b)
+        ):
+            return QPResult(u_free, np.zeros(self.n_soft), np.zeros(self.n_hard), True, "unconstrained", 0)
+
+        p_uu = 2.0 * cost_matrix.T @ cost_matrix
+        c_u = -2.0 * cost_matrix.T @ cost_target
+        n = m + self.n_soft
+        p = np.zeros((n, n))
+        p[:m, :m] = p_uu
+        p[m:, m:] = np.diag(2.0 * self.soft_weights)
+        # Keep P positive definite in u when M is rank deficient (piqp's regularisation would do it less visibly).
+        p[:m, :m] += 1e-12 * np.eye(m)
+        c = np.concatenate([c_u, np.zeros(self.n_soft)])
+        # piqp form: G z <= h_u with G = -[A, I] so that the rows read A u + d >= b.
+        g = np.zeros((self.n_hard + self.n_soft, n))
+        g[: self.n_hard, :m] = -hard_a
+        g[self.n_hard :, :m] = -soft_a
+        g[self.n_hard :, m:] = -np.eye(self.n_soft)
+        h_u = -np.concatenate([hard_b, soft_b])
+        x_l = np.concatenate([self.u_min, np.full(self.n_soft, -np.inf)])
+        x_u = np.concatenate([self.u_max, np.full(self.n_soft, np.inf)])
+
+        status, z, iterations = self._run(self._solver, "_is_set_up", p, c, g, h_u, x_l, x_u)
+        if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
+            u = np.clip(z[:m], self.u_min, self.u_max)
+            return self._result(u, z[m:], hard_a, hard_b, True, "solved", iterations)
+        return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, status)
+
+    def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, first_status) -> QPResult:
+        """Least-violating input: each hard row gets a slack s >= 0 with cost rho s + s^2 (an exact penalty)."""
+        m, n_hard, n = self.n_inputs, self.n_hard, p.shape[0]
+        p_relaxed = np.zeros((n + n_hard, n + n_hard))
+        p_relaxed[:n, :n] = p
+        p_relaxed[n:, n:] = 2.0 * np.eye(n_hard)
+        c_relaxed = np.concatenate([c, np.full(n_hard, self.relaxation_penalty)])
+        g_relaxed = np.zeros((g.shape[0], n + n_hard))
+        g_relaxed[:, :n] = g
+        g_relaxed[:n_hard, n:] = -np.eye(n_hard)
+        x_l_relaxed = np.concatenate([x_l, np.zeros(n_hard)])
+        x_u_relaxed = np.concatenate([x_u, np.full(n_hard, np.inf)])
+        status, z, iterations = self._run(
+            self._relaxed_solver, "_relaxed_is_set_up", p_relaxed, c_relaxed, g_relaxed, h_u, x_l_relaxed, x_u_relaxed
+        )
+        if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
+            u = np.clip(z[:m], self.u_min, self.u_max)
+            feasible = bool(np.all(self._violation(hard_a, hard_b, u) <= 1e-9))
+            return self._result(u, z[m:n], hard_a, hard_b, feasible, "solved" if feasible else "relaxed", iterations)
+        # Documented fallback when piqp itself fails: the bound vertex (or bound-clipped zero) that violates the hard
+        # rows least. Never the nominal input passed through unexamined, never NaN.
+        u = self._best_vertex(hard_a, hard_b)
+        return self._result(u, np.zeros(self.n_soft), hard_a, hard_b, False, f"fallback: {first_status}", iterations)
+
+    def _result(self, u, soft_slack, hard_a, hard_b, feasible, status, iterations) -> QPResult:
+        """Package a solution, with slacks and violations back in the rows' own (unnormalised) units."""
+        hard_norms, soft_norms = self._norms
+        return QPResult(
+            u=u,
+            soft_slack=np.asarray(soft_slack, dtype=float) * soft_norms,
+            hard_slack=self._violation(hard_a, hard_b, u) * hard_norms,
+            feasible=feasible,
+            status=status,
+            iterations=iterations,
+        )
+
+    def _run(self, solver, flag, p, c, g, h_u, x_l, x_u):
+        arrays = dict(P=np.asfortranarray(p), c=c, G=np.asfortranarray(g), h_u=h_u, x_l=x_l, x_u=x_u)
+        if not getattr(self, flag):
+            solver.setup(**arrays)
+            setattr(self, flag, True)
+        else:
+            solver.update(**arrays)
+        status = solver.solve()
+        return status, np.array(solver.result.x, dtype=float), int(solver.result.info.iter)
+
+    def _rows(self, a, b, count, kind, normalise=True):
+        m = self.n_inputs
+        if count == 0:
+            return np.zeros((0, m)), np.zeros(0), np.zeros(0)
+        a = np.asarray(a, dtype=float).reshape(-1, m) if a is not None else None
+        b = np.asarray(b, dtype=float).reshape(-1) if b is not None else None
+        if a is None or b is None or a.shape != (count, m) or b.shape != (count,):
+            raise ValueError(
+                f"{kind} rows must be an array of shape ({count}, {m}) and a vector of shape ({count},); got "
+                f"{None if a is None else a.shape} and {None if b is None else b.shape}"
+            )
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+            raise FloatingPointError(f"{kind} rows are not finite at this state: a = {a}, b = {b}")
+        if not normalise:
+            return a, b, np.ones(count)
+        norms = np.maximum(np.linalg.norm(a, axis=1), _ROW_SCALE_FLOOR)
+        return a / norms[:, None], b / norms, norms
+
+    @staticmethod
+    def _violation(a, b, u):
+        return np.maximum(b - a @ u, 0.0)
+
+    def _best_vertex(self, hard_a, hard_b):
+        low = np.where(np.isfinite(self.u_min), self.u_min, -1e6)
+        high = np.where(np.isfinite(self.u_max), self.u_max, 1e6)
+        candidates = [np.clip(np.zeros(self.n_inputs), self.u_min, self.u_max)]
+        candidates += [np.array(v) for v in itertools.product(*zip(low, high))]
+        return min(candidates, key=lambda u: float(np.sum(self._violation(hard_a, hard_b, u))))

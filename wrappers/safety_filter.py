@@ -1,0 +1,177 @@
+"""ECBFSafetyWrapper: project any policy's action through the exponential-CBF quadratic program.
+
+At each step the wrapper reads the environment's true state, builds one ECBF row per barrier (eq. 36-38) and
+applies the input closest to the nominal one that satisfies every row and the action bounds:
+
+    u_safe = argmin_u ||u - u_nominal||^2   s.t.   L_f^{r_b} B + L_g L_f^{r_b-1} B u >= -K_b eta_b,  u in the box.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+import sympy
+
+from wrappers.ecbf import ExponentialCBF
+from wrappers.qp import SafetyQP
+
+__all__ = ["ECBFSafetyWrapper", "build_barriers"]
+
+
+def build_barriers(plant, barrier=None, poles=None) -> list[ExponentialCBF]:
+    """ECBFs from the ``barrier`` and ``poles`` arguments of the wrapper and the controllers.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+    barrier : None, callable, or list of (callable or None)
+        ``None`` is the environment's own constraint ``plant.barrier``. A callable takes the state vector (a sympy
+        column of ``plant.state_symbols``, indexable as ``x[0]``) and returns B(x), written with sympy functions
+        where it needs them (``sympy.sin``). A list gives several barriers, ``None`` in it standing for the
+        environment's own.
+    poles : sequence of float, or list of them
+        One list of poles per barrier (a flat list when there is one barrier).
+    """
+    barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
+    if poles is None:
+        raise ValueError("poles are required: one list of negative real poles per barrier")
+    poles_list = list(poles)
+    if len(barriers) == 1 and (len(poles_list) == 0 or np.ndim(poles_list[0]) == 0):
+        poles_list = [poles_list]
+    if len(poles_list) != len(barriers):
+        raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
+    certificates = []
+    for index, (entry, barrier_poles) in enumerate(zip(barriers, poles_list)):
+        name = "the environment's barrier" if entry is None else f"barrier {index}"
+        if entry is None:
+            expression = plant.barrier
+        elif callable(entry):
+            expression = entry(plant.state_vector)
+        else:
+            raise TypeError(f"{name} must be a callable of the state vector or None; got {type(entry).__name__}")
+        expression = sympy.sympify(expression)
+        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name))
+    return certificates
+
+
+class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Filter every action through the exponential CBF quadratic program, solved with piqp.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An environment whose ``unwrapped`` has ``plant`` (a :class:`safe_envs.ControlAffinePlant`) and ``state``.
+        Its action space must be a Box: the bounds enter the QP.
+    poles : sequence of float, or list of them
+        ECBF poles, one list per barrier; see :func:`build_barriers`.
+    barrier : None, callable or list, optional
+        The barrier(s); default the environment's own constraint. See :func:`build_barriers`.
+    on_corollary2_failure : {"warn", "raise", "ignore"}
+        What to do when the state after ``reset`` fails Corollary 2 for the poles.
+
+    Notes
+    -----
+    The filter works in the action space's physical units. ``info["safety_filter"]`` holds ``u_nominal``,
+    ``u_safe``, ``intervened`` (the applied action differs from the nominal), ``feasible`` (every ECBF row held),
+    ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by zero before filtering),
+    ``barrier_slack`` (violation of each row, 0 when feasible) and ``barriers`` (B_i at the state filtered).
+
+    Examples
+    --------
+    >>> env = gym.make("CartSpring-v0")
+    >>> safe = ECBFSafetyWrapper(env, poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8])
+    >>> obs, info = safe.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = safe.step(np.array([5.0]))
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
+        barrier: Callable | Sequence[Callable | None] | None = None,
+        on_corollary2_failure: str = "warn",
+    ):
+        gym.utils.RecordConstructorArgs.__init__(
+            self, poles=poles, barrier=barrier, on_corollary2_failure=on_corollary2_failure
+        )
+        gym.Wrapper.__init__(self, env)
+        base = env.unwrapped
+        if not hasattr(base, "plant") or not hasattr(base, "state"):
+            raise TypeError(
+                f"env must reveal its plant: {type(base).__name__} has no 'plant' and 'state' attributes "
+                "(use an environment from safe_envs, or give yours a ControlAffinePlant)"
+            )
+        if not isinstance(env.action_space, gym.spaces.Box):
+            raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
+        if on_corollary2_failure not in ("warn", "raise", "ignore"):
+            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
+        self.plant = base.plant
+        self.certificates = build_barriers(self.plant, barrier, poles)
+        self.on_corollary2_failure = on_corollary2_failure
+        low = np.asarray(env.action_space.low, dtype=float)
+        high = np.asarray(env.action_space.high, dtype=float)
+        self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
+        self._identity = np.eye(self.plant.n_inputs)
+        self._warned_invalid = False
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        x0 = np.asarray(self.env.unwrapped.state, dtype=float)
+        for certificate in self.certificates:
+            certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
+        return obs, info
+
+    def filter(self, action) -> tuple[np.ndarray, dict]:
+        """The safe action for the environment's current state, and the diagnostics put in ``info``."""
+        shape = self.action_space.shape
+        try:
+            u_nominal = np.asarray(action, dtype=float)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"action must be a real array of shape {shape}; got {action!r}") from error
+        if u_nominal.shape == () and shape == (1,):
+            u_nominal = u_nominal.reshape(1)
+        if u_nominal.shape != shape:
+            raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
+        nominal_invalid = not np.all(np.isfinite(u_nominal))
+        reference = u_nominal
+        if nominal_invalid:
+            if not self._warned_invalid:
+                warnings.warn(
+                    f"the nominal action {u_nominal} is not finite; the filter uses 0 as the nominal instead "
+                    "(reported as info['safety_filter']['nominal_invalid']; this warning is shown once)",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                self._warned_invalid = True
+            reference = np.zeros(shape)
+
+        x = np.asarray(self.env.unwrapped.state, dtype=float)
+        rows = [certificate.row(x) for certificate in self.certificates]
+        result = self._qp.solve(
+            self._identity,
+            reference,
+            hard_a=np.array([row.a for row in rows]),
+            hard_b=np.array([row.b for row in rows]),
+        )
+        u_safe = result.u
+        report = {
+            "u_nominal": u_nominal.copy(),
+            "u_safe": u_safe.copy(),
+            "intervened": bool(nominal_invalid or not np.array_equal(u_safe, u_nominal)),
+            "feasible": result.feasible,
+            "status": result.status,
+            "nominal_invalid": nominal_invalid,
+            "barrier_slack": result.hard_slack,
+            "barriers": np.array([row.eta[0] for row in rows]),
+        }
+        return u_safe, report
+
+    def step(self, action):
+        u_safe, report = self.filter(action)
+        obs, reward, terminated, truncated, info = self.env.step(u_safe.astype(self.action_space.dtype))
+        info = dict(info)
+        info["safety_filter"] = report
+        return obs, reward, terminated, truncated, info
