@@ -175,6 +175,7 @@ class SafetyQP:
 
         status, z, iterations = self._run(self._solver, "_is_set_up", p, c, g, h_u, x_l, x_u)
         if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
+            z = _polished(z, p, c, g, h_u, x_l, x_u)
             u = np.clip(z[:m], self.u_min, self.u_max)
             return self._result(u, z[m:], hard_a, hard_b, True, "solved", iterations)
         return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, status)
@@ -253,3 +254,57 @@ class SafetyQP:
         candidates = [np.clip(np.zeros(self.n_inputs), self.u_min, self.u_max)]
         candidates += [np.array(v) for v in itertools.product(*zip(low, high))]
         return min(candidates, key=lambda u: float(np.sum(self._violation(hard_a, hard_b, u))))
+
+
+_ACTIVE_TOLERANCE = 1e-5  # a row or bound this close to tight at piqp's answer is taken as active
+_FEASIBILITY_TOLERANCE = 1e-10  # the polished point may violate a (normalised) row by at most this
+
+
+def _polished(z, p, c, g, h_u, x_l, x_u):
+    """Refine piqp's answer by solving the KKT system of its active set exactly; keep piqp's if that fails.
+
+    An interior-point method is least accurate exactly where a filter lives most: when the unconstrained optimum
+    sits on a constraint (re-filtering an already filtered action), strict complementarity fails and piqp stops
+    1e-5 away from the answer. The active set it finds is right, and with it the answer is one small linear solve.
+    The refined point is used only if it is feasible and its multipliers have the right signs (a valid KKT point of
+    the convex QP, hence the optimum).
+    """
+    n = z.size
+    residual = h_u - g @ z
+    candidates = [residual <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(h_u)), np.zeros(len(h_u), dtype=bool)]
+    for active_rows in candidates:
+        at_upper = np.isfinite(x_u) & (x_u - z <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_u)))
+        at_lower = np.isfinite(x_l) & (z - x_l <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_l))) & ~at_upper
+        for _ in range(2):  # a second pass frees bounds whose multiplier came out with the wrong sign
+            fixed = at_upper | at_lower
+            free = ~fixed
+            z_fixed = np.where(at_upper, x_u, np.where(at_lower, x_l, 0.0))
+            g_active = g[active_rows]
+            k_free, k_rows = int(free.sum()), int(active_rows.sum())
+            kkt = np.zeros((k_free + k_rows, k_free + k_rows))
+            kkt[:k_free, :k_free] = p[np.ix_(free, free)]
+            kkt[:k_free, k_free:] = g_active[:, free].T
+            kkt[k_free:, :k_free] = g_active[:, free]
+            rhs = np.concatenate([-c[free] - p[np.ix_(free, fixed)] @ z_fixed[fixed],
+                                  h_u[active_rows] - g_active[:, fixed] @ z_fixed[fixed]])
+            solution = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
+            candidate = z_fixed.copy()
+            candidate[free] = solution[:k_free]
+            multipliers = solution[k_free:]
+            gradient = p @ candidate + c + g_active.T @ multipliers  # = -(bound multipliers) on fixed entries
+            wrong_upper = at_upper & (gradient > 1e-9)
+            wrong_lower = at_lower & (gradient < -1e-9)
+            if not (wrong_upper.any() or wrong_lower.any()):
+                break
+            at_upper &= ~wrong_upper
+            at_lower &= ~wrong_lower
+        else:
+            continue
+        feasible = (
+            np.all(g @ candidate <= h_u + _FEASIBILITY_TOLERANCE)
+            and np.all(candidate <= x_u + _FEASIBILITY_TOLERANCE)
+            and np.all(candidate >= x_l - _FEASIBILITY_TOLERANCE)
+        )
+        if feasible and np.all(multipliers >= -1e-9) and np.all(np.isfinite(candidate)):
+            return candidate
+    return z

@@ -1,0 +1,415 @@
+"""SafetyQP checked against scipy (SLSQP, linprog), the KKT conditions and closed forms."""
+
+import itertools
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+from wrappers import QPResult, SafetyQP
+
+SEED = 1234
+
+
+def random_instance(m, n_hard, n_soft, bounded, seed):
+    """A random QP whose hard rows are feasible within the bounds, with a target that usually violates them."""
+    rng = np.random.default_rng(seed)
+    if bounded:
+        u_min = -rng.uniform(0.5, 2.0, m)
+        u_max = rng.uniform(0.5, 2.0, m)
+    else:
+        u_min, u_max = np.full(m, -np.inf), np.full(m, np.inf)
+    inside = u_min + rng.uniform(0.2, 0.8, m) * (u_max - u_min) if bounded else rng.normal(size=m)
+    hard_a = rng.normal(size=(n_hard, m)) * rng.uniform(0.1, 10.0, (n_hard, 1))
+    hard_b = hard_a @ inside - rng.uniform(0.0, 0.3, n_hard)
+    soft_a = rng.normal(size=(n_soft, m))
+    soft_b = soft_a @ inside + rng.uniform(0.5, 2.0, n_soft)
+    weights = rng.uniform(1.0, 100.0, n_soft)
+    k = m + int(rng.integers(0, 2))
+    cost_matrix = rng.normal(size=(k, m)) + 2.0 * np.eye(k, m)
+    cost_target = cost_matrix @ (inside + rng.normal(scale=3.0, size=m))
+    return dict(
+        m=m, u_min=u_min, u_max=u_max, hard_a=hard_a, hard_b=hard_b, soft_a=soft_a, soft_b=soft_b, weights=weights,
+        cost_matrix=cost_matrix, cost_target=cost_target,
+    )
+
+
+def objective(inst, u, d):
+    residual = inst["cost_matrix"] @ u - inst["cost_target"]
+    return float(residual @ residual + inst["weights"] @ (d * d))
+
+
+def slsqp_reference(inst):
+    m, n_soft = inst["m"], inst["soft_b"].size
+
+    def fun(z):
+        return objective(inst, z[:m], z[m:])
+
+    def jac(z):
+        residual = inst["cost_matrix"] @ z[:m] - inst["cost_target"]
+        return np.concatenate([2.0 * inst["cost_matrix"].T @ residual, 2.0 * inst["weights"] * z[m:]])
+
+    constraints = [
+        {"type": "ineq", "fun": lambda z: inst["hard_a"] @ z[:m] - inst["hard_b"], "jac": lambda z: np.hstack(
+            [inst["hard_a"], np.zeros((inst["hard_b"].size, n_soft))])},
+    ]
+    if n_soft:
+        constraints.append(
+            {"type": "ineq", "fun": lambda z: inst["soft_a"] @ z[:m] + z[m:] - inst["soft_b"],
+             "jac": lambda z: np.hstack([inst["soft_a"], np.eye(n_soft)])}
+        )
+    bounds = [(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+              for lo, hi in zip(inst["u_min"], inst["u_max"])] + [(None, None)] * n_soft
+    x0 = np.zeros(m + n_soft)
+    result = scipy.optimize.minimize(fun, x0, jac=jac, bounds=bounds, constraints=constraints, method="SLSQP",
+                                     options={"ftol": 1e-12, "maxiter": 1000})
+    # Exit mode 8 ("positive directional derivative for linesearch") is SLSQP stopping at machine precision, not
+    # a failure; the point is then checked for feasibility and, by the caller, against piqp.
+    assert result.success or result.status == 8, result.message
+    z = result.x
+    assert np.all(inst["hard_a"] @ z[:m] - inst["hard_b"] >= -1e-9)
+    assert np.all(inst["soft_a"] @ z[:m] + z[m:] - inst["soft_b"] >= -1e-9)
+    return z[:m], z[m:]
+
+
+def solve(inst, qp=None):
+    n_soft = inst["soft_b"].size
+    if qp is None:
+        qp = SafetyQP(inst["m"], inst["hard_b"].size, n_soft, inst["u_min"], inst["u_max"],
+                      soft_weights=inst["weights"] if n_soft else None)
+    return qp.solve(inst["cost_matrix"], inst["cost_target"], inst["hard_a"], inst["hard_b"],
+                    inst["soft_a"] if n_soft else None, inst["soft_b"] if n_soft else None)
+
+
+def constraint_system(inst):
+    """All constraints as G z >= h in z = [u, d], with the finite bounds."""
+    m, n_soft = inst["m"], inst["soft_b"].size
+    rows, rhs = [], []
+    for a, b in zip(inst["hard_a"], inst["hard_b"]):
+        rows.append(np.concatenate([a, np.zeros(n_soft)]))
+        rhs.append(b)
+    for j, (a, b) in enumerate(zip(inst["soft_a"], inst["soft_b"])):
+        rows.append(np.concatenate([a, np.eye(n_soft)[j]]))
+        rhs.append(b)
+    for i in range(m):
+        unit = np.eye(m + n_soft)[i]
+        if np.isfinite(inst["u_min"][i]):
+            rows.append(unit)
+            rhs.append(inst["u_min"][i])
+        if np.isfinite(inst["u_max"][i]):
+            rows.append(-unit)
+            rhs.append(-inst["u_max"][i])
+    return np.array(rows).reshape(-1, m + n_soft), np.array(rhs)
+
+
+INSTANCES = [
+    (m, n_hard, n_soft, bounded, seed)
+    for m, n_hard, n_soft, bounded in itertools.product((1, 2, 3), (1, 2, 3), (0, 1), (False, True))
+    for seed in range(2)
+]
+
+
+def instance_id(params):
+    m, n_hard, n_soft, bounded, seed = params
+    return f"m{m}-hard{n_hard}-soft{n_soft}-{'bounded' if bounded else 'free'}-s{seed}"
+
+
+@pytest.mark.parametrize("params", INSTANCES, ids=instance_id)
+def test_matches_slsqp(params):
+    m, n_hard, n_soft, bounded, seed = params
+    inst = random_instance(m, n_hard, n_soft, bounded, seed=SEED + 100 * seed + 10 * m + n_hard)
+    result = solve(inst)
+    assert isinstance(result, QPResult)
+    assert result.feasible and result.status in ("solved", "unconstrained")
+    u_ref, d_ref = slsqp_reference(inst)
+    scale = 1.0 + np.abs(u_ref).max()
+    np.testing.assert_allclose(result.u, u_ref, rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(result.soft_slack, d_ref, rtol=0, atol=1e-5 * (1.0 + np.abs(d_ref).max(initial=0)))
+    # piqp's optimum is at least as good as SLSQP's (up to tolerance) and feasible.
+    reference_cost = objective(inst, u_ref, d_ref)
+    assert objective(inst, result.u, result.soft_slack) <= reference_cost + 1e-7 * (1.0 + reference_cost)
+    assert np.all(inst["hard_a"] @ result.u >= inst["hard_b"] - 1e-8 * (1 + np.abs(inst["hard_a"]).sum(axis=1)))
+    assert np.all(result.u >= inst["u_min"]) and np.all(result.u <= inst["u_max"])
+    np.testing.assert_array_equal(result.hard_slack >= 0, True)
+    assert np.all(result.hard_slack <= 1e-8 * (1 + np.abs(inst["hard_a"]).sum(axis=1)))
+
+
+@pytest.mark.parametrize("params", INSTANCES[::3], ids=instance_id)
+def test_kkt_conditions(params):
+    m, n_hard, n_soft, bounded, seed = params
+    inst = random_instance(m, n_hard, n_soft, bounded, seed=SEED + 100 * seed + 10 * m + n_hard)
+    result = solve(inst)
+    z = np.concatenate([result.u, result.soft_slack])
+    g, h = constraint_system(inst)
+    margins = g @ z - h
+    norms = np.linalg.norm(g, axis=1)
+    # Primal feasibility.
+    assert np.all(margins >= -1e-8 * (1.0 + norms))
+    residual = inst["cost_matrix"] @ result.u - inst["cost_target"]
+    gradient = np.concatenate([2.0 * inst["cost_matrix"].T @ residual, 2.0 * inst["weights"] * result.soft_slack])
+    # Stationarity: grad = G_active' lambda with lambda >= 0 (nonnegative least squares on the active set).
+    active = margins <= 1e-6 * (1.0 + norms)
+    multipliers = np.zeros(len(h))
+    if np.any(active):
+        multipliers[active], _ = scipy.optimize.nnls(g[active].T, gradient)
+        # Where the active rows are independent, plain least squares gives the same (nonnegative) multipliers.
+        if np.linalg.matrix_rank(g[active]) == active.sum():
+            unconstrained_fit = np.linalg.lstsq(g[active].T, gradient, rcond=None)[0]
+            assert np.all(unconstrained_fit >= -1e-6 * (1.0 + np.abs(gradient).max()))
+            np.testing.assert_allclose(unconstrained_fit, multipliers[active], atol=1e-6 * (1 + np.abs(gradient).max()))
+    stationarity = gradient - g.T @ multipliers
+    assert np.linalg.norm(stationarity) <= 1e-6 * (1.0 + np.linalg.norm(gradient))
+    # Complementary slackness: no multiplier on a row with margin.
+    assert np.all(np.abs(multipliers * margins) <= 1e-6 * (1.0 + np.abs(gradient).max()))
+    if not np.any(active):
+        assert result.status == "unconstrained"
+
+
+def test_solver_reuse_matches_fresh_solver():
+    # One SafetyQP updated with new data (piqp update path) gives the answers of fresh ones.
+    qp = SafetyQP(2, 2, 1, u_min=[-1.5, -1.5], u_max=[1.5, 1.5], soft_weights=[10.0])
+    for seed in range(5):
+        inst = random_instance(2, 2, 1, True, seed=SEED + seed)
+        inst["u_min"], inst["u_max"], inst["weights"] = np.full(2, -1.5), np.full(2, 1.5), np.array([10.0])
+        reused = solve(inst, qp)
+        fresh = solve(inst)
+        np.testing.assert_allclose(reused.u, fresh.u, atol=1e-8)
+        u_ref, _ = slsqp_reference(inst)
+        np.testing.assert_allclose(reused.u, u_ref, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# One input, one row: the clipped projection onto the half-space.
+
+
+@pytest.mark.parametrize(
+    "a, b, target, weight, u_min, u_max",
+    [
+        (1.0, 0.5, 0.0, 1.0, -np.inf, np.inf),
+        (2.0, 1.0, 3.0, 1.0, -np.inf, np.inf),
+        (-0.5, 1.0, 0.0, 1.0, -5.0, 5.0),
+        (-0.5, 1.0, 0.0, 3.0, -1.0, 5.0),  # needs u <= -2, infeasible within the bounds: clipped to -1
+        (4.0, -2.0, -3.0, 0.5, -10.0, 10.0),
+        (1e-3, 2e-3, -1.0, 1.0, -np.inf, 1.5),  # needs u >= 2 > u_max
+        (10.0, 3.0, 0.1, 2.0, -1.0, 1.0),
+        (-3.0, 6.0, 1.0, 1.0, -2.0, 2.0),  # boundary exactly at the lower bound
+    ],
+)
+def test_one_input_closed_form(a, b, target, weight, u_min, u_max):
+    qp = SafetyQP(1, 1, u_min=[u_min], u_max=[u_max])
+    result = qp.solve([[weight]], [weight * target], [[a]], [b])
+    projection = target if a * target >= b else b / a
+    expected = np.clip(projection, u_min, u_max)
+    assert result.u.shape == (1,)
+    assert result.u[0] == pytest.approx(expected, abs=1e-7)
+    violation = max(b - a * expected, 0.0)
+    assert result.feasible == (violation <= 1e-12)
+    assert result.hard_slack[0] == pytest.approx(violation, abs=1e-7 * max(1.0, abs(a)))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Minimal invasiveness.
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("n_soft", [0, 1])
+def test_safe_target_passes_bit_for_bit(m, n_soft):
+    rng = np.random.default_rng(SEED + m)
+    qp = SafetyQP(m, 2, n_soft, u_min=-np.full(m, 4.0), u_max=np.full(m, 4.0))
+    for _ in range(10):
+        target = rng.uniform(-3.0, 3.0, m)
+        hard_a = rng.normal(size=(2, m))
+        hard_b = hard_a @ target - rng.uniform(0.0, 1.0, 2)
+        soft_a = rng.normal(size=(n_soft, m))
+        soft_b = soft_a @ target - 0.1
+        result = qp.solve(np.eye(m), target, hard_a, hard_b, soft_a if n_soft else None, soft_b if n_soft else None)
+        np.testing.assert_array_equal(result.u, target)
+        assert result.status == "unconstrained" and result.iterations == 0 and result.feasible
+        np.testing.assert_array_equal(result.hard_slack, np.zeros(2))
+        np.testing.assert_array_equal(result.soft_slack, np.zeros(n_soft))
+
+
+def test_target_on_boundary_passes():
+    qp = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0])
+    target = np.array([1.0, 0.25])  # on the upper bound and on the row u1 + 2 u2 >= 1.5
+    result = qp.solve(np.eye(2), target, [[1.0, 2.0]], [1.5])
+    np.testing.assert_array_equal(result.u, target)
+    assert result.status == "unconstrained"
+
+
+def test_after_constrained_solve_safe_target_still_passes():
+    qp = SafetyQP(1, 1, u_min=[-1.0], u_max=[1.0])
+    assert qp.solve([[1.0]], [-0.9], [[1.0]], [0.0]).u[0] == pytest.approx(0.0, abs=1e-8)
+    target = np.array([0.123456789])
+    result = qp.solve([[1.0]], target, [[1.0]], [0.0])
+    np.testing.assert_array_equal(result.u, target)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Infeasible hard rows: the least-violating input, never an exception.
+
+
+def test_infeasible_within_bounds():
+    qp = SafetyQP(1, 1, u_min=[-1.0], u_max=[1.0])
+    result = qp.solve([[1.0]], [0.0], [[1.0]], [2.0])  # u >= 2 with u <= 1
+    assert not result.feasible and result.status == "relaxed"
+    assert np.all(np.isfinite(result.u)) and -1.0 <= result.u[0] <= 1.0
+    assert result.u[0] == pytest.approx(1.0, abs=1e-7)
+    assert result.hard_slack[0] == pytest.approx(1.0, abs=1e-7)
+
+
+def test_infeasible_slack_in_row_units():
+    qp = SafetyQP(1, 1, u_min=[-1.0], u_max=[1.0])
+    result = qp.solve([[1.0]], [0.0], [[3.0]], [6.0])  # 3 u >= 6
+    assert not result.feasible
+    assert result.u[0] == pytest.approx(1.0, abs=1e-7)
+    assert result.hard_slack[0] == pytest.approx(3.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("target", [0.0, 0.5, -3.0])
+def test_conflicting_rows(target):
+    qp = SafetyQP(1, 2, u_min=[-5.0], u_max=[5.0])
+    result = qp.solve([[1.0]], [target], [[1.0], [-1.0]], [1.0, 1.0])  # u >= 1 and u <= -1
+    assert not result.feasible and result.status == "relaxed"
+    assert np.all(np.isfinite(result.u))
+    # Total violation (1 - u)^+ + (1 + u)^+ is least, 2, for any u in [-1, 1].
+    assert -1.0 - 1e-7 <= result.u[0] <= 1.0 + 1e-7
+    assert result.hard_slack.sum() == pytest.approx(2.0, abs=1e-6)
+    np.testing.assert_allclose(result.hard_slack, [max(1 - result.u[0], 0), max(1 + result.u[0], 0)], atol=1e-12)
+
+
+def least_violation(hard_a, hard_b, u_min, u_max):
+    """min sum of violations of the unit-norm rows within the bounds, by linear programming."""
+    n_hard, m = hard_a.shape
+    norms = np.linalg.norm(hard_a, axis=1)
+    a, b = hard_a / norms[:, None], hard_b / norms
+    # variables [u, s]: minimise sum s subject to a u + s >= b, s >= 0, bounds on u.
+    cost = np.concatenate([np.zeros(m), np.ones(n_hard)])
+    a_ub = -np.hstack([a, np.eye(n_hard)])
+    bounds = list(zip(u_min, u_max)) + [(0, None)] * n_hard
+    result = scipy.optimize.linprog(cost, A_ub=a_ub, b_ub=-b, bounds=bounds, method="highs")
+    assert result.status == 0
+    return result.fun, norms
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("seed", range(3))
+def test_infeasible_random_least_violating(m, seed):
+    rng = np.random.default_rng(SEED + 7 * seed + m)
+    u_min, u_max = -np.ones(m), np.ones(m)
+    hard_a = rng.normal(size=(3, m))
+    # Each row asks for more than the box allows along its direction: no input in the box meets any row.
+    hard_b = np.abs(hard_a).sum(axis=1) + rng.uniform(0.5, 2.0, 3)
+    hard_b[0] = -np.abs(hard_a[0]).sum() + 0.5 * np.abs(hard_a[0]).sum()  # except the first, which is feasible
+    qp = SafetyQP(m, 3, u_min=u_min, u_max=u_max)
+    result = qp.solve(np.eye(m), rng.normal(size=m), hard_a, hard_b)
+    assert not result.feasible
+    assert np.all(np.isfinite(result.u)) and np.all(result.u >= u_min) and np.all(result.u <= u_max)
+    violation = np.maximum(hard_b - hard_a @ result.u, 0.0)
+    np.testing.assert_allclose(result.hard_slack, violation, atol=1e-12)
+    best, norms = least_violation(hard_a, hard_b, u_min, u_max)
+    assert np.sum(violation / norms) == pytest.approx(best, abs=1e-5)
+
+
+def test_infeasible_zero_row_does_not_hide_other_rows():
+    # A hard row whose input gain vanishes (L_g L_f^{r-1} B = 0 at this state) and that fails cannot be helped by
+    # any input; the other row, u >= 0.8, can still be met, so the least-violating input meets it.
+    qp = SafetyQP(1, 2, u_min=[-5.0], u_max=[5.0])
+    result = qp.solve([[1.0]], [0.5], [[0.0], [1.0]], [1.0, 0.8])
+    assert not result.feasible
+    assert np.all(np.isfinite(result.u)) and -5.0 <= result.u[0] <= 5.0
+    assert result.hard_slack[0] == pytest.approx(1.0)
+    assert result.u[0] == pytest.approx(0.8, abs=1e-6)
+    assert result.hard_slack[1] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_infeasible_zero_row_alone_keeps_target():
+    # Nothing the input does changes the failing row, so the least-violating input closest to the target is it.
+    qp = SafetyQP(1, 1, u_min=[-5.0], u_max=[5.0])
+    result = qp.solve([[1.0]], [0.5], [[0.0]], [1e-3])
+    assert not result.feasible
+    assert result.hard_slack[0] == pytest.approx(1e-3)
+    assert result.u[0] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_zero_row_that_holds_is_ignored():
+    qp = SafetyQP(1, 1, u_min=[-5.0], u_max=[5.0])
+    result = qp.solve([[1.0]], [0.5], [[0.0]], [-1.0])
+    assert result.feasible and result.u[0] == 0.5
+
+
+def test_soft_row_relaxed_against_hard_row():
+    # Hard u <= 1, soft u >= 3 with weight w, target 0: minimise u^2 + w (3 - u)^2 over u <= 1: u = 1, d = 2.
+    qp = SafetyQP(1, 1, 1, soft_weights=[100.0])
+    result = qp.solve([[1.0]], [0.0], [[-1.0]], [-1.0], [[1.0]], [3.0])
+    assert result.feasible
+    assert result.u[0] == pytest.approx(1.0, abs=1e-7)
+    np.testing.assert_allclose(result.soft_slack, [2.0], atol=1e-6)
+    # Without the hard row: u = 3 w / (1 + w).
+    free = SafetyQP(1, 0, 1, soft_weights=[100.0]).solve([[1.0]], [0.0], soft_a=[[1.0]], soft_b=[3.0])
+    assert free.u[0] == pytest.approx(300.0 / 101.0, abs=1e-7)
+    np.testing.assert_allclose(free.soft_slack, [3.0 - 300.0 / 101.0], atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Bad input.
+
+
+def test_bad_cost_shapes():
+    qp = SafetyQP(2, 1)
+    with pytest.raises(ValueError, match=r"cost_matrix must have shape \(k, 2\) and cost_target shape \(k,\)"):
+        qp.solve(np.eye(2), [0.0, 0.0, 0.0], [[1.0, 0.0]], [0.0])
+    with pytest.raises(ValueError, match=r"cost_matrix must have shape \(k, 2\)"):
+        qp.solve(np.eye(3), [0.0, 0.0, 0.0], [[1.0, 0.0]], [0.0])
+
+
+@pytest.mark.parametrize(
+    "hard_a, hard_b",
+    [(None, [0.0]), ([[1.0, 0.0]], None), ([[1.0, 0.0], [0.0, 1.0]], [0.0]), ([[1.0, 0.0]], [0.0, 1.0]),
+     ([1.0, 2.0, 3.0], [0.0])],
+    ids=["no-a", "no-b", "two-rows", "two-b", "three-entries"],
+)
+def test_bad_hard_row_shapes(hard_a, hard_b):
+    qp = SafetyQP(2, 1)
+    with pytest.raises(ValueError, match=r"hard rows must be an array of shape \(1, 2\) and a vector of shape \(1,\)"):
+        qp.solve(np.eye(2), [0.0, 0.0], hard_a, hard_b)
+
+
+def test_bad_soft_row_shapes():
+    qp = SafetyQP(2, 0, 1)
+    with pytest.raises(ValueError, match=r"soft rows must be an array of shape \(1, 2\)"):
+        qp.solve(np.eye(2), [0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(u_min=[0.0, 0.0, 0.0]), r"u_min"),
+        (dict(u_max=[1.0]), r"u_max"),
+        (dict(n_soft=1, soft_weights=[1.0, 2.0]), r"soft_weights"),
+    ],
+    ids=["u_min", "u_max", "soft_weights"],
+)
+def test_bad_constructor_shapes(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SafetyQP(2, 1, **kwargs)
+
+
+def test_bad_constructor_values():
+    with pytest.raises(ValueError, match=r"u_min must not exceed u_max"):
+        SafetyQP(2, 1, u_min=[0.0, 2.0], u_max=[1.0, 1.0])
+    with pytest.raises(ValueError, match=r"soft_weights must be positive"):
+        SafetyQP(1, 0, 1, soft_weights=[0.0])
+
+
+def test_non_finite_rows_raise():
+    qp = SafetyQP(1, 1)
+    with pytest.raises(FloatingPointError, match=r"hard rows are not finite"):
+        qp.solve([[1.0]], [0.0], [[np.nan]], [0.0])
+
+
+def test_non_finite_target_raises():
+    # A NaN target must not come back as a silent "fallback" vertex at +-1e6 flagged infeasible.
+    qp = SafetyQP(2, 1)
+    with pytest.raises((ValueError, FloatingPointError), match=r"cost"):
+        qp.solve(np.eye(2), [np.nan, 0.0], [[1.0, 2.0]], [1.0])
