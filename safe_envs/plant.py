@@ -76,6 +76,10 @@ class ControlAffinePlant:
         self._f = sympy.lambdify(self.state_symbols, list(self.drift), modules="numpy", cse=True)
         self._g = sympy.lambdify(self.state_symbols, self.input_matrix.tolist(), modules="numpy", cse=True)
         self._barrier = sympy.lambdify(self.state_symbols, self.barrier, modules="numpy", cse=True)
+        # f + g u as one compiled function of (x, u): the integrators call it several times per step.
+        inputs = sympy.symbols(f"_u0:{m}", real=True)
+        closed = self.drift + self.input_matrix * sympy.Matrix(inputs)
+        self._dynamics = sympy.lambdify((*self.state_symbols, *inputs), list(closed), modules="numpy", cse=True)
 
     @property
     def n_states(self) -> int:
@@ -102,7 +106,19 @@ class ControlAffinePlant:
 
     def dynamics(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """State derivative f(x) + g(x) u, shape (n,)."""
-        return self.f(x) + self.g(x) @ np.asarray(u, dtype=float).reshape(self.n_inputs)
+        return np.array(self._dynamics(*x, *np.asarray(u, dtype=float).reshape(self.n_inputs)), dtype=float)
+
+    def rk4_step(self, x: np.ndarray, u: np.ndarray, dt: float, substeps: int = 1) -> np.ndarray:
+        """The state after ``dt`` [s] with ``u`` held (zero-order hold), by ``substeps`` classical RK4 steps."""
+        h = dt / substeps
+        x = np.asarray(x, dtype=float)
+        for _ in range(substeps):
+            k1 = self.dynamics(x, u)
+            k2 = self.dynamics(x + 0.5 * h * k1, u)
+            k3 = self.dynamics(x + 0.5 * h * k2, u)
+            k4 = self.dynamics(x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
 
     def evaluate_barrier(self, x: np.ndarray) -> float:
         """The safety constraint B(x); the state is safe when it is >= 0."""

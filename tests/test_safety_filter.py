@@ -185,7 +185,7 @@ def test_user_barriers_with_the_environments_own(dt):
     The ECBF is a continuous-time condition enforced at the control instants: between them the held input can
     carry cart 1 past its limit by O(dt^2) (about 1e-5 m at 5 ms with these fast poles), shrinking with dt.
     """
-    env = gym.make("CartSpring-v0", horizon=4.0, dt=dt)
+    env = gym.make("CartSpring-v0", horizon=8.0, dt=dt)
     safe = ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0], None],
                              poles=[[-2.0, -2.5], (-0.12 * np.arange(10, 16)).tolist()])
     assert [c.relative_degree for c in safe.certificates] == [2, 6]

@@ -111,12 +111,13 @@ def lie_derivatives(plant: ControlAffinePlant, expression, name: str = "h") -> L
     for order in range(1, plant.n_states + 1):
         gradient = sympy.Matrix([lie_f[-1]]).jacobian(x)
         lie_g_row = gradient * plant.input_matrix
+        # No expand or simplify here: on a nonlinear plant they swell the expressions that lambdify's common-
+        # subexpression elimination handles well as they are.
+        lie_f.append((gradient * plant.drift)[0, 0])
         if not _identically_zero(lie_g_row, plant):
-            lie_f.append(sympy.expand((gradient * plant.drift)[0, 0]))
             chain = _compile(plant, expression, tuple(lie_f), tuple(lie_g_row), order)
             per_plant[expression] = chain
             return chain
-        lie_f.append(sympy.expand((gradient * plant.drift)[0, 0]))
     raise RelativeDegreeError(
         f"{name} = {expression} has no relative degree on plant {plant.name!r}: the input does not appear in any "
         f"of its first {plant.n_states} time derivatives (L_g L_f^k h = 0 for k < {plant.n_states})"
@@ -143,8 +144,8 @@ def _identically_zero(row: sympy.Matrix, plant: ControlAffinePlant, n_samples: i
     only when all samples vanish is the row simplified symbolically to confirm it, so the relative degree is never
     guessed from samples alone.
     """
-    entries = [sympy.expand(e) for e in row]
-    if all(e == 0 for e in entries):
+    entries = list(row)
+    if all(e == 0 for e in entries):  # structurally zero: the usual case below the relative degree
         return True
     rng = np.random.default_rng(0)
     evaluate = sympy.lambdify(plant.state_symbols, entries, modules="numpy")

@@ -28,6 +28,14 @@ __all__ = ["QPResult", "SafetyQP"]
 _ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it holds or fails as it stands
 
 
+def _vector(value, size: int, name: str) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.size != size:
+        raise ValueError(f"{name} must have {size} entries, one per {'input' if name.startswith('u_') else 'row'}; "
+                         f"got shape {array.shape}")
+    return array.reshape(size)
+
+
 @dataclass(frozen=True)
 class QPResult:
     """What one solve produced.
@@ -86,12 +94,12 @@ class SafetyQP:
     ):
         self.n_inputs, self.n_hard, self.n_soft = int(n_inputs), int(n_hard), int(n_soft)
         m = self.n_inputs
-        self.u_min = np.full(m, -np.inf) if u_min is None else np.asarray(u_min, dtype=float).reshape(m)
-        self.u_max = np.full(m, np.inf) if u_max is None else np.asarray(u_max, dtype=float).reshape(m)
+        self.u_min = np.full(m, -np.inf) if u_min is None else _vector(u_min, m, "u_min")
+        self.u_max = np.full(m, np.inf) if u_max is None else _vector(u_max, m, "u_max")
         if np.any(self.u_min > self.u_max):
             raise ValueError(f"u_min must not exceed u_max; got {self.u_min} and {self.u_max}")
         self.soft_weights = (
-            np.full(self.n_soft, 1e6) if soft_weights is None else np.asarray(soft_weights, float).reshape(self.n_soft)
+            np.full(self.n_soft, 1e6) if soft_weights is None else _vector(soft_weights, self.n_soft, "soft_weights")
         )
         if np.any(self.soft_weights <= 0):
             raise ValueError(f"soft_weights must be positive; got {self.soft_weights}")
@@ -134,15 +142,25 @@ class SafetyQP:
         m = self.n_inputs
         cost_matrix = np.atleast_2d(np.asarray(cost_matrix, dtype=float))
         cost_target = np.asarray(cost_target, dtype=float).reshape(-1)
-        if cost_matrix.shape[1] != m or cost_matrix.shape[0] != cost_target.shape[0]:
+        if cost_matrix.ndim != 2 or cost_matrix.shape[1] != m or cost_matrix.shape[0] != cost_target.shape[0]:
             raise ValueError(
                 f"cost_matrix must have shape (k, {m}) and cost_target shape (k,); got {cost_matrix.shape} "
                 f"and {cost_target.shape}"
             )
-        hard_a, hard_b, hard_norms = self._rows(hard_a, hard_b, self.n_hard, "hard")
-        # Soft rows keep their own scale: their slack is weighed in the cost (the paper's p d^2).
-        soft_a, soft_b, soft_norms = self._rows(soft_a, soft_b, self.n_soft, "soft", normalise=False)
-        self._norms = hard_norms, soft_norms
+        if not (np.all(np.isfinite(cost_matrix)) and np.all(np.isfinite(cost_target))):
+            raise ValueError(f"cost_matrix and cost_target must be finite; got {cost_matrix} and {cost_target}")
+        hard_a_raw, hard_b_raw = self._rows(hard_a, hard_b, self.n_hard, "hard")
+        soft_a, soft_b = self._rows(soft_a, soft_b, self.n_soft, "soft")
+        # Hard rows are scaled to unit norm. A row whose input gain vanishes at this state (L_g L_f^{r-1} B = 0,
+        # as at a singular configuration) cannot be changed by any input: it is taken out of the QP, so it cannot
+        # spoil the rows that can be met, and its violation is reported. Soft rows keep their own scale: their
+        # slack is weighed in the cost (the paper's p d^2).
+        norms = np.linalg.norm(hard_a_raw, axis=1)
+        inert = norms < _ROW_SCALE_FLOOR
+        safe_norms = np.where(inert, 1.0, norms)
+        hard_a = np.where(inert[:, None], 0.0, hard_a_raw / safe_norms[:, None])
+        hard_b = np.where(inert, -1.0, hard_b_raw / safe_norms)
+        self._hard_rows = hard_a_raw, hard_b_raw, bool(np.any(inert & (hard_b_raw > 0)))
 
         # The cost's own minimiser, if it already satisfies every row with zero slack, is the answer: returning it
         # exactly keeps the filter minimally invasive (a safe nominal action passes bit for bit).
@@ -153,7 +171,7 @@ class SafetyQP:
             and np.all(hard_a @ u_free >= hard_b)
             and np.all(soft_a @ u_free >= soft_b)
         ):
-            return QPResult(u_free, np.zeros(self.n_soft), np.zeros(self.n_hard), True, "unconstrained", 0)
+            return self._result(u_free, np.zeros(self.n_soft), True, "unconstrained", 0)
 
         p_uu = 2.0 * cost_matrix.T @ cost_matrix
         c_u = -2.0 * cost_matrix.T @ cost_target
@@ -177,7 +195,7 @@ class SafetyQP:
         if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
             z = _polished(z, p, c, g, h_u, x_l, x_u)
             u = np.clip(z[:m], self.u_min, self.u_max)
-            return self._result(u, z[m:], hard_a, hard_b, True, "solved", iterations)
+            return self._result(u, z[m:], True, "solved", iterations)
         return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, status)
 
     def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, first_status) -> QPResult:
@@ -198,20 +216,20 @@ class SafetyQP:
         if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
             u = np.clip(z[:m], self.u_min, self.u_max)
             feasible = bool(np.all(self._violation(hard_a, hard_b, u) <= 1e-9))
-            return self._result(u, z[m:n], hard_a, hard_b, feasible, "solved" if feasible else "relaxed", iterations)
+            return self._result(u, z[m:n], feasible, "solved" if feasible else "relaxed", iterations)
         # Documented fallback when piqp itself fails: the bound vertex (or bound-clipped zero) that violates the hard
         # rows least. Never the nominal input passed through unexamined, never NaN.
         u = self._best_vertex(hard_a, hard_b)
-        return self._result(u, np.zeros(self.n_soft), hard_a, hard_b, False, f"fallback: {first_status}", iterations)
+        return self._result(u, np.zeros(self.n_soft), False, f"fallback: {first_status}", iterations)
 
-    def _result(self, u, soft_slack, hard_a, hard_b, feasible, status, iterations) -> QPResult:
-        """Package a solution, with slacks and violations back in the rows' own (unnormalised) units."""
-        hard_norms, soft_norms = self._norms
+    def _result(self, u, soft_slack, feasible, status, iterations) -> QPResult:
+        """Package a solution, with the hard rows' violations in their own (unscaled) units."""
+        hard_a, hard_b, inert_violated = self._hard_rows
         return QPResult(
             u=u,
-            soft_slack=np.asarray(soft_slack, dtype=float) * soft_norms,
-            hard_slack=self._violation(hard_a, hard_b, u) * hard_norms,
-            feasible=feasible,
+            soft_slack=np.asarray(soft_slack, dtype=float).copy(),
+            hard_slack=self._violation(hard_a, hard_b, u),
+            feasible=bool(feasible and not inert_violated),
             status=status,
             iterations=iterations,
         )
@@ -226,12 +244,16 @@ class SafetyQP:
         status = solver.solve()
         return status, np.array(solver.result.x, dtype=float), int(solver.result.info.iter)
 
-    def _rows(self, a, b, count, kind, normalise=True):
+    def _rows(self, a, b, count, kind):
         m = self.n_inputs
         if count == 0:
-            return np.zeros((0, m)), np.zeros(0), np.zeros(0)
-        a = np.asarray(a, dtype=float).reshape(-1, m) if a is not None else None
-        b = np.asarray(b, dtype=float).reshape(-1) if b is not None else None
+            return np.zeros((0, m)), np.zeros(0)
+        a = None if a is None else np.asarray(a, dtype=float)
+        b = None if b is None else np.asarray(b, dtype=float)
+        if a is not None and a.size == count * m:
+            a = a.reshape(count, m)
+        if b is not None and b.size == count:
+            b = b.reshape(count)
         if a is None or b is None or a.shape != (count, m) or b.shape != (count,):
             raise ValueError(
                 f"{kind} rows must be an array of shape ({count}, {m}) and a vector of shape ({count},); got "
@@ -239,10 +261,7 @@ class SafetyQP:
             )
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             raise FloatingPointError(f"{kind} rows are not finite at this state: a = {a}, b = {b}")
-        if not normalise:
-            return a, b, np.ones(count)
-        norms = np.maximum(np.linalg.norm(a, axis=1), _ROW_SCALE_FLOOR)
-        return a / norms[:, None], b / norms, norms
+        return a, b
 
     @staticmethod
     def _violation(a, b, u):
