@@ -1,0 +1,297 @@
+"""ElasticTwoLink-v0: a two-link pendulum driven through series-elastic actuators (paper Sec. IV.B, eqs. 47-48)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import sympy
+from gymnasium import spaces
+
+from safe_envs.plant import ControlAffinePlant
+from safe_envs.validation import validated_vector
+
+__all__ = ["ElasticTwoLinkEnv", "ElasticTwoLinkParams", "elastic_two_link_plant"]
+
+
+@dataclass(frozen=True)
+class ElasticTwoLinkParams:
+    """Physical parameters (defaults: ``shared/REPRODUCTION.md`` part B).
+
+    Attributes
+    ----------
+    link_length_1, link_length_2 : float
+        l1, l2 [m].
+    link_mass_1, link_mass_2 : float
+        [kg].
+    link_com_1, link_com_2 : float or None
+        Distance of each link's centre of mass from its joint [m]; None: a uniform rod, half the length.
+    link_inertia_1, link_inertia_2 : float or None
+        Inertia about the centre of mass [kg m^2]; None: a uniform rod, m l^2 / 12.
+    motor_inertia : float
+        J_m [kg m^2], both motors.
+    stiffness : float
+        k [N m/rad], both series springs.
+    damping : float
+        xi [N m s/rad], at both joints.
+    gravity : float
+        [m/s^2].
+    p2y_min : float
+        Lowest allowed end-effector height [m]: the safe set is p2y >= p2y_min.
+    theta_target : tuple of float
+        theta_d [rad], the zero of the tracking output y = theta - theta_d (not wrapped: from [-pi, 0] the target
+        [pi, 0] is a full revolution through the bottom).
+    """
+
+    link_length_1: float = 1.0
+    link_length_2: float = 1.0
+    link_mass_1: float = 1.0
+    link_mass_2: float = 1.0
+    link_com_1: float | None = None
+    link_com_2: float | None = None
+    link_inertia_1: float | None = None
+    link_inertia_2: float | None = None
+    motor_inertia: float = 0.1
+    stiffness: float = 100.0
+    damping: float = 1.0
+    gravity: float = 9.81
+    p2y_min: float = -1.0
+    theta_target: tuple[float, float] = (float(np.pi), 0.0)
+
+    def __post_init__(self):
+        positive = ("link_length_1", "link_length_2", "link_mass_1", "link_mass_2", "motor_inertia", "stiffness")
+        for name in positive:
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite; got {value!r}")
+        for name in ("damping", "gravity"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be non-negative and finite; got {value!r}")
+        for name in ("link_com_1", "link_com_2", "link_inertia_1", "link_inertia_2"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be None or non-negative and finite; got {value!r}")
+        if len(self.theta_target) != 2 or not np.all(np.isfinite(self.theta_target)):
+            raise ValueError(f"theta_target must be two finite angles [rad]; got {self.theta_target!r}")
+
+    @property
+    def com_1(self) -> float:
+        """Centre of mass of link 1 from joint 1 [m]."""
+        return self.link_length_1 / 2 if self.link_com_1 is None else self.link_com_1
+
+    @property
+    def com_2(self) -> float:
+        """Centre of mass of link 2 from joint 2 [m]."""
+        return self.link_length_2 / 2 if self.link_com_2 is None else self.link_com_2
+
+    @property
+    def inertia_1(self) -> float:
+        """Inertia of link 1 about its centre of mass [kg m^2]."""
+        return self.link_mass_1 * self.link_length_1**2 / 12 if self.link_inertia_1 is None else self.link_inertia_1
+
+    @property
+    def inertia_2(self) -> float:
+        """Inertia of link 2 about its centre of mass [kg m^2]."""
+        return self.link_mass_2 * self.link_length_2**2 / 12 if self.link_inertia_2 is None else self.link_inertia_2
+
+
+def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
+    """The symbolic model of eqs. (47)-(48): D(th) th'' + C(th, th') th' + G(th) = -k (th - th_m) - xi th',
+    J_m th_m'' = k (th - th_m) + tau.
+
+    Angles from the downward vertical (theta = 0 hangs down), theta2 relative to link 1. State
+    [theta1, theta2, theta_m1, theta_m2, dtheta1, dtheta2, dtheta_m1, dtheta_m2] [rad, rad/s]; inputs the motor
+    torques tau1, tau2 [N m]. Barrier B = p2y - p2y_min with p2y = -l1 cos th1 - l2 cos(th1 + th2); output
+    y = theta - theta_d.
+    """
+    p = params
+    th1, th2, tm1, tm2 = sympy.symbols("theta1 theta2 theta_m1 theta_m2", real=True)
+    w1, w2, wm1, wm2 = sympy.symbols("dtheta1 dtheta2 dtheta_m1 dtheta_m2", real=True)
+    num = sympy.nsimplify
+    l1, l2, m1, m2 = num(p.link_length_1), num(p.link_length_2), num(p.link_mass_1), num(p.link_mass_2)
+    c1, c2, i1, i2 = num(p.com_1), num(p.com_2), num(p.inertia_1), num(p.inertia_2)
+    jm, k, xi, g0 = num(p.motor_inertia), num(p.stiffness), num(p.damping), num(p.gravity)
+
+    cos2, sin2 = sympy.cos(th2), sympy.sin(th2)
+    d11 = m1 * c1**2 + i1 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * cos2) + i2
+    d12 = m2 * (c2**2 + l1 * c2 * cos2) + i2
+    d22 = m2 * c2**2 + i2
+    h = -m2 * l1 * c2 * sin2
+    coriolis = sympy.Matrix([[h * w2, h * (w1 + w2)], [-h * w1, 0]])
+    gravity = sympy.Matrix([
+        (m1 * c1 + m2 * l1) * g0 * sympy.sin(th1) + m2 * c2 * g0 * sympy.sin(th1 + th2),
+        m2 * c2 * g0 * sympy.sin(th1 + th2),
+    ])
+    theta, theta_m = sympy.Matrix([th1, th2]), sympy.Matrix([tm1, tm2])
+    dtheta, dtheta_m = sympy.Matrix([w1, w2]), sympy.Matrix([wm1, wm2])
+    joint_torque = -k * (theta - theta_m) - xi * dtheta  # eq. (48)
+    # D^{-1} of the 2x2 inertia matrix written out: one division by det D instead of a symbolic LU.
+    det = d11 * d22 - d12**2
+    inertia_inverse = sympy.Matrix([[d22, -d12], [-d12, d11]]) / det
+    link_acceleration = inertia_inverse * (joint_torque - coriolis * dtheta - gravity)
+    motor_acceleration = k * (theta - theta_m) / jm  # eq. (47) without tau
+    drift = sympy.Matrix([dtheta, dtheta_m, link_acceleration, motor_acceleration])
+    input_matrix = sympy.zeros(8, 2)
+    input_matrix[6, 0] = input_matrix[7, 1] = 1 / jm
+    p2y = -l1 * sympy.cos(th1) - l2 * sympy.cos(th1 + th2)
+    target = [num(t) if abs(t - np.pi) > 1e-15 else sympy.pi for t in p.theta_target]
+    return ControlAffinePlant(
+        "ElasticTwoLink",
+        (th1, th2, tm1, tm2, w1, w2, wm1, wm2),
+        drift,
+        input_matrix,
+        barrier=p2y - num(p.p2y_min),
+        output=sympy.Matrix([th1 - target[0], th2 - target[1]]),
+        state_labels=["theta1", "theta2", "theta_m1", "theta_m2", "dtheta1", "dtheta2", "dtheta_m1", "dtheta_m2"],
+        state_units=["rad"] * 4 + ["rad/s"] * 4,
+        input_labels=["motor torque 1", "motor torque 2"],
+        input_units=["N m", "N m"],
+    )
+
+
+class ElasticTwoLinkEnv(gym.Env):
+    """Swing a two-link arm through a full revolution while its end effector stays above ``p2y_min``.
+
+    ## Description
+    The two-link pendulum with series-elastic actuators of Nguyen & Sreenath (2016), Sec. IV.B, Fig. 2: the motors
+    drive the joints through springs (eqs. 47-48), so the end-effector height p2y has relative degree 4 in the
+    motor torques. The arm starts upright at theta = [-pi, 0] and must reach theta_d = [pi, 0], a full turn through
+    the bottom, without the end effector going below ``p2y_min``. Integrated with classical RK4 under zero-order
+    hold, ``substeps`` steps per control period.
+
+    ## Action Space
+    ``Box(-max_torque, max_torque, (2,), float64)``: the motor torques tau1, tau2 [N m]. Actions outside the box
+    are clipped. A wrong-shaped or non-finite action raises ``ValueError`` and leaves the state unchanged.
+
+    ## Observation Space
+    The full state, ``Box(-inf, inf, (8,), float64)``:
+
+    | Num | Observation                          | Unit  |
+    |-----|--------------------------------------|-------|
+    | 0-1 | link angles theta1, theta2           | rad   |
+    | 2-3 | motor angles theta_m1, theta_m2      | rad   |
+    | 4-5 | link velocities                      | rad/s |
+    | 6-7 | motor velocities                     | rad/s |
+
+    theta1 is measured from the downward vertical, theta2 relative to link 1; angles are not wrapped.
+
+    ## Rewards
+    ``-dt * (|theta - theta_target|^2 + action_cost * |tau|^2)`` per step [rad^2 s].
+
+    ## Starting State
+    ``theta_initial`` (default [-pi, 0]) with the motors at the link angles, all at rest; or exactly
+    ``options["state"]`` in :meth:`reset`.
+
+    ## Episode End
+    Truncation at ``horizon`` seconds. Leaving the safe set is a cost, not an end: ``info["cost"]`` is 1.0 for a
+    step that ends with p2y < p2y_min; ``terminate_on_violation=True`` also terminates the episode there.
+
+    ## Info
+    ``barrier``: B = p2y - p2y_min [m]; ``cost``; ``time`` [s]; ``end_effector``: [p2x, p2y] [m].
+
+    ## Arguments
+    Every field of :class:`ElasticTwoLinkParams` (``link_length_1``, ..., ``p2y_min``, ``theta_target``), plus
+    ``theta_initial`` [rad], ``dt`` (control period, 0.5 ms) [s], ``substeps`` (RK4 steps per period, 1),
+    ``horizon`` (15 s), ``max_torque`` (600 N m, above the paper's controllers' peaks), ``action_cost``
+    (1e-4), ``terminate_on_violation``, ``render_mode``.
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        link_length_1: float = 1.0,
+        link_length_2: float = 1.0,
+        link_mass_1: float = 1.0,
+        link_mass_2: float = 1.0,
+        link_com_1: float | None = None,
+        link_com_2: float | None = None,
+        link_inertia_1: float | None = None,
+        link_inertia_2: float | None = None,
+        motor_inertia: float = 0.1,
+        stiffness: float = 100.0,
+        damping: float = 1.0,
+        gravity: float = 9.81,
+        p2y_min: float = -1.0,
+        theta_target: tuple[float, float] = (float(np.pi), 0.0),
+        theta_initial: tuple[float, float] = (-float(np.pi), 0.0),
+        dt: float = 0.0005,
+        substeps: int = 1,
+        horizon: float = 15.0,
+        max_torque: float = 600.0,
+        action_cost: float = 1e-4,
+        terminate_on_violation: bool = False,
+        render_mode: str | None = None,
+    ):
+        self.params = ElasticTwoLinkParams(
+            link_length_1=link_length_1, link_length_2=link_length_2, link_mass_1=link_mass_1,
+            link_mass_2=link_mass_2, link_com_1=link_com_1, link_com_2=link_com_2, link_inertia_1=link_inertia_1,
+            link_inertia_2=link_inertia_2, motor_inertia=motor_inertia, stiffness=stiffness, damping=damping,
+            gravity=gravity, p2y_min=float(p2y_min), theta_target=tuple(float(t) for t in theta_target),
+        )
+        for name, value in (("dt", dt), ("horizon", horizon), ("max_torque", max_torque)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer; got {substeps!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode must be None (rendering is not available yet); got {render_mode!r}")
+        self.theta_initial = validated_vector(theta_initial, 2, "theta_initial")
+        self.dt, self.substeps, self.horizon = float(dt), int(substeps), float(horizon)
+        self.max_torque, self.action_cost = float(max_torque), float(action_cost)
+        self.terminate_on_violation = bool(terminate_on_violation)
+        self.render_mode = render_mode
+        self.plant = elastic_two_link_plant(self.params)
+        self.action_space = spaces.Box(-self.max_torque, self.max_torque, shape=(2,), dtype=np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64)
+        self.state = self.initial_state
+        self.time = 0.0
+
+    @property
+    def initial_state(self) -> np.ndarray:
+        """The default start: links at ``theta_initial``, motors at the same angles, all at rest."""
+        return np.concatenate([self.theta_initial, self.theta_initial, np.zeros(4)])
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per episode: the horizon divided by the control period, rounded."""
+        return int(round(self.horizon / self.dt))
+
+    def end_effector(self, state: np.ndarray | None = None) -> np.ndarray:
+        """[p2x, p2y] [m] at ``state`` (default the current state)."""
+        th1, th2 = (self.state if state is None else state)[:2]
+        l1, l2 = self.params.link_length_1, self.params.link_length_2
+        return np.array([l1 * np.sin(th1) + l2 * np.sin(th1 + th2), -l1 * np.cos(th1) - l2 * np.cos(th1 + th2)])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        state = None if options is None else options.get("state")
+        self.state = self.initial_state if state is None else validated_vector(state, 8, 'options["state"]').copy()
+        self.time = 0.0
+        self._step_count = 0
+        return self.state.copy(), self._info()
+
+    def step(self, action):
+        tau = np.clip(validated_vector(action, 2, "action"), -self.max_torque, self.max_torque)
+        error = self.state[:2] - np.asarray(self.params.theta_target)
+        reward = -self.dt * (float(error @ error) + self.action_cost * float(tau @ tau))
+        next_state = self.plant.rk4_step(self.state, tau, self.dt, self.substeps)
+        if not np.all(np.isfinite(next_state)):
+            raise FloatingPointError(f"the integration diverged from state {self.state} with torque {tau}")
+        self.state = next_state
+        self.time += self.dt
+        self._step_count += 1
+        info = self._info()
+        terminated = self.terminate_on_violation and info["cost"] > 0
+        truncated = self._step_count >= self.n_steps
+        return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def _info(self) -> dict:
+        barrier = self.plant.evaluate_barrier(self.state)
+        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time,
+                "end_effector": self.end_effector()}
