@@ -18,6 +18,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
+from agents.report import format_table
 
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()  # p_b = -0.12 [10 11 12 13 14 15] (Sec. IV.A)
 
@@ -63,17 +64,13 @@ def run(limits, poles, band: float, **env_kwargs):
     return rows, runs
 
 
-def print_table(rows, band: float) -> None:
-    header = f"{'controller':<12} {'x3_max':>7} {'peak x3':>8} {'peak |u|':>9} {'final x3':>9} " \
-             f"{'settle±' + format(band, 'g'):>11} {'viol.':>6} {'min B':>10}"
-    print(header)
-    print("-" * len(header))
-    for r in rows:
-        settle = "never" if np.isnan(r["settling_s"]) else f"{r['settling_s']:.2f} s"
-        print(
-            f"{r['controller']:<12} {r['x3_max']:>7.3f} {r['peak_x3']:>8.4f} {r['peak_abs_u']:>9.3f} "
-            f"{r['final_x3']:>9.4f} {settle:>11} {r['violation_steps']:>6d} {r['min_barrier']:>10.3g}"
-        )
+def print_table(rows) -> None:
+    print(format_table(rows, [
+        ("controller", "controller", "s"), ("x3_max", "x3_max [m]", ".3f"), ("peak_x3", "peak x3 [m]", ".4f"),
+        ("peak_abs_u", "peak |u| [N]", ".3f"), ("final_x3", "final x3 [m]", ".4f"),
+        ("settling_s", "settled by [s]", ".2f"), ("violation_steps", "steps beyond", "d"),
+        ("min_barrier", "min B [m]", ".3g"),
+    ]))
 
 
 def plot(runs, path: Path, x3_target: float) -> None:
@@ -124,7 +121,7 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
 
     rows, runs = run(args.limits, args.poles, args.band, horizon=args.horizon)
-    print_table(rows, args.band)
+    print_table(rows)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "fig3.json").write_text(json.dumps({"poles": args.poles, "runs": rows}, indent=2))
     if not args.no_plot:

@@ -1,0 +1,218 @@
+"""ElasticTwoLink-v0: the dynamics of eqs. (47)-(48), exact Lie derivatives, and filtered closed loops."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import scipy.integrate
+
+import safe_envs  # noqa: F401
+from agents import CLFQP, ECBFCLFQP, rollout
+from safe_envs import ElasticTwoLinkEnv
+from wrappers import ECBFSafetyWrapper, lie_derivatives
+
+PAPER_POLES = [-5.0, -5.5, -6.0, -10.0]
+M1 = M2 = L1 = L2 = 1.0
+C1 = C2 = 0.5
+I1 = I2 = 1.0 / 12
+JM, K, XI, G0 = 0.1, 100.0, 1.0, 9.81
+
+
+def make(**kwargs) -> ElasticTwoLinkEnv:
+    return gym.make("ElasticTwoLink-v0", **kwargs).unwrapped
+
+
+def mass_matrix(theta):
+    c2 = np.cos(theta[1])
+    d11 = M1 * C1**2 + I1 + M2 * (L1**2 + C2**2 + 2 * L1 * C2 * c2) + I2
+    d12 = M2 * (C2**2 + L1 * C2 * c2) + I2
+    return np.array([[d11, d12], [d12, M2 * C2**2 + I2]])
+
+
+def lagrangian_accelerations(x, tau, damping=XI):
+    """theta'' and theta_m'' from the Lagrangian written independently (velocity-product terms by hand)."""
+    theta, theta_m, w, wm = x[:2], x[2:4], x[4:6], x[6:8]
+    h = M2 * L1 * C2 * np.sin(theta[1])
+    # Coriolis and centrifugal torques, from dD/dtheta2 = [[-2h, -h], [-h, 0]].
+    velocity_terms = np.array([-h * (2 * w[0] * w[1] + w[1] ** 2), h * w[0] ** 2])
+    gravity = np.array([
+        (M1 * C1 + M2 * L1) * G0 * np.sin(theta[0]) + M2 * C2 * G0 * np.sin(theta[0] + theta[1]),
+        M2 * C2 * G0 * np.sin(theta[0] + theta[1]),
+    ])
+    joint = -K * (theta - theta_m) - damping * w
+    link = np.linalg.solve(mass_matrix(theta), joint - velocity_terms - gravity)
+    motor = (K * (theta - theta_m) + tau) / JM
+    return link, motor
+
+
+def energy(x):
+    theta, theta_m, w, wm = x[:2], x[2:4], x[4:6], x[6:8]
+    kinetic = 0.5 * w @ mass_matrix(theta) @ w + 0.5 * JM * wm @ wm
+    potential = -(M1 * C1 + M2 * L1) * G0 * np.cos(theta[0]) - M2 * C2 * G0 * np.cos(theta[0] + theta[1])
+    return kinetic + potential + 0.5 * K * np.sum((theta - theta_m) ** 2)
+
+
+def random_states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [np.concatenate([rng.uniform(-np.pi, np.pi, 4), rng.uniform(-2, 2, 4)]) for _ in range(n)]
+
+
+def test_registered_and_defaults():
+    env = gym.make("safe_envs:ElasticTwoLink-v0").unwrapped
+    assert isinstance(env, ElasticTwoLinkEnv)
+    obs, info = env.reset()
+    np.testing.assert_allclose(obs, [-np.pi, 0, -np.pi, 0, 0, 0, 0, 0])
+    assert info["barrier"] == pytest.approx(2.0 + 1.0) and env.n_steps == 30000
+    assert env.params.com_1 == 0.5 and env.params.inertia_2 == pytest.approx(1 / 12)
+
+
+@pytest.mark.parametrize("x", random_states(5))
+def test_dynamics_match_an_independent_lagrangian(x):
+    plant = make().plant
+    tau = np.array([3.0, -7.0])
+    derivative = plant.dynamics(x, tau)
+    link, motor = lagrangian_accelerations(x, tau)
+    np.testing.assert_allclose(derivative[:4], x[4:], atol=1e-12)
+    np.testing.assert_allclose(derivative[4:6], link, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(derivative[6:], motor, rtol=1e-12)
+
+
+def test_energy_is_conserved_without_damping_or_input():
+    env = make(damping=0.0, dt=0.0005)
+    x0 = np.array([0.5, -1.0, 0.4, -0.8, 1.0, -0.5, 0.0, 2.0])
+    env.reset(options={"state": x0})
+    for _ in range(2000):
+        env.step(np.zeros(2))
+    assert abs(energy(env.state) - energy(x0)) < 1e-6 * abs(energy(x0))
+
+
+def test_rk4_step_against_tight_integration():
+    env = make(dt=0.001, substeps=2)
+    x0 = random_states(1, seed=3)[0]
+    tau = np.array([20.0, -10.0])
+    env.reset(options={"state": x0})
+    for _ in range(100):
+        env.step(tau)
+    reference = scipy.integrate.solve_ivp(lambda t, s: env.plant.dynamics(s, tau), (0, 0.1), x0,
+                                          rtol=1e-12, atol=1e-12).y[:, -1]
+    np.testing.assert_allclose(env.state, reference, atol=1e-8)
+
+
+@pytest.mark.parametrize("x", random_states(4, seed=1))
+def test_lie_derivatives_of_the_end_effector_height(x):
+    """Relative degree 4; L_f B, L_f^2 B and the input row by hand; L_f^3, L_f^4 by finite differences."""
+    env = make(p2y_min=-0.7)
+    plant = env.plant
+    chain = lie_derivatives(plant, plant.barrier)
+    assert chain.relative_degree == 4
+    eta, lie_f_4, lie_g = chain(x)
+    theta, w = x[:2], x[4:6]
+    s1, s12 = np.sin(theta[0]), np.sin(theta[0] + theta[1])
+    c1, c12 = np.cos(theta[0]), np.cos(theta[0] + theta[1])
+    gradient = np.array([L1 * s1 + L2 * s12, L2 * s12])  # d p2y / d theta
+    hessian = np.array([[L1 * c1 + L2 * c12, L2 * c12], [L2 * c12, L2 * c12]])
+    link, _ = lagrangian_accelerations(x, np.zeros(2))
+    assert eta[0] == pytest.approx(-L1 * c1 - L2 * c12 + 0.7)
+    assert eta[1] == pytest.approx(gradient @ w)
+    assert eta[2] == pytest.approx(w @ hessian @ w + gradient @ link, rel=1e-9)
+    # The torque reaches B'''' through the springs: L_g L_f^3 B = grad B . D^{-1} k / J_m.
+    np.testing.assert_allclose(lie_g, gradient @ np.linalg.inv(mass_matrix(theta)) * K / JM, rtol=1e-9)
+    f = plant.f(x)
+    h = 1e-6
+
+    def along_f(k):
+        return (chain(x + h * f)[0][k] - chain(x - h * f)[0][k]) / (2 * h) if k < 4 else None
+
+    assert along_f(2) == pytest.approx(eta[3], rel=1e-6, abs=1e-5)
+    forward, backward = chain(x + h * f), chain(x - h * f)
+    # L_f^4 B = d/dt L_f^3 B along f; L_f^3 B is the last entry of eta.
+    assert (forward[0][3] - backward[0][3]) / (2 * h) == pytest.approx(lie_f_4, rel=1e-5, abs=1e-3)
+
+
+def test_outputs_have_relative_degree_four_and_the_decoupling_matrix():
+    plant = make().plant
+    x = random_states(1, seed=4)[0]
+    rows = []
+    for y in plant.output:
+        chain = lie_derivatives(plant, y)
+        assert chain.relative_degree == 4
+        rows.append(chain(x)[2])
+    np.testing.assert_allclose(np.array(rows), np.linalg.inv(mass_matrix(x[:2])) * K / JM, rtol=1e-9)
+
+
+def test_bad_input_leaves_state():
+    env = make()
+    env.reset()
+    before = env.state.copy()
+    for action in (np.zeros(3), np.array([np.nan, 0.0]), np.zeros((2, 1))):
+        with pytest.raises(ValueError, match="action must"):
+            env.step(action)
+    with pytest.raises(ValueError, match=r'options\["state"\] must have shape \(8,\)'):
+        env.reset(options={"state": np.zeros(6)})
+    np.testing.assert_array_equal(env.state, before)
+    with pytest.raises(ValueError, match="stiffness must be positive"):
+        ElasticTwoLinkEnv(stiffness=-1.0)
+    with pytest.raises(ValueError, match="substeps must be a positive integer"):
+        ElasticTwoLinkEnv(substeps=0)
+
+
+def test_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(make())
+        check_env(ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=PAPER_POLES))
+
+
+def end_effector_heights(env, trajectory):
+    return np.array([env.unwrapped.end_effector(x)[1] for x in trajectory.states])
+
+
+KNOWN_SAMPLING_FAILURE = pytest.mark.xfail(
+    strict=True,
+    reason="open (issue 3): at the 0.5 ms control period the ECBF row, nearly degenerate where the barrier's "
+    "gradient vanishes, drives the torques to their bounds and the sampled loop leaves the safe set; at 0.1 ms the "
+    "ECBF-CLF-QP at p2y_min = -0.7 holds",
+)
+
+
+@KNOWN_SAMPLING_FAILURE
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+def test_filter_keeps_random_policy_above_the_limit(p2y_min):
+    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=1.5), poles=PAPER_POLES)
+    safe.action_space.seed(0)
+    scale = 0.1  # torques up to 60 N m, flipping every step
+    trajectory = rollout(safe, lambda obs: scale * safe.action_space.sample())
+    assert trajectory.violations == 0 and np.all(np.isfinite(trajectory.states))
+    raw = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=1.5)
+    raw.action_space.seed(0)
+    assert rollout(raw, lambda obs: 0.1 * raw.action_space.sample()).violations > 0  # the test is not vacuous
+
+
+@KNOWN_SAMPLING_FAILURE
+def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
+    """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 2 (relative degree 4)."""
+    env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=3.0)
+    safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 4.0 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES])
+    trajectory = rollout(safe, CLFQP(safe))
+    assert np.all(np.isfinite(trajectory.states))
+    assert end_effector_heights(safe, trajectory).min() >= -1.0 - 1e-6
+    assert np.abs(trajectory.states[:, 1]).max() <= 2.0 + 1e-6
+    assert trajectory.intervened.any()
+
+
+@pytest.mark.parametrize(
+    "p2y_min, lowest",
+    [(-1.0, -0.98), (-0.5, -0.40), pytest.param(-0.7, -0.69, marks=KNOWN_SAMPLING_FAILURE)],
+)
+def test_fig4_ecbf_clf_qp(p2y_min, lowest):
+    """The paper's Fig. 4: the ECBF-CLF-QP keeps p2y >= p2_min, ends near theta_d, never NaN."""
+    env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
+    trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES))
+    heights = end_effector_heights(env, trajectory)
+    assert heights.min() >= p2y_min and heights.min() == pytest.approx(lowest, abs=0.02)
+    assert trajectory.violations == 0 and trajectory.feasible.all()
+    assert np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]) < 0.25
+    assert np.all(np.isfinite(trajectory.actions))
