@@ -10,6 +10,7 @@ import scipy.linalg
 import sympy
 from gymnasium import spaces
 
+from safe_envs import rendering
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_vector
 
@@ -133,17 +134,20 @@ class CartSpringEnv(gym.Env):
     ## Arguments
     ```python
     gym.make("CartSpring-v0", masses=(1.0, 1.0, 1.0), stiffness=(1.0, 1.0), x3_max=3.15, x3_target=3.0,
-             dt=0.005, horizon=30.0, max_force=5.0, action_cost=0.01, terminate_on_violation=False)
+             dt=0.005, horizon=30.0, max_force=5.0, action_cost=0.01, terminate_on_violation=False,
+             render_mode=None)
     ```
     ``masses`` [kg] (its length sets the number of carts), ``stiffness`` [N/m] (a float applies to every spring),
     ``dt`` the control period [s], ``horizon`` the episode length [s], ``max_force`` the force bound [N].
     The default bound (5 N) is about three times the largest force of the paper's controllers (about 1.7 N).
+    ``render_mode``: None, ``"human"`` (a pygame window, drawn every ``round(1 / (render_fps * dt))`` steps) or
+    ``"rgb_array"``; both need the ``render`` extra (pygame).
 
     ## Version History
     * v0: initial version.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
     def __init__(
         self,
@@ -168,14 +172,19 @@ class CartSpringEnv(gym.Env):
         for name, value in (("dt", dt), ("horizon", horizon), ("max_force", max_force)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (rendering is not available yet); got {render_mode!r}")
+        self.render_mode = rendering.validated_render_mode(render_mode, self.metadata["render_modes"])
         self.dt = float(dt)
         self.horizon = float(horizon)
         self.max_force = float(max_force)
         self.action_cost = float(action_cost)
         self.terminate_on_violation = bool(terminate_on_violation)
-        self.render_mode = render_mode
+        # Human mode draws every `_render_every` steps, so that frames come at render_fps of simulated time.
+        self._render_every = rendering.steps_per_frame(self.metadata["render_fps"], self.dt)
+        self._render_layout = rendering.CartSpringLayout(self.params.n_carts, self.params.x3_max, self.params.x3_target)
+        self._canvas = None if self.render_mode is None else rendering.PygameCanvas(
+            self.render_mode, (self._render_layout.width, self._render_layout.height), self.metadata["render_fps"],
+            "CartSpring-v0",
+        )
 
         self.plant = cart_spring_plant(self.params)
         a, b = self.plant.linear_matrices()
@@ -189,6 +198,7 @@ class CartSpringEnv(gym.Env):
         self.action_space = spaces.Box(-self.max_force, self.max_force, shape=(m,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.state = np.zeros(n)
+        self.last_action = np.zeros(m)
         self.time = 0.0
 
     @property
@@ -205,6 +215,9 @@ class CartSpringEnv(gym.Env):
             self.state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
         self.time = 0.0
         self._step_count = 0
+        self.last_action = np.zeros(self.plant.n_inputs)
+        if self.render_mode == "human":
+            self.render()
         return self.state.copy(), self._info()
 
     def step(self, action):
@@ -213,12 +226,35 @@ class CartSpringEnv(gym.Env):
         x3_error = self.state[self.params.n_carts - 1] - self.params.x3_target
         reward = -self.dt * (x3_error**2 + self.action_cost * float(u @ u))
         self.state = self._a_discrete @ self.state + self._b_discrete @ u
+        self.last_action = u.copy()
         self.time += self.dt
         self._step_count += 1
         info = self._info()
         terminated = self.terminate_on_violation and info["cost"] > 0
         truncated = self._step_count >= self.n_steps
+        if self.render_mode == "human" and (self._step_count % self._render_every == 0 or terminated or truncated):
+            self.render()
         return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        """The current state as an (H, W, 3) uint8 image ("rgb_array"), or drawn in a window ("human", None).
+
+        The last cart is drawn at its position x_N, the others spread to its left (the springs have zero rest
+        length in the model); a red line marks ``x3_max`` with the forbidden side shaded, a green marker
+        ``x3_target``, and an orange arrow over cart 1 the last applied force (full length at ``max_force``).
+        """
+        if self.render_mode is None:
+            rendering.warn_no_render_mode("CartSpring-v0")
+            return None
+        return self._canvas.draw(
+            lambda surface: rendering.draw_cart_spring(
+                surface, self._render_layout, self.state, float(self.last_action[0]), self.max_force
+            )
+        )
+
+    def close(self):
+        if self._canvas is not None:
+            self._canvas.close()
 
     def _info(self) -> dict:
         barrier = self.plant.evaluate_barrier(self.state)

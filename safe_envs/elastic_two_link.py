@@ -9,6 +9,7 @@ import numpy as np
 import sympy
 from gymnasium import spaces
 
+from safe_envs import rendering
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_vector
 
@@ -195,13 +196,14 @@ class ElasticTwoLinkEnv(gym.Env):
     Every field of :class:`ElasticTwoLinkParams` (``link_length_1``, ..., ``p2y_min``, ``theta_target``), plus
     ``theta_initial`` [rad], ``dt`` (control period, 0.5 ms) [s], ``substeps`` (RK4 steps per period, 1),
     ``horizon`` (15 s), ``max_torque`` (600 N m, above the paper's controllers' peaks), ``action_cost``
-    (1e-4), ``terminate_on_violation``, ``render_mode``.
+    (1e-4), ``terminate_on_violation``, ``render_mode`` (None, ``"human"``: a pygame window drawn every
+    ``round(1 / (render_fps * dt))`` steps, or ``"rgb_array"``; both need the ``render`` extra, pygame).
 
     ## Version History
     * v0: initial version.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
     def __init__(
         self,
@@ -239,13 +241,19 @@ class ElasticTwoLinkEnv(gym.Env):
                 raise ValueError(f"{name} must be a positive finite number; got {value!r}")
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer; got {substeps!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode must be None (rendering is not available yet); got {render_mode!r}")
+        self.render_mode = rendering.validated_render_mode(render_mode, self.metadata["render_modes"])
         self.theta_initial = validated_vector(theta_initial, 2, "theta_initial")
         self.dt, self.substeps, self.horizon = float(dt), int(substeps), float(horizon)
         self.max_torque, self.action_cost = float(max_torque), float(action_cost)
         self.terminate_on_violation = bool(terminate_on_violation)
-        self.render_mode = render_mode
+        # Human mode draws every `_render_every` steps, so that frames come at render_fps of simulated time.
+        self._render_every = rendering.steps_per_frame(self.metadata["render_fps"], self.dt)
+        self._render_layout = rendering.ElasticTwoLinkLayout(
+            self.params.link_length_1, self.params.link_length_2, self.params.p2y_min
+        )
+        self._canvas = None if self.render_mode is None else rendering.PygameCanvas(
+            self.render_mode, (self._render_layout.size,) * 2, self.metadata["render_fps"], "ElasticTwoLink-v0"
+        )
         self.plant = elastic_two_link_plant(self.params)
         self.action_space = spaces.Box(-self.max_torque, self.max_torque, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64)
@@ -274,6 +282,8 @@ class ElasticTwoLinkEnv(gym.Env):
         self.state = self.initial_state if state is None else validated_vector(state, 8, 'options["state"]').copy()
         self.time = 0.0
         self._step_count = 0
+        if self.render_mode == "human":
+            self.render()
         return self.state.copy(), self._info()
 
     def step(self, action):
@@ -289,7 +299,28 @@ class ElasticTwoLinkEnv(gym.Env):
         info = self._info()
         terminated = self.terminate_on_violation and info["cost"] > 0
         truncated = self._step_count >= self.n_steps
+        if self.render_mode == "human" and (self._step_count % self._render_every == 0 or terminated or truncated):
+            self.render()
         return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def render(self):
+        """The current state as an (H, W, 3) uint8 image ("rgb_array"), or drawn in a window ("human", None).
+
+        Acrobot-style: the links from the pivot at the centre, y up; the forbidden region y < p2y_min shaded
+        light red below a red line; magenta needles at the joints for the motor angles (theta_m2 relative to
+        link 1), with an arc from the link to the needle showing the spring twist; the end effector as a dot (red
+        when it is in the forbidden region).
+        """
+        if self.render_mode is None:
+            rendering.warn_no_render_mode("ElasticTwoLink-v0")
+            return None
+        return self._canvas.draw(
+            lambda surface: rendering.draw_elastic_two_link(surface, self._render_layout, self.state)
+        )
+
+    def close(self):
+        if self._canvas is not None:
+            self._canvas.close()
 
     def _info(self) -> dict:
         barrier = self.plant.evaluate_barrier(self.state)
