@@ -28,7 +28,8 @@ class Trajectory:
     rewards, costs, barriers : ndarray, shape (T,)
         Per step; ``barriers`` is ``info["barrier"]`` after the step.
     intervened, feasible : ndarray of bool, shape (T,)
-        From ``info["safety_filter"]``; all False / all True without a filter.
+        From ``info["safety_filter"]``; without a filter, ``intervened`` is all False and ``feasible`` comes from
+        the policy's own QP (``policy.last_result``, the QP controllers) or is all True.
     """
 
     times: np.ndarray
@@ -75,11 +76,15 @@ def rollout(
         action = np.asarray(policy(obs), dtype=float)
         obs, reward, terminated, truncated, info = env.step(action)
         report = info.get("safety_filter")
+        controller_qp = getattr(policy, "last_result", None)  # a QP controller reports on its own QP
         nominal.append(np.atleast_1d(action).copy())
         actions.append(report["u_safe"] if report else np.clip(np.atleast_1d(action), env.action_space.low,
                                                                 env.action_space.high))
         intervened.append(bool(report["intervened"]) if report else False)
-        feasible.append(bool(report["feasible"]) if report else True)
+        if report:
+            feasible.append(bool(report["feasible"]))
+        else:
+            feasible.append(bool(controller_qp.feasible) if controller_qp is not None else True)
         rewards.append(reward)
         costs.append(info.get("cost", 0.0))
         barriers.append(info.get("barrier", np.nan))

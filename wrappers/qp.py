@@ -151,16 +151,25 @@ class SafetyQP:
             raise ValueError(f"cost_matrix and cost_target must be finite; got {cost_matrix} and {cost_target}")
         hard_a_raw, hard_b_raw = self._rows(hard_a, hard_b, self.n_hard, "hard")
         soft_a, soft_b = self._rows(soft_a, soft_b, self.n_soft, "soft")
-        # Hard rows are scaled to unit norm. A row whose input gain vanishes at this state (L_g L_f^{r-1} B = 0,
-        # as at a singular configuration) cannot be changed by any input: it is taken out of the QP, so it cannot
-        # spoil the rows that can be met, and its violation is reported. Soft rows keep their own scale: their
-        # slack is weighed in the cost (the paper's p d^2).
+        # Scaling, none of which changes the solution (piqp's own equilibration is not enough when the rows and the
+        # cost span twelve orders of magnitude, as on the elastic arm):
+        # - hard rows to unit norm; a row whose input gain vanishes at this state (L_g L_f^{r-1} B = 0, at a
+        #   singular configuration) cannot be changed by any input: it is taken out and its violation reported;
+        # - each normalised hard bound b clipped to just outside the range a.u takes on the box, so a row that
+        #   the box always satisfies (or can never satisfy) does so with moderate numbers;
+        # - soft rows to unit norm too, their slack weight multiplied by the squared norm;
+        # - the whole cost divided by the largest entry of its input block.
         norms = np.linalg.norm(hard_a_raw, axis=1)
         inert = norms < _ROW_SCALE_FLOOR
         safe_norms = np.where(inert, 1.0, norms)
         hard_a = np.where(inert[:, None], 0.0, hard_a_raw / safe_norms[:, None])
         hard_b = np.where(inert, -1.0, hard_b_raw / safe_norms)
+        reach_low, reach_high = self._reach(hard_a)
+        hard_b = np.clip(hard_b, reach_low - 1.0, reach_high + 1.0)
         self._hard_rows = hard_a_raw, hard_b_raw, bool(np.any(inert & (hard_b_raw > 0)))
+        soft_norms = np.maximum(np.linalg.norm(soft_a, axis=1), _ROW_SCALE_FLOOR)
+        soft_a, soft_b = soft_a / soft_norms[:, None], soft_b / soft_norms
+        self._soft_norms = soft_norms
 
         # The cost's own minimiser, if it already satisfies every row with zero slack, is the answer: returning it
         # exactly keeps the filter minimally invasive (a safe nominal action passes bit for bit).
@@ -178,10 +187,15 @@ class SafetyQP:
         n = m + self.n_soft
         p = np.zeros((n, n))
         p[:m, :m] = p_uu
-        p[m:, m:] = np.diag(2.0 * self.soft_weights)
-        # Keep P positive definite in u when M is rank deficient (piqp's regularisation would do it less visibly).
-        p[:m, :m] += 1e-12 * np.eye(m)
+        p[m:, m:] = np.diag(2.0 * self.soft_weights * soft_norms**2)
         c = np.concatenate([c_u, np.zeros(self.n_soft)])
+        # Keep P positive definite in u when M is rank deficient (piqp's regularisation would do it less visibly).
+        p[:m, :m] += 1e-12 * max(float(np.abs(p_uu).max()), 1.0) * np.eye(m)
+        # Scaled by the input block, not the slack weight: with a heavy slack weight the input block would shrink
+        # below piqp's tolerances.
+        cost_scale = max(float(np.abs(p[:m, :m]).max()), np.finfo(float).tiny)
+        p /= cost_scale
+        c /= cost_scale
         # piqp form: G z <= h_u with G = -[A, I] so that the rows read A u + d >= b.
         g = np.zeros((self.n_hard + self.n_soft, n))
         g[: self.n_hard, :m] = -hard_a
@@ -204,7 +218,9 @@ class SafetyQP:
         p_relaxed = np.zeros((n + n_hard, n + n_hard))
         p_relaxed[:n, :n] = p
         p_relaxed[n:, n:] = 2.0 * np.eye(n_hard)
-        c_relaxed = np.concatenate([c, np.full(n_hard, self.relaxation_penalty)])
+        # The cost is scaled to O(1) entries, so a penalty this far above its gradient is exact.
+        penalty = self.relaxation_penalty * max(1.0, float(np.abs(c).max()))
+        c_relaxed = np.concatenate([c, np.full(n_hard, penalty)])
         g_relaxed = np.zeros((g.shape[0], n + n_hard))
         g_relaxed[:, :n] = g
         g_relaxed[:n_hard, n:] = -np.eye(n_hard)
@@ -227,7 +243,7 @@ class SafetyQP:
         hard_a, hard_b, inert_violated = self._hard_rows
         return QPResult(
             u=u,
-            soft_slack=np.asarray(soft_slack, dtype=float).copy(),
+            soft_slack=np.asarray(soft_slack, dtype=float) * self._soft_norms,
             hard_slack=self._violation(hard_a, hard_b, u),
             feasible=bool(feasible and not inert_violated),
             status=status,
@@ -262,6 +278,15 @@ class SafetyQP:
         if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
             raise FloatingPointError(f"{kind} rows are not finite at this state: a = {a}, b = {b}")
         return a, b
+
+    def _reach(self, a):
+        """The smallest and largest value of each row's a.u over the input box (infinite where the box is)."""
+        with np.errstate(invalid="ignore"):  # 0 * inf where a row ignores an unbounded input
+            low = np.where(a > 0, a * self.u_min, a * self.u_max)
+            high = np.where(a > 0, a * self.u_max, a * self.u_min)
+        low = np.where(a == 0, 0.0, low).sum(axis=1)
+        high = np.where(a == 0, 0.0, high).sum(axis=1)
+        return low, high
 
     @staticmethod
     def _violation(a, b, u):
