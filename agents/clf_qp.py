@@ -15,10 +15,13 @@ from wrappers.safety_filter import build_barriers
 __all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
 
 # The CLF settings of each example (shared/REPRODUCTION.md). The paper does not publish them: the cart-spring rate
-# 0.206 is tuned so that the CLF-QP overshoot matches the paper's 3.27 m.
+# 0.206 is tuned so that the CLF-QP overshoot matches the paper's 3.27 m. On the elastic arm the slack weight is 100,
+# not REPRODUCTION.md's 1e6: where L_G V A(x) passes through zero the CLF row can only be met with huge torques, and
+# with p = 1e6 the QP takes them (one-step spikes to the 600 N m bound) and kicks the arm out of its swing; in a sweep
+# of nine limits from -1.0 to -0.5 m the ECBF-CLF-QP diverged at some levels with p = 1e6 and at none with p = 100.
 PAPER_CLF_SETTINGS = {
-    "CartSpring": {"state_cost": 1.0, "epsilon": 1.0, "decay_rate": 0.206},
-    "ElasticTwoLink": {"state_cost": 1000.0, "epsilon": 1.0, "decay_rate": 1.0},
+    "CartSpring": {"state_cost": 1.0, "epsilon": 1.0, "decay_rate": 0.206, "slack_weight": 1e6},
+    "ElasticTwoLink": {"state_cost": 1000.0, "epsilon": 1.0, "decay_rate": 1.0, "slack_weight": 100.0},
 }
 
 
@@ -32,8 +35,8 @@ class CLFQP:
     state_cost, epsilon, decay_rate : optional
         Q, eps and lambda of the RES-CLF (:class:`wrappers.RESCLF`); defaults from :data:`PAPER_CLF_SETTINGS`
         for the paper's examples.
-    slack_weight : float
-        p, the weight of the squared CLF slack (default 1e6).
+    slack_weight : float, optional
+        p, the weight of the squared CLF slack; default from :data:`PAPER_CLF_SETTINGS`, else 1e6.
 
     Notes
     -----
@@ -49,16 +52,19 @@ class CLFQP:
         state_cost=None,
         epsilon: float | None = None,
         decay_rate: float | None = None,
-        slack_weight: float = 1e6,
+        slack_weight: float | None = None,
     ):
         base = env.unwrapped
         if not hasattr(base, "plant"):
             raise TypeError(f"env must reveal its plant: {type(base).__name__} has no 'plant' attribute")
         self.plant = base.plant
-        settings = dict(PAPER_CLF_SETTINGS.get(self.plant.name, {}))
-        for key, value in (("state_cost", state_cost), ("epsilon", epsilon), ("decay_rate", decay_rate)):
-            if value is not None:
-                settings[key] = value
+        settings = {"slack_weight": 1e6, **PAPER_CLF_SETTINGS.get(self.plant.name, {})}
+        given = {"state_cost": state_cost, "epsilon": epsilon, "decay_rate": decay_rate, "slack_weight": slack_weight}
+        settings.update({key: value for key, value in given.items() if value is not None})
+        slack_weight = settings.pop("slack_weight")
+        if not (np.isfinite(slack_weight) and slack_weight > 0):
+            raise ValueError(f"slack_weight must be positive and finite; got {slack_weight!r}")
+        self.slack_weight = float(slack_weight)
         self.clf = RESCLF(self.plant, **settings)
         self.certificates = self._certificates()
         space = env.action_space
@@ -68,7 +74,7 @@ class CLFQP:
             n_soft=1,
             u_min=np.asarray(space.low, dtype=float),
             u_max=np.asarray(space.high, dtype=float),
-            soft_weights=[slack_weight],
+            soft_weights=[self.slack_weight],
         )
         self._dtype = space.dtype
         self.last_result: QPResult | None = None
@@ -116,6 +122,8 @@ class ECBFCLFQP(CLFQP):
         ECBF poles, one list per barrier (see :func:`wrappers.build_barriers`).
     barrier : None, callable or list, optional
         Default: the environment's own constraint.
+    margin : float or list of float
+        Tighten each barrier to B - margin (default 0, the paper's condition).
     on_corollary2_failure : {"warn", "raise", "ignore"}
         Checked at the first call after construction or :meth:`reset`.
     **clf_settings
@@ -125,18 +133,19 @@ class ECBFCLFQP(CLFQP):
     def __init__(
         self,
         env: gym.Env,
-        poles: Sequence[float] | Sequence[Sequence[float]],
+        poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
         barrier: Callable | Sequence[Callable | None] | None = None,
+        margin: float | Sequence[float] = 0.0,
         on_corollary2_failure: str = "warn",
         **clf_settings,
     ):
-        self._barrier_spec = (barrier, poles)
+        self._barrier_spec = (barrier, poles, margin)
+        self._initial_state = np.asarray(getattr(env.unwrapped, "state", None), dtype=float)
         self.on_corollary2_failure = on_corollary2_failure
         super().__init__(env, **clf_settings)
 
     def _certificates(self) -> list:
-        barrier, poles = self._barrier_spec
-        return build_barriers(self.plant, barrier, poles)
+        return build_barriers(self.plant, *self._barrier_spec, x0=self._initial_state)
 
     def _check_initial_state(self, x0: np.ndarray) -> None:
         for certificate in self.certificates:

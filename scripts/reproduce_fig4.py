@@ -1,6 +1,7 @@
 """Reproduce the paper's Fig. 4: CLF-QP against ECBF-CLF-QP on ElasticTwoLink-v0 for several limits p2y_min.
 
     python scripts/reproduce_fig4.py                        # limits -1.0 -0.8 -0.65 -0.5, writes results/fig4/
+    python scripts/reproduce_fig4.py --limits -1 -0.9 -0.8 -0.75 -0.7 -0.65 -0.6 -0.55 -0.5    # the sweep
     python scripts/reproduce_fig4.py --limits -0.9 --horizon 5
 
 The arm swings from theta = [-pi, 0] to theta_d = [pi, 0] through the bottom; the ECBF keeps the end effector
@@ -43,16 +44,16 @@ def summarise(name: str, p2y_min: float, env, trajectory) -> dict:
     }
 
 
-def run(limits, poles, **env_kwargs):
+def run(limits, poles, margin=0.0, slack_weight=None, **env_kwargs):
     """The CLF-QP once (scored against the first limit) and the ECBF-CLF-QP for each limit."""
     rows, runs = [], []
     env = gym.make("ElasticTwoLink-v0", **{**env_kwargs, "p2y_min": limits[0]})
-    trajectory = rollout(env, CLFQP(env))
+    trajectory = rollout(env, CLFQP(env, slack_weight=slack_weight))
     rows.append(summarise("CLF-QP", limits[0], env, trajectory))
     runs.append(("CLF-QP", limits[0], env, trajectory))
     for p2y_min in limits:
         env = gym.make("ElasticTwoLink-v0", **{**env_kwargs, "p2y_min": p2y_min})
-        trajectory = rollout(env, ECBFCLFQP(env, poles=poles))
+        trajectory = rollout(env, ECBFCLFQP(env, poles=poles, margin=margin, slack_weight=slack_weight))
         rows.append(summarise("ECBF-CLF-QP", p2y_min, env, trajectory))
         runs.append(("ECBF-CLF-QP", p2y_min, env, trajectory))
     return rows, runs
@@ -105,11 +106,16 @@ def main(argv=None) -> list[dict]:
                         help="ECBF poles (default: the paper's -[5 5.5 6 10])")
     parser.add_argument("--horizon", type=float, default=15.0, help="episode length [s] (default 15)")
     parser.add_argument("--dt", type=float, default=0.0005, help="control period [s] (default 0.0005)")
+    parser.add_argument("--margin", type=float, default=0.005,
+                        help="tighten the barrier by this much [m] against the 0.5 ms sampling (default 0.005; "
+                             "0 is the paper's bare condition, which rides the limit with breaches of about 1 mm)")
+    parser.add_argument("--slack-weight", type=float, default=None,
+                        help="CLF slack weight p (default: the environment's setting in agents.PAPER_CLF_SETTINGS)")
     parser.add_argument("--out", type=Path, default=Path("results/fig4"), help="output folder")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
     args = parser.parse_args(argv)
 
-    rows, runs = run(args.limits, args.poles, horizon=args.horizon, dt=args.dt)
+    rows, runs = run(args.limits, args.poles, args.margin, args.slack_weight, horizon=args.horizon, dt=args.dt)
     print(format_table(rows, [
         ("controller", "controller", "s"), ("p2y_min", "p2y_min [m]", ".2f"),
         ("lowest_p2y", "lowest p2y [m]", ".4f"), ("peak_tau1", "peak |tau1| [N m]", ".1f"),
@@ -118,7 +124,9 @@ def main(argv=None) -> list[dict]:
         ("violation_steps", "steps below", "d"), ("infeasible_steps", "infeasible", "d"),
     ]))
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "fig4.json").write_text(json.dumps({"poles": args.poles, "runs": rows}, indent=2))
+    (args.out / "fig4.json").write_text(
+        json.dumps({"poles": args.poles, "margin": args.margin, "slack_weight": args.slack_weight, "runs": rows}, indent=2)
+    )
     if not args.no_plot:
         plot(runs, args.out / "fig4_elastic_two_link.png")
         print(f"saved {args.out / 'fig4_elastic_two_link.png'}")

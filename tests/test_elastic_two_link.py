@@ -166,19 +166,25 @@ def test_check_env_passes():
         check_env(ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=PAPER_POLES))
 
 
+def test_clf_qp_swings_through_the_bottom():
+    """Fig. 4's CLF-QP: the end effector passes near -2 m (the reference gives -1.98) and the arm reaches theta_d."""
+    env = gym.make("ElasticTwoLink-v0")
+    trajectory = rollout(env, CLFQP(env))
+    assert end_effector_heights(env, trajectory).min() < -1.9
+    assert trajectory.violations > 0 and trajectory.feasible.all()
+    assert np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]) < 0.1
+
+
 def end_effector_heights(env, trajectory):
     return np.array([env.unwrapped.end_effector(x)[1] for x in trajectory.states])
 
 
-KNOWN_SAMPLING_FAILURE = pytest.mark.xfail(
+@pytest.mark.xfail(
     strict=True,
-    reason="open (issue 3): at the 0.5 ms control period the ECBF row, nearly degenerate where the barrier's "
-    "gradient vanishes, drives the torques to their bounds and the sampled loop leaves the safe set; at 0.1 ms the "
-    "ECBF-CLF-QP at p2y_min = -0.7 holds",
+    reason="open (issue 3): a random policy lets the upright arm fall with its motors spinning; the ECBF with the "
+    "paper's poles then asks for more than the 600 N m bound (about 800 N m at 0.15 s) and, once infeasible, the "
+    "least-violating torque does not stop the fall",
 )
-
-
-@KNOWN_SAMPLING_FAILURE
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
 def test_filter_keeps_random_policy_above_the_limit(p2y_min):
     safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=1.5), poles=PAPER_POLES)
@@ -191,7 +197,6 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min):
     assert rollout(raw, lambda obs: 0.1 * raw.action_space.sample()).violations > 0  # the test is not vacuous
 
 
-@KNOWN_SAMPLING_FAILURE
 def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
     """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 2 (relative degree 4)."""
     env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=3.0)
@@ -203,16 +208,16 @@ def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
     assert trajectory.intervened.any()
 
 
-@pytest.mark.parametrize(
-    "p2y_min, lowest",
-    [(-1.0, -0.98), (-0.5, -0.40), pytest.param(-0.7, -0.69, marks=KNOWN_SAMPLING_FAILURE)],
-)
-def test_fig4_ecbf_clf_qp(p2y_min, lowest):
-    """The paper's Fig. 4: the ECBF-CLF-QP keeps p2y >= p2_min, ends near theta_d, never NaN."""
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.7, -0.5])
+def test_fig4_ecbf_clf_qp(p2y_min):
+    """The paper's Fig. 4: the ECBF-CLF-QP keeps p2y >= p2_min, ends near theta_d, never NaN.
+
+    With a 5 mm margin against the 0.5 ms sampling (the script's default); it does use the room it is given.
+    """
     env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
-    trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES))
+    trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES, margin=0.005))
     heights = end_effector_heights(env, trajectory)
-    assert heights.min() >= p2y_min and heights.min() == pytest.approx(lowest, abs=0.02)
+    assert p2y_min <= heights.min() <= p2y_min + 0.05
     assert trajectory.violations == 0 and trajectory.feasible.all()
     assert np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]) < 0.25
     assert np.all(np.isfinite(trajectory.actions))

@@ -8,10 +8,11 @@ from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
 from wrappers.qp import QPResult, SafetyQP
-from wrappers.safety_filter import ECBFSafetyWrapper, build_barriers
+from wrappers.safety_filter import DefaultPolesWarning, ECBFSafetyWrapper, build_barriers, default_poles
 
 __all__ = [
     "Corollary2Warning",
+    "DefaultPolesWarning",
     "ECBFSafetyWrapper",
     "ExponentialCBF",
     "LieDerivatives",
@@ -20,5 +21,6 @@ __all__ = [
     "RelativeDegreeError",
     "SafetyQP",
     "build_barriers",
+    "default_poles",
     "lie_derivatives",
 ]

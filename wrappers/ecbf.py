@@ -84,6 +84,9 @@ class ExponentialCBF:
         ``poles[i-1] = -p_i`` in y_i = (d/dt + p_i) y_{i-1}.
     name : str
         Used in messages.
+    margin : float
+        Tighten the barrier to B(x) - margin (in B's units, >= 0). The ECBF is a continuous-time condition enforced
+        at the control instants only; a small margin absorbs what the held input does between them.
 
     Attributes
     ----------
@@ -92,9 +95,14 @@ class ExponentialCBF:
         input); eig(F_b - G_b K_b) = poles.
     """
 
-    def __init__(self, plant: ControlAffinePlant, barrier, poles: Sequence[float], name: str = "barrier"):
+    def __init__(
+        self, plant: ControlAffinePlant, barrier, poles: Sequence[float], name: str = "barrier", margin: float = 0.0
+    ):
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin for {name} must be a non-negative finite number; got {margin!r}")
         self.plant = plant
         self.name = name
+        self.margin = float(margin)
         self.lie: LieDerivatives = lie_derivatives(plant, barrier, name=name)
         self.poles = validated_poles(poles, self.relative_degree, name=name)
         f_b, g_b = chain_of_integrators(self.relative_degree)
@@ -123,14 +131,19 @@ class ExponentialCBF:
     def row(self, x: np.ndarray) -> BarrierRow:
         """The ECBF condition at state ``x`` as ``a @ u >= b`` (eq. 38 with eq. 32)."""
         eta, lie_f_r, lie_g_lie_f = self.lie(x)
-        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ eta), eta=eta)
+        tightened = eta.copy()
+        tightened[0] -= self.margin
+        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ tightened), eta=eta)
 
     def outputs(self, x: np.ndarray) -> np.ndarray:
-        """The outputs y_0 .. y_{r_b-1} of eq. (39) at ``x``; Corollary 2 asks them all to be >= 0.
+        """The outputs y_0 .. y_{r_b-1} of eq. (39) at ``x`` (of the tightened barrier); Corollary 2 asks them all
+        to be >= 0.
 
         y_{r_b} >= 0 is the ECBF row itself (Remark 6), which the QP enforces.
         """
         eta, _, _ = self.lie(x)
+        eta = eta.copy()
+        eta[0] -= self.margin
         return self._output_coefficients @ eta
 
     def corollary2_failures(self, x0: np.ndarray, tolerance: float = 1e-9) -> list[int]:

@@ -16,12 +16,32 @@ import numpy as np
 import sympy
 
 from wrappers.ecbf import ExponentialCBF
+from wrappers.lie_derivatives import lie_derivatives
 from wrappers.qp import SafetyQP
 
-__all__ = ["ECBFSafetyWrapper", "build_barriers"]
+__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers", "default_poles"]
 
 
-def build_barriers(plant, barrier=None, poles=None) -> list[ExponentialCBF]:
+class DefaultPolesWarning(UserWarning):
+    """No poles were given: the filter chose them (the message says which)."""
+
+
+def default_poles(certificate_for, relative_degree: int, x0: np.ndarray | None) -> list[float]:
+    """Poles -s [1, 1.1, 1.2, ...] with the smallest s in 1, 2, 4, ..., 1024 that satisfies Corollary 2 at ``x0``.
+
+    ``certificate_for(poles)`` builds the ECBF for candidate poles. Faster poles (larger s) let the barrier's
+    derivatives start more negative, so doubling s until every y_i(x0) >= 0 finds the slowest poles that keep the
+    guarantee from ``x0``; with no ``x0``, or none in the range works, s = 1.
+    """
+    shape = 1.0 + 0.1 * np.arange(relative_degree)
+    for scale in 2.0 ** np.arange(11):
+        candidate = (-scale * shape).tolist()
+        if x0 is None or not certificate_for(candidate).corollary2_failures(x0):
+            return candidate
+    return (-shape).tolist()
+
+
+def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None) -> list[ExponentialCBF]:
     """ECBFs from the ``barrier`` and ``poles`` arguments of the wrapper and the controllers.
 
     Parameters
@@ -32,19 +52,28 @@ def build_barriers(plant, barrier=None, poles=None) -> list[ExponentialCBF]:
         column of ``plant.state_symbols``, indexable as ``x[0]``) and returns B(x), written with sympy functions
         where it needs them (``sympy.sin``). A list gives several barriers, ``None`` in it standing for the
         environment's own.
-    poles : sequence of float, or list of them
-        One list of poles per barrier (a flat list when there is one barrier).
+    poles : sequence of float, or list of them, optional
+        One list of poles per barrier (a flat list when there is one barrier); ``None`` for a barrier (or for all)
+        picks :func:`default_poles` at ``x0`` and says which in a :class:`DefaultPolesWarning`.
+    margin : float or list of float
+        Tightening of each barrier (see :class:`ExponentialCBF`); one value for all, or one per barrier.
+    x0 : ndarray, optional
+        The initial state the default poles must satisfy Corollary 2 at.
     """
     barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
     if poles is None:
-        raise ValueError("poles are required: one list of negative real poles per barrier")
-    poles_list = list(poles)
-    if len(barriers) == 1 and (len(poles_list) == 0 or np.ndim(poles_list[0]) == 0):
-        poles_list = [poles_list]
+        poles_list = [None] * len(barriers)
+    else:
+        poles_list = list(poles)
+        if len(barriers) == 1 and (len(poles_list) == 0 or (poles_list[0] is not None and np.ndim(poles_list[0]) == 0)):
+            poles_list = [poles_list]
     if len(poles_list) != len(barriers):
         raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
+    margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
+    if len(margins) != len(barriers):
+        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, {len(margins)} margins")
     certificates = []
-    for index, (entry, barrier_poles) in enumerate(zip(barriers, poles_list)):
+    for index, (entry, barrier_poles, barrier_margin) in enumerate(zip(barriers, poles_list, margins)):
         name = "the environment's barrier" if entry is None else f"barrier {index}"
         if entry is None:
             expression = plant.barrier
@@ -53,7 +82,15 @@ def build_barriers(plant, barrier=None, poles=None) -> list[ExponentialCBF]:
         else:
             raise TypeError(f"{name} must be a callable of the state vector or None; got {type(entry).__name__}")
         expression = sympy.sympify(expression)
-        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name))
+        if barrier_poles is None:
+            def certificate_for(candidate, expression=expression, name=name, barrier_margin=barrier_margin):
+                return ExponentialCBF(plant, expression, candidate, name=name, margin=barrier_margin)
+
+            relative_degree = lie_derivatives(plant, expression, name=name).relative_degree
+            barrier_poles = default_poles(certificate_for, relative_degree, x0)
+            warnings.warn(f"no poles given for {name}: using {np.round(barrier_poles, 4).tolist()}",
+                          DefaultPolesWarning, stacklevel=3)
+        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=barrier_margin))
     return certificates
 
 
@@ -65,10 +102,13 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     env : gymnasium.Env
         An environment whose ``unwrapped`` has ``plant`` (a :class:`safe_envs.ControlAffinePlant`) and ``state``.
         Its action space must be a Box: the bounds enter the QP.
-    poles : sequence of float, or list of them
-        ECBF poles, one list per barrier; see :func:`build_barriers`.
+    poles : sequence of float, or list of them, optional
+        ECBF poles, one list per barrier; omitted, the filter picks :func:`default_poles` for the environment's
+        current state and says which. See :func:`build_barriers`.
     barrier : None, callable or list, optional
         The barrier(s); default the environment's own constraint. See :func:`build_barriers`.
+    margin : float or list of float
+        Tighten each barrier to B - margin (default 0, the paper's condition); see :class:`ExponentialCBF`.
     on_corollary2_failure : {"warn", "raise", "ignore"}
         What to do when the state after ``reset`` fails Corollary 2 for the poles.
 
@@ -92,10 +132,11 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env: gym.Env,
         poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
         barrier: Callable | Sequence[Callable | None] | None = None,
+        margin: float | Sequence[float] = 0.0,
         on_corollary2_failure: str = "warn",
     ):
         gym.utils.RecordConstructorArgs.__init__(
-            self, poles=poles, barrier=barrier, on_corollary2_failure=on_corollary2_failure
+            self, poles=poles, barrier=barrier, margin=margin, on_corollary2_failure=on_corollary2_failure
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -109,7 +150,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
             raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
         self.plant = base.plant
-        self.certificates = build_barriers(self.plant, barrier, poles)
+        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float))
         self.on_corollary2_failure = on_corollary2_failure
         low = np.asarray(env.action_space.low, dtype=float)
         high = np.asarray(env.action_space.high, dtype=float)
