@@ -197,10 +197,26 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min):
     assert rollout(raw, lambda obs: 0.1 * raw.action_space.sample()).violations > 0  # the test is not vacuous
 
 
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+def test_filter_keeps_the_clf_qp_above_the_limit(p2y_min):
+    """The CLF-QP, which swings through the bottom, under the wrapper with the output metric (15 s).
+
+    With the 5 mm sampling margin: without it the loop rides the limit with breaches of about 0.2 mm.
+    """
+    env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
+    safe = ECBFSafetyWrapper(env, poles=PAPER_POLES, metric="output", margin=0.005)
+    trajectory = rollout(safe, CLFQP(safe))
+    heights = end_effector_heights(safe, trajectory)
+    assert trajectory.violations == 0 and heights.min() >= p2y_min
+    assert trajectory.feasible.all() and trajectory.intervened.any()
+    assert trajectory.states[-1, 0] > 2.5  # the arm still made its turn
+
+
 def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
     """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 2 (relative degree 4)."""
     env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=3.0)
-    safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 4.0 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES])
+    safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 4.0 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES],
+                             metric="output")
     trajectory = rollout(safe, CLFQP(safe))
     assert np.all(np.isfinite(trajectory.states))
     assert end_effector_heights(safe, trajectory).min() >= -1.0 - 1e-6

@@ -9,7 +9,9 @@ from gymnasium.utils.env_checker import check_env
 
 import safe_envs  # noqa: F401
 from agents import CLFQP, rollout
-from wrappers import Corollary2Warning, ECBFSafetyWrapper, RelativeDegreeError
+from wrappers import Corollary2Warning, DefaultPolesWarning, ECBFSafetyWrapper, ExponentialCBF, RelativeDegreeError
+
+PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
 
 
 def wrapped(paper_poles, **env_kwargs):
@@ -208,3 +210,49 @@ def test_bad_construction():
         ECBFSafetyWrapper(env, barrier=lambda x: 2.0 + 0 * x[0], poles=[-1.0])
     with pytest.raises(TypeError, match="must reveal its plant"):
         ECBFSafetyWrapper(gym.make("Pendulum-v1"), poles=[-1.0])
+
+
+def test_default_poles_satisfy_corollary2_at_the_start_and_are_announced():
+    fast_toward_limit = np.array([0.0, 0.0, 3.0, 0.0, 0.0, 0.5])
+    env = gym.make("CartSpring-v0", max_force=1000.0, horizon=10.0)
+    env.reset(options={"state": fast_toward_limit})
+    with pytest.warns(DefaultPolesWarning, match=r"using \[-"):
+        safe = ECBFSafetyWrapper(env, on_corollary2_failure="raise")
+    certificate = safe.certificates[0]
+    assert certificate.corollary2_failures(fast_toward_limit) == []
+    assert ExponentialCBF(safe.plant, safe.plant.barrier, PAPER_POLES).corollary2_failures(fast_toward_limit)
+    np.testing.assert_allclose(certificate.poles / certificate.poles[0], 1.0 + 0.1 * np.arange(6))
+    trajectory = rollout(safe, lambda obs: np.array([1.0]), options={"state": fast_toward_limit})
+    assert trajectory.violations == 0 and trajectory.feasible.all()
+
+
+def test_default_poles_at_rest_are_the_slowest():
+    with pytest.warns(DefaultPolesWarning):
+        safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"))
+    np.testing.assert_allclose(safe.certificates[0].poles, -(1.0 + 0.1 * np.arange(6)))
+
+
+@pytest.mark.parametrize("margin", [0.05, 0.2])
+def test_margin_tightens_the_limit(paper_poles, margin):
+    safe = ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=15.0), poles=paper_poles, margin=margin)
+    trajectory = rollout(safe, full_push(safe))
+    x3 = trajectory.states[:, 2]
+    assert x3.max() <= 3.15 - margin + 1e-9
+    assert x3.max() > 3.15 - margin - 0.02  # and it does go up to the tightened limit
+
+
+def test_bad_margin():
+    with pytest.raises(ValueError, match="margin for the environment's barrier must be a non-negative"):
+        ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=PAPER_POLES, margin=-0.1)
+    with pytest.raises(ValueError, match="margin must be one number or one per barrier"):
+        ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=PAPER_POLES, margin=[0.1, 0.2])
+
+
+def test_output_metric_is_minimally_invasive_and_safe(paper_poles):
+    safe = ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=10.0), poles=paper_poles, metric="output")
+    safe.reset()
+    _, report = safe.filter(np.array([0.3]))
+    assert not report["intervened"] and report["u_safe"][0] == 0.3
+    assert rollout(safe, full_push(safe)).violations == 0
+    with pytest.raises(ValueError, match="metric must be 'input' or 'output'"):
+        ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=paper_poles, metric="torque")

@@ -125,6 +125,7 @@ class SafetyQP:
         hard_b: np.ndarray | None = None,
         soft_a: np.ndarray | None = None,
         soft_b: np.ndarray | None = None,
+        cost_minimiser: np.ndarray | None = None,
     ) -> QPResult:
         """Solve for the rows at the current state.
 
@@ -138,6 +139,9 @@ class SafetyQP:
             The rows A_hard u >= b_hard.
         soft_a, soft_b : ndarray, shapes (n_soft, m) and (n_soft,)
             The rows A_soft u + d >= b_soft.
+        cost_minimiser : ndarray, shape (m,), optional
+            The minimiser of ||M u - v|| when the caller knows it exactly (the nominal action, for a filter);
+            default: least squares.
         """
         m = self.n_inputs
         cost_matrix = np.atleast_2d(np.asarray(cost_matrix, dtype=float))
@@ -173,7 +177,10 @@ class SafetyQP:
 
         # The cost's own minimiser, if it already satisfies every row with zero slack, is the answer: returning it
         # exactly keeps the filter minimally invasive (a safe nominal action passes bit for bit).
-        u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
+        if cost_minimiser is None:
+            u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
+        else:
+            u_free = np.asarray(cost_minimiser, dtype=float).reshape(m)
         if (
             np.all(u_free >= self.u_min)
             and np.all(u_free <= self.u_max)

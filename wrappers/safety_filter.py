@@ -109,6 +109,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         The barrier(s); default the environment's own constraint. See :func:`build_barriers`.
     margin : float or list of float
         Tighten each barrier to B - margin (default 0, the paper's condition); see :class:`ExponentialCBF`.
+    metric : {"input", "output"}
+        What "closest to the nominal action" means. ``"input"`` (default): ``min ||u - u_nominal||^2`` in the
+        action's own units. ``"output"``: ``min ||A(x) (u - u_nominal)||^2`` with A(x) the decoupling matrix of the
+        plant's tracking output (eq. 4), so the correction disturbs the output's r-th derivative least. On
+        ElasticTwoLink-v0 the input metric corrects the motor torques along the barrier's gradient and, around the
+        CLF-QP, spins the motors up until the ECBF is infeasible; the output metric keeps that loop safe.
     on_corollary2_failure : {"warn", "raise", "ignore"}
         What to do when the state after ``reset`` fails Corollary 2 for the poles.
 
@@ -133,10 +139,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
         barrier: Callable | Sequence[Callable | None] | None = None,
         margin: float | Sequence[float] = 0.0,
+        metric: str = "input",
         on_corollary2_failure: str = "warn",
     ):
         gym.utils.RecordConstructorArgs.__init__(
-            self, poles=poles, barrier=barrier, margin=margin, on_corollary2_failure=on_corollary2_failure
+            self, poles=poles, barrier=barrier, margin=margin, metric=metric,
+            on_corollary2_failure=on_corollary2_failure,
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -152,6 +160,18 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.plant = base.plant
         self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float))
         self.on_corollary2_failure = on_corollary2_failure
+        if metric not in ("input", "output"):
+            raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
+        self.metric = metric
+        self._output_chains = None
+        if metric == "output":
+            if self.plant.output is None or len(self.plant.output) != self.plant.n_inputs:
+                raise ValueError(
+                    "metric='output' needs a tracking output with one entry per input (a square decoupling matrix); "
+                    f"plant {self.plant.name!r} has {0 if self.plant.output is None else len(self.plant.output)}"
+                )
+            self._output_chains = [lie_derivatives(self.plant, y, name=f"output {j}")
+                                   for j, y in enumerate(self.plant.output)]
         low = np.asarray(env.action_space.low, dtype=float)
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
@@ -191,11 +211,16 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         x = np.asarray(self.env.unwrapped.state, dtype=float)
         rows = [certificate.row(x) for certificate in self.certificates]
+        if self._output_chains is None:
+            metric = self._identity
+        else:
+            metric = np.array([chain(x)[2] for chain in self._output_chains])  # A(x), row j: L_g L_f^{r_j-1} y_j
         result = self._qp.solve(
-            self._identity,
-            reference,
+            metric,
+            metric @ reference,
             hard_a=np.array([row.a for row in rows]),
             hard_b=np.array([row.b for row in rows]),
+            cost_minimiser=reference,
         )
         u_safe = result.u
         report = {
