@@ -179,22 +179,40 @@ def end_effector_heights(env, trajectory):
     return np.array([env.unwrapped.end_effector(x)[1] for x in trajectory.states])
 
 
+FAST_POLES = [-40.0, -44.0, -48.0, -80.0]  # 8 times the paper's
+
+
+def random_torques(amplitude, seed):
+    rng = np.random.default_rng(seed)
+    return lambda obs: rng.uniform(-amplitude, amplitude, 2)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
+    """Uniform random torques up to 60 N m (a tenth of the range), new each 0.5 ms, from the upright start.
+
+    The arm falls from the top; around such a policy the filter needs poles faster than the paper's (which are for
+    the ECBF-CLF-QP's controlled swing) and the output metric, plus the 5 mm sampling margin.
+    """
+    env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
+    safe = ECBFSafetyWrapper(env, poles=FAST_POLES, metric="output", margin=0.005)
+    trajectory = rollout(safe, random_torques(60.0, seed))
+    assert trajectory.violations == 0 and np.all(np.isfinite(trajectory.states))
+    assert trajectory.feasible.all() and trajectory.intervened.any()
+    raw = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
+    assert rollout(raw, random_torques(60.0, seed)).violations > 0  # the test is not vacuous
+
+
 @pytest.mark.xfail(
     strict=True,
-    reason="open (issue 3): a random policy lets the upright arm fall with its motors spinning; the ECBF with the "
-    "paper's poles then asks for more than the 600 N m bound (about 800 N m at 0.15 s) and, once infeasible, the "
-    "least-violating torque does not stop the fall",
+    reason="open (issue 3): uniform random torques over the whole 600 N m range spin the motors up faster than the "
+    "filter, with the same bound, can take the energy out; the ECBF becomes infeasible and the arm falls through",
 )
-@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
-def test_filter_keeps_random_policy_above_the_limit(p2y_min):
-    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=1.5), poles=PAPER_POLES)
-    safe.action_space.seed(0)
-    scale = 0.1  # torques up to 60 N m, flipping every step
-    trajectory = rollout(safe, lambda obs: scale * safe.action_space.sample())
-    assert trajectory.violations == 0 and np.all(np.isfinite(trajectory.states))
-    raw = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=1.5)
-    raw.action_space.seed(0)
-    assert rollout(raw, lambda obs: 0.1 * raw.action_space.sample()).violations > 0  # the test is not vacuous
+def test_filter_keeps_full_range_random_policy_above_the_limit():
+    env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=4.0)
+    safe = ECBFSafetyWrapper(env, poles=FAST_POLES, metric="output", margin=0.005)
+    assert rollout(safe, random_torques(600.0, 1)).violations == 0
 
 
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
