@@ -9,6 +9,7 @@ import numpy as np
 
 from safe_envs.validation import validated_vector
 from wrappers.clf import RESCLF
+from wrappers.ecbf import ExponentialCBF
 from wrappers.qp import QPResult, SafetyQP
 from wrappers.safety_filter import build_barriers
 
@@ -37,6 +38,10 @@ class CLFQP:
         for the paper's examples.
     slack_weight : float, optional
         p, the weight of the squared CLF slack; default from :data:`PAPER_CLF_SETTINGS`, else 1e6.
+    certificates : sequence of wrappers.ExponentialCBF, optional
+        Hard ECBF rows added to the QP (this is how :class:`ECBFCLFQP` is built); none for the plain CLF-QP.
+    on_corollary2_failure : {"warn", "raise", "ignore"}
+        For the certificates: checked at the first call after construction or :meth:`reset`.
 
     Notes
     -----
@@ -53,6 +58,8 @@ class CLFQP:
         epsilon: float | None = None,
         decay_rate: float | None = None,
         slack_weight: float | None = None,
+        certificates: Sequence[ExponentialCBF] = (),
+        on_corollary2_failure: str = "warn",
     ):
         base = env.unwrapped
         if not hasattr(base, "plant"):
@@ -66,7 +73,10 @@ class CLFQP:
             raise ValueError(f"slack_weight must be positive and finite; got {slack_weight!r}")
         self.slack_weight = float(slack_weight)
         self.clf = RESCLF(self.plant, **settings)
-        self.certificates = self._certificates()
+        self.certificates = list(certificates)
+        if on_corollary2_failure not in ("warn", "raise", "ignore"):
+            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
+        self.on_corollary2_failure = on_corollary2_failure
         space = env.action_space
         self._qp = SafetyQP(
             self.plant.n_inputs,
@@ -80,9 +90,6 @@ class CLFQP:
         self.last_result: QPResult | None = None
         self.last_value: float | None = None
 
-    def _certificates(self) -> list:
-        return []
-
     def reset(self) -> None:
         """Forget the previous episode (the next call is treated as an initial state)."""
         self.last_result = None
@@ -92,7 +99,8 @@ class CLFQP:
         """The control input for the full-state observation ``obs``."""
         x = validated_vector(obs, self.plant.n_states, "obs")
         if self.last_result is None:
-            self._check_initial_state(x)
+            for certificate in self.certificates:
+                certificate.check_initial_state(x, on_failure=self.on_corollary2_failure)
         clf_row = self.clf.row(x)
         rows = [certificate.row(x) for certificate in self.certificates]
         result = self._qp.solve(
@@ -107,8 +115,6 @@ class CLFQP:
         self.last_value = clf_row.value
         return result.u.astype(self._dtype)
 
-    def _check_initial_state(self, x0: np.ndarray) -> None:
-        pass
 
 
 class ECBFCLFQP(CLFQP):
@@ -139,14 +145,9 @@ class ECBFCLFQP(CLFQP):
         on_corollary2_failure: str = "warn",
         **clf_settings,
     ):
-        self._barrier_spec = (barrier, poles, margin)
-        self._initial_state = np.asarray(getattr(env.unwrapped, "state", None), dtype=float)
-        self.on_corollary2_failure = on_corollary2_failure
-        super().__init__(env, **clf_settings)
-
-    def _certificates(self) -> list:
-        return build_barriers(self.plant, *self._barrier_spec, x0=self._initial_state)
-
-    def _check_initial_state(self, x0: np.ndarray) -> None:
-        for certificate in self.certificates:
-            certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
+        base = env.unwrapped
+        if not hasattr(base, "plant"):
+            raise TypeError(f"env must reveal its plant: {type(base).__name__} has no 'plant' attribute")
+        initial_state = np.asarray(base.state, dtype=float) if hasattr(base, "state") else None
+        certificates = build_barriers(base.plant, barrier, poles, margin, x0=initial_state)
+        super().__init__(env, certificates=certificates, on_corollary2_failure=on_corollary2_failure, **clf_settings)
