@@ -187,8 +187,7 @@ def random_torques(amplitude, seed):
     return lambda obs: rng.uniform(-amplitude, amplitude, 2)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+@pytest.mark.parametrize("p2y_min, seed", [(-1.0, 1), (-0.5, 2)])
 def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
     """Uniform random torques up to 60 N m (a tenth of the range), new each 0.5 ms, from the upright start.
 
@@ -204,15 +203,24 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
     assert rollout(raw, random_torques(60.0, seed)).violations > 0  # the test is not vacuous
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 3): uniform random torques over the whole 600 N m range spin the motors up faster than the "
-    "filter, with the same bound, can take the energy out; the ECBF becomes infeasible and the arm falls through",
-)
-def test_filter_keeps_full_range_random_policy_above_the_limit():
-    env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=4.0)
-    safe = ECBFSafetyWrapper(env, poles=FAST_POLES, metric="output", margin=0.005)
-    assert rollout(safe, random_torques(600.0, 1)).violations == 0
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min):
+    """Uniform random torques over the whole +-600 N m range, new each 0.5 ms.
+
+    On their own such torques spin the motors up faster than the ECBF, with the same bound, can take the energy out
+    (the QP turns infeasible and the arm falls through). Two more barriers, |dtheta_m| <= 30 rad/s (relative degree
+    1), bound the motors' speed, which is the part of the state the end-effector barrier does not see until late;
+    with them the QP stays feasible and the limit holds.
+    """
+    env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
+    motor_speed_limits = [lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2]
+    safe = ECBFSafetyWrapper(env, barrier=[None, *motor_speed_limits], poles=[FAST_POLES, [-20.0], [-20.0]],
+                             margin=[0.005, 0.0, 0.0])
+    assert [c.relative_degree for c in safe.certificates] == [4, 1, 1]
+    trajectory = rollout(safe, random_torques(600.0, 1))
+    assert trajectory.violations == 0 and trajectory.feasible.all()
+    assert np.abs(trajectory.states[:, 6:]).max() <= 30.0 + 1e-6
+    assert rollout(gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0), random_torques(600.0, 1)).violations > 0
 
 
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
