@@ -217,9 +217,9 @@ class SafetyQP:
             z = _polished(z, p, c, g, h_u, x_l, x_u)
             u = np.clip(z[:m], self.u_min, self.u_max)
             return self._result(u, z[m:], True, "solved", iterations)
-        return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, status)
+        return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, status)
 
-    def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, soft_a, soft_b, first_status) -> QPResult:
+    def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, first_status) -> QPResult:
         """Least-violating input: each hard row gets a slack s >= 0 with cost rho s + s^2 (an exact penalty)."""
         m, n_hard, n = self.n_inputs, self.n_hard, p.shape[0]
         p_relaxed = np.zeros((n + n_hard, n + n_hard))

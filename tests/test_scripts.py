@@ -1,0 +1,39 @@
+"""The Fig. 3 and Fig. 4 scripts end to end: table, JSON and PNG."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def run_script(name, *args):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / name), *args], capture_output=True, text=True, check=True, timeout=300
+    )
+
+
+def test_fig3_script_writes_table_json_and_png(tmp_path):
+    completed = run_script("reproduce_fig3.py", "--limits", "3.0", "3.15", "--horizon", "12", "--out", str(tmp_path))
+    assert "CLF-QP" in completed.stdout and "ECBF-CLF-QP" in completed.stdout
+    runs = json.loads((tmp_path / "fig3.json").read_text())["runs"]
+    clf, *ecbf = runs
+    assert clf["controller"] == "CLF-QP" and clf["peak_x3"] > 3.15 and clf["violation_steps"] > 0
+    assert [r["x3_max"] for r in ecbf] == [3.0, 3.15]
+    for r in ecbf:
+        assert r["peak_x3"] <= r["x3_max"] and r["violation_steps"] == 0
+    assert (tmp_path / "fig3_cart_spring.png").read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_fig4_script_writes_table_json_and_png(tmp_path):
+    """A short horizon (3 s): the CLF-QP has already passed through the bottom, the ECBF-CLF-QP held."""
+    completed = run_script("reproduce_fig4.py", "--limits", "-0.8", "--horizon", "3", "--out", str(tmp_path))
+    assert "lowest p2y" in completed.stdout
+    report = json.loads((tmp_path / "fig4.json").read_text())
+    assert report["margin"] == 0.005 and report["poles"] == [-5.0, -5.5, -6.0, -10.0]
+    clf, ecbf = report["runs"]
+    assert clf["controller"] == "CLF-QP" and clf["lowest_p2y"] < -1.5 and clf["violation_steps"] > 0
+    assert ecbf["lowest_p2y"] >= -0.8 and ecbf["violation_steps"] == 0 and ecbf["finite"]
+    assert (tmp_path / "fig4_elastic_two_link.png").read_bytes()[:8] == PNG_SIGNATURE
