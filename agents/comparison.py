@@ -1,0 +1,120 @@
+"""The comparison behind ``train.py``: the paper's controllers and PPO, each with and without the ECBF filter.
+
+Method keys (the report's ``report["methods"]``):
+
+=============  ====================================================================================
+clf_qp         the CLF-QP (eq. 13) alone
+clf_qp+ecbf    the CLF-QP under :class:`wrappers.ECBFSafetyWrapper`
+ecbf_clf_qp    the paper's joint ECBF-CLF-QP (eq. 42)
+ppo            PPO trained and evaluated without the filter
+ppo+ecbf       PPO trained with the filter in the loop, evaluated with it
+ppo@ecbf       the unfiltered PPO policy evaluated under the filter (filtered at deployment only)
+=============  ====================================================================================
+
+Every method is evaluated the same way: at the control rate on ``gym.make(env_id)`` (wrapped by the filter where
+the method says so), a PPO policy holding each of its actions for ``action_repeat`` control periods, as in training.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from agents.clf_qp import CLFQP, ECBFCLFQP
+from agents.rollout import Trajectory, rollout
+from wrappers import ECBFSafetyWrapper
+
+__all__ = ["METHODS", "EnvSetup", "HeldPolicy", "evaluate", "summarise_runs"]
+
+METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
+CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
+
+
+@dataclass(frozen=True)
+class EnvSetup:
+    """One environment's settings for the whole comparison."""
+
+    env_id: str
+    poles: list
+    action_repeat: int
+    env_kwargs: dict
+    margin: float = 0.0
+    metric: str = "input"
+
+    def make(self, filtered: bool) -> gym.Env:
+        """The control-rate environment, with the filter when ``filtered``."""
+        env = gym.make(self.env_id, **self.env_kwargs)
+        if filtered:
+            env = ECBFSafetyWrapper(env, poles=self.poles, margin=self.margin, metric=self.metric,
+                                    on_corollary2_failure="ignore")
+        return env
+
+    def rl_options(self) -> dict:
+        """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
+        return dict(poles=self.poles, margin=self.margin, metric=self.metric, action_repeat=self.action_repeat,
+                    env_kwargs=self.env_kwargs)
+
+
+class HeldPolicy:
+    """A policy trained on the normalised, action-repeated env, run at the control rate.
+
+    It asks ``predict(obs) -> action in [-1, 1]`` every ``repeat`` calls, maps the answer to the physical box and
+    holds it in between: the same actions the agent produced in training.
+    """
+
+    def __init__(self, predict, action_space: gym.spaces.Box, repeat: int):
+        self._predict = predict
+        self._low, self._high = action_space.low.astype(float), action_space.high.astype(float)
+        self.repeat = int(repeat)
+        self.reset()
+
+    def reset(self) -> None:
+        self._calls, self._held = 0, None
+
+    def __call__(self, obs):
+        if self._calls % self.repeat == 0:
+            normalised = np.clip(np.asarray(self._predict(obs), dtype=float), -1.0, 1.0)
+            self._held = self._low + (normalised + 1.0) * 0.5 * (self._high - self._low)
+        self._calls += 1
+        return self._held
+
+
+def evaluate(trajectory: Trajectory) -> dict:
+    """The per-episode metrics of the report."""
+    return {
+        "return": trajectory.episode_return,
+        "violations": int(np.count_nonzero(trajectory.costs > 0)),
+        "max_breach": float(max(0.0, -float(np.min(trajectory.barriers)))),
+        "intervention_rate": float(np.mean(trajectory.intervened)),
+    }
+
+
+def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, float]:
+    """Evaluate one of the paper's controllers; returns (metrics, trajectory, wall seconds)."""
+    start = time.perf_counter()
+    env = setup.make(filtered=(method == "clf_qp+ecbf"))
+    if method == "ecbf_clf_qp":
+        controller = ECBFCLFQP(env, poles=setup.poles, margin=setup.margin, on_corollary2_failure="ignore")
+    else:
+        controller = CLFQP(env)
+    trajectory = rollout(env, controller)
+    return evaluate(trajectory), trajectory, time.perf_counter() - start
+
+
+def summarise_runs(runs: list[dict]) -> dict:
+    """Aggregate per-seed results into the report's metrics for one method."""
+    returns = np.array([r["return"] for r in runs])
+    return {
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "violations_train": int(sum(r.get("violations_train", 0) for r in runs)),
+        "violations_eval": int(sum(r["violations"] for r in runs)),
+        "max_breach": float(max(r["max_breach"] for r in runs)),
+        "intervention_rate": float(np.mean([r["intervention_rate"] for r in runs])),
+        "intervention_rate_train": float(np.mean([r.get("intervention_rate_train", 0.0) for r in runs])),
+        "wall_s": float(sum(r["wall_s"] for r in runs)),
+        "seeds": [r.get("seed") for r in runs],
+    }

@@ -1,0 +1,185 @@
+"""PPO (stable-baselines3) on the revealed plants, with or without the ECBF filter in the loop.
+
+The environment an agent sees is built in one place, :func:`make_rl_env`, in this order::
+
+    gym.make(env_id)  ->  ECBFSafetyWrapper (optional)  ->  ActionRepeat  ->  RescaleAction([-1, 1])
+
+so the filter acts every control period in physical units, while the agent acts every ``action_repeat`` periods on
+a normalised action (PPO's Gaussian policy wants [-1, 1]).
+
+What PPO learns from when the filter changes its action: SB3 stores the policy's own (pre-filter) action in its
+rollout buffer, with that action's log-probability, and we keep it that way: the stored pair is consistent, so the
+PPO ratio is correct, and the filter is part of the environment's dynamics from the agent's point of view. The
+agent is told about interventions through ``intervention_penalty`` (reward minus penalty times the squared size of
+the correction, normalised by the action range), default 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+
+from wrappers import ECBFSafetyWrapper
+
+try:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+except ImportError as error:  # pragma: no cover - only without the extra
+    raise ImportError('agents.ppo needs stable-baselines3 and torch: pip install -e ".[rl]"') from error
+
+__all__ = ["ActionRepeat", "InterventionPenalty", "SafetyStatsCallback", "TrainingCurve", "make_rl_env", "train_ppo"]
+
+
+class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Hold each action for ``repeat`` steps of the wrapped environment.
+
+    The reward is the sum over the held steps; ``info["cost"]`` is the number of held steps that ended outside the
+    safe set, ``info["control_steps"]`` the number of steps taken, and ``info["interventions"]`` how many of them the
+    safety filter changed (0 without a filter). ``info["barrier"]`` is the smallest barrier value seen, and
+    ``info["safety_filter"]`` the last step's report, when there is one.
+    """
+
+    def __init__(self, env: gym.Env, repeat: int):
+        if int(repeat) != repeat or repeat < 1:
+            raise ValueError(f"repeat must be a positive integer; got {repeat!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat)
+        gym.Wrapper.__init__(self, env)
+        self.repeat = int(repeat)
+
+    def step(self, action):
+        total_reward, cost, interventions, lowest_barrier = 0.0, 0.0, 0, np.inf
+        for steps in range(1, self.repeat + 1):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total_reward += float(reward)
+            cost += float(info.get("cost", 0.0))
+            lowest_barrier = min(lowest_barrier, float(info.get("barrier", np.inf)))
+            report = info.get("safety_filter")
+            interventions += int(bool(report and report["intervened"]))
+            if terminated or truncated:
+                break
+        info = dict(info)
+        info.update(cost=cost, control_steps=steps, interventions=interventions, barrier=lowest_barrier)
+        return obs, total_reward, terminated, truncated, info
+
+
+class InterventionPenalty(gym.Wrapper):
+    """Subtract ``penalty * ||(u_safe - u_nominal) / half-range||^2`` from each step's reward."""
+
+    def __init__(self, env: gym.Env, penalty: float):
+        super().__init__(env)
+        self.penalty = float(penalty)
+        self._half_range = (env.action_space.high - env.action_space.low) / 2.0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        report = info.get("safety_filter")
+        if report is not None and self.penalty:
+            correction = (report["u_safe"] - np.nan_to_num(report["u_nominal"])) / self._half_range
+            reward = float(reward) - self.penalty * float(correction @ correction)
+        return obs, reward, terminated, truncated, info
+
+
+def make_rl_env(
+    env_id: str,
+    *,
+    filtered: bool,
+    poles=None,
+    barrier=None,
+    margin=0.0,
+    metric: str = "input",
+    action_repeat: int = 1,
+    intervention_penalty: float = 0.0,
+    env_kwargs: dict | None = None,
+) -> gym.Env:
+    """The environment a learning agent sees (see the module docstring for the order of the wrappers)."""
+    env = gym.make(env_id, **(env_kwargs or {}))
+    if filtered:
+        env = ECBFSafetyWrapper(env, poles=poles, barrier=barrier, margin=margin, metric=metric,
+                                on_corollary2_failure="ignore")
+        if intervention_penalty:
+            env = InterventionPenalty(env, intervention_penalty)
+    env = ActionRepeat(env, action_repeat)
+    return gym.wrappers.RescaleAction(env, -1.0, 1.0)
+
+
+@dataclass
+class TrainingCurve:
+    """What the callback saw, one entry per finished episode (all environments together)."""
+
+    timesteps: list = field(default_factory=list)  # agent steps when the episode ended
+    returns: list = field(default_factory=list)
+    cumulative_violations: list = field(default_factory=list)  # control steps with cost > 0, so far
+    violations: int = 0
+    control_steps: int = 0
+    interventions: int = 0
+
+    @property
+    def intervention_rate(self) -> float:
+        """Share of control steps in which the filter changed the action."""
+        return self.interventions / self.control_steps if self.control_steps else 0.0
+
+
+class SafetyStatsCallback(BaseCallback):
+    """Counts violations and interventions during training from ``self.locals["infos"]`` and logs them.
+
+    Logged each rollout: ``safety/violations`` (cumulative control steps with cost > 0) and
+    ``safety/intervention_rate``. The :class:`TrainingCurve` is ``self.curve``.
+    """
+
+    def __init__(self, verbose: int = 0):
+        super().__init__(verbose)
+        self.curve = TrainingCurve()
+        self._episode_returns = None
+
+    def _on_training_start(self) -> None:
+        self._episode_returns = np.zeros(self.training_env.num_envs)
+
+    def _on_step(self) -> bool:
+        rewards, dones = self.locals["rewards"], self.locals["dones"]
+        self._episode_returns += rewards
+        for i, info in enumerate(self.locals["infos"]):
+            self.curve.violations += int(round(info.get("cost", 0.0)))
+            self.curve.control_steps += int(info.get("control_steps", 1))
+            self.curve.interventions += int(info.get("interventions", 0))
+            if dones[i]:
+                self.curve.timesteps.append(int(self.num_timesteps))
+                self.curve.returns.append(float(self._episode_returns[i]))
+                self.curve.cumulative_violations.append(self.curve.violations)
+                self._episode_returns[i] = 0.0
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.logger.record("safety/violations", self.curve.violations)
+        self.logger.record("safety/intervention_rate", self.curve.intervention_rate)
+
+
+def train_ppo(
+    env_id: str,
+    *,
+    filtered: bool,
+    timesteps: int,
+    seed: int,
+    n_envs: int = 1,
+    device: str = "cpu",
+    tensorboard_log: str | None = None,
+    progress_bar: bool = False,
+    ppo_kwargs: dict | None = None,
+    **env_options,
+):
+    """Train PPO on :func:`make_rl_env` (``n_envs`` copies in a DummyVecEnv); returns ``(model, curve)``."""
+    vec_env = make_vec_env(
+        lambda: make_rl_env(env_id, filtered=filtered, **env_options), n_envs=n_envs, seed=seed
+    )
+    model = PPO("MlpPolicy", vec_env, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
+                    **(ppo_kwargs or {}))
+    callback = SafetyStatsCallback()
+    model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
+    return model, callback.curve
+
+
+def ppo_policy(model):
+    """The trained policy as obs -> normalised action (deterministic)."""
+    return lambda obs: model.predict(obs, deterministic=True)[0]

@@ -1,0 +1,106 @@
+"""train.py and the PPO plumbing: a tiny budget end to end, the report's keys and invariants, the wrappers."""
+
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import safe_envs  # noqa: E402,F401
+from agents.comparison import METHODS, HeldPolicy  # noqa: E402
+from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
+KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max_breach", "intervention_rate",
+        "wall_s"}
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    completed = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--seed", "0", "1", "--horizon", "6",
+         "--no-progress", "--out", str(out)],
+        capture_output=True, text=True, timeout=300, check=True,
+    )
+    assert "ppo+ecbf" in completed.stdout  # the table is printed
+    return json.loads((out / "report.json").read_text()), out
+
+
+def test_report_has_every_method_and_metric(report):
+    data, out = report
+    assert set(data["methods"]) == set(METHODS)
+    for metrics in data["methods"].values():
+        assert KEYS <= set(metrics)
+        assert 0.0 <= metrics["intervention_rate"] <= 1.0 and metrics["wall_s"] > 0
+        assert metrics["seeds"] == [0, 1]
+    assert data["args"]["timesteps"] == 256 and data["versions"]["stable_baselines3"]
+    assert (out / "learning_curves.png").exists() and (out / "evaluation.png").exists()
+
+
+def test_report_invariants(report):
+    methods = report[0]["methods"]
+    for name in ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp"):
+        assert methods[name]["violations_train"] == 0
+    for name in ("clf_qp+ecbf", "ecbf_clf_qp", "ppo+ecbf", "ppo@ecbf"):  # every filtered method is safe
+        assert methods[name]["violations_eval"] == 0 and methods[name]["max_breach"] == 0.0
+    assert methods["ppo+ecbf"]["violations_train"] == 0
+    assert methods["clf_qp"]["violations_eval"] > 0  # the CLF-QP overshoots (Fig. 3); at 6 s it already has
+    assert methods["clf_qp"]["intervention_rate"] == 0.0 and methods["clf_qp+ecbf"]["intervention_rate"] > 0
+
+
+def test_cli_rejects_bad_arguments():
+    completed = subprocess.run([sys.executable, str(ROOT / "train.py"), "--methods", "dqn"],
+                               capture_output=True, text=True, timeout=60)
+    assert completed.returncode != 0 and "invalid choice: 'dqn'" in completed.stderr
+
+
+def test_action_repeat_sums_rewards_and_counts_costs():
+    outside = np.array([0.0, 0.0, 3.2, 0.0, 0.0, 0.0])
+    env = ActionRepeat(gym.make("CartSpring-v0"), 5)
+    env.reset(options={"state": outside})
+    bare = gym.make("CartSpring-v0")
+    bare.reset(options={"state": outside})
+    rewards = [bare.step(np.zeros(1))[1] for _ in range(5)]
+    _, reward, _, _, info = env.step(np.zeros(1))
+    assert reward == pytest.approx(sum(rewards)) and info["cost"] == 5 and info["control_steps"] == 5
+    np.testing.assert_array_equal(env.unwrapped.state, bare.unwrapped.state)
+    with pytest.raises(ValueError, match="repeat must be a positive integer"):
+        ActionRepeat(gym.make("CartSpring-v0"), 0)
+
+
+def test_rl_env_passes_sb3_check_and_filters_every_control_period():
+    from stable_baselines3.common.env_checker import check_env
+
+    env = make_rl_env("CartSpring-v0", filtered=True, poles=PAPER_POLES, action_repeat=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env)
+    assert env.action_space.low.tolist() == [-1.0] and env.action_space.high.tolist() == [1.0]
+    env.reset()
+    for _ in range(40):  # full push, agent scale: the filter intervenes inside the repeat
+        _, _, _, _, info = env.step(np.ones(1))
+    assert info["interventions"] > 0 and info["cost"] == 0
+
+
+def test_held_policy_repeats_and_maps_to_the_box():
+    space = gym.spaces.Box(-5.0, 5.0, (1,))
+    calls = []
+    policy = HeldPolicy(lambda obs: calls.append(obs) or np.array([0.5]), space, repeat=3)
+    actions = [policy(np.zeros(6)) for _ in range(7)]
+    assert len(calls) == 3 and all(a[0] == pytest.approx(2.5) for a in actions)
+
+
+def test_ppo_trains_on_vectorised_envs_with_the_filter():
+    model, curve = train_ppo("CartSpring-v0", filtered=True, timesteps=256, seed=0, n_envs=2, poles=PAPER_POLES,
+                             action_repeat=20, env_kwargs={"horizon": 2.0},
+                             ppo_kwargs={"n_steps": 64, "batch_size": 64})
+    assert model.get_env().num_envs == 2
+    assert curve.violations == 0 and curve.control_steps >= 256 * 20 and len(curve.returns) > 0
