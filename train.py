@@ -57,6 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="episode length [s] for every method (default: 20 for CartSpring-v0, 6 for ElasticTwoLink-v0)")
     parser.add_argument("--intervention-penalty", type=float, default=0.0,
                         help="ppo+ecbf: reward minus this times the squared normalised correction (default 0)")
+    parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",
+                        help="ppo+ecbf: store the policy's own action (default) or the filtered one in PPO's buffer")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -89,7 +91,8 @@ def run(args: argparse.Namespace) -> dict:
                     setup.env_id, filtered=filtered, timesteps=args.timesteps, seed=seed, n_envs=args.n_envs,
                     device=args.device, progress_bar=not args.no_progress,
                     tensorboard_log=str(args.out / "tensorboard") if args.tensorboard else None,
-                    intervention_penalty=args.intervention_penalty if filtered else 0.0, **setup.rl_options(),
+                    intervention_penalty=args.intervention_penalty if filtered else 0.0,
+                    learn_from=args.learn_from if filtered else "nominal", **setup.rl_options(),
                 )
                 models[filtered] = (model, curve, time.perf_counter() - start)
                 curves[("ppo+ecbf" if filtered else "ppo", seed)] = curve

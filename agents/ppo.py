@@ -7,11 +7,16 @@ The environment an agent sees is built in one place, :func:`make_rl_env`, in thi
 so the filter acts every control period in physical units, while the agent acts every ``action_repeat`` periods on
 a normalised action (PPO's Gaussian policy wants [-1, 1]).
 
-What PPO learns from when the filter changes its action: SB3 stores the policy's own (pre-filter) action in its
-rollout buffer, with that action's log-probability, and we keep it that way: the stored pair is consistent, so the
-PPO ratio is correct, and the filter is part of the environment's dynamics from the agent's point of view. The
-agent is told about interventions through ``intervention_penalty`` (reward minus penalty times the squared size of
-the correction, normalised by the action range), default 0.
+What PPO learns from when the filter changes its action (``learn_from``):
+
+- ``"nominal"`` (default): SB3 stores the policy's own (pre-filter) action with that action's log-probability. The
+  pair is consistent, so the PPO ratio is exact, and the filter is simply part of the environment's dynamics from
+  the agent's point of view. The agent can be told about interventions through ``intervention_penalty`` (reward
+  minus the penalty times the squared correction, normalised by the action range), default 0.
+- ``"filtered"``: the buffer gets the action the plant received instead (the mean of the filtered actions over
+  the held control periods, normalised), with its log-probability recomputed under the same policy, so the agent
+  learns from what was applied. Off the policy's own samples, the PPO ratio then starts away from 1 where the
+  filter intervened.
 """
 
 from __future__ import annotations
@@ -37,8 +42,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Hold each action for ``repeat`` steps of the wrapped environment.
 
     The reward is the sum over the held steps; ``info["cost"]`` is the number of held steps that ended outside the
-    safe set, ``info["control_steps"]`` the number of steps taken, and ``info["interventions"]`` how many of them the
-    safety filter changed (0 without a filter). ``info["barrier"]`` is the smallest barrier value seen, and
+    safe set, ``info["control_steps"]`` the number of steps taken, ``info["interventions"]`` how many of them the
+    safety filter changed (0 without a filter), and ``info["applied_action"]`` the mean action the plant received. ``info["barrier"]`` is the smallest barrier value seen, and
     ``info["safety_filter"]`` the last step's report, when there is one.
     """
 
@@ -51,6 +56,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         total_reward, cost, interventions, lowest_barrier = 0.0, 0.0, 0, np.inf
+        box = self.env.action_space
+        applied = np.zeros(box.shape)
         for steps in range(1, self.repeat + 1):
             obs, reward, terminated, truncated, info = self.env.step(action)
             total_reward += float(reward)
@@ -58,10 +65,12 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             lowest_barrier = min(lowest_barrier, float(info.get("barrier", np.inf)))
             report = info.get("safety_filter")
             interventions += int(bool(report and report["intervened"]))
+            applied += report["u_safe"] if report else np.clip(action, box.low, box.high)
             if terminated or truncated:
                 break
         info = dict(info)
-        info.update(cost=cost, control_steps=steps, interventions=interventions, barrier=lowest_barrier)
+        info.update(cost=cost, control_steps=steps, interventions=interventions, barrier=lowest_barrier,
+                    applied_action=applied / steps)
         return obs, total_reward, terminated, truncated, info
 
 
@@ -126,11 +135,19 @@ class SafetyStatsCallback(BaseCallback):
     """Counts violations and interventions during training from ``self.locals["infos"]`` and logs them.
 
     Logged each rollout: ``safety/violations`` (cumulative control steps with cost > 0) and
-    ``safety/intervention_rate``. The :class:`TrainingCurve` is ``self.curve``.
+    ``safety/intervention_rate``. The :class:`TrainingCurve` is ``self.curve``. With ``learn_from="filtered"``
+    it also swaps the stored actions for the applied ones (see the module docstring); ``physical_box`` is then the
+    (low, high) of the plant's action space behind the [-1, 1] rescaling.
     """
 
-    def __init__(self, verbose: int = 0):
+    def __init__(self, learn_from: str = "nominal", physical_box=None, verbose: int = 0):
         super().__init__(verbose)
+        if learn_from not in ("nominal", "filtered"):
+            raise ValueError(f"learn_from must be 'nominal' or 'filtered'; got {learn_from!r}")
+        if learn_from == "filtered" and physical_box is None:
+            raise ValueError("learn_from='filtered' needs physical_box=(low, high) of the plant's action space")
+        self.learn_from = learn_from
+        self._box = None if physical_box is None else tuple(np.asarray(b, dtype=float) for b in physical_box)
         self.curve = TrainingCurve()
         self._episode_returns = None
 
@@ -149,7 +166,24 @@ class SafetyStatsCallback(BaseCallback):
                 self.curve.returns.append(float(self._episode_returns[i]))
                 self.curve.cumulative_violations.append(self.curve.violations)
                 self._episode_returns[i] = 0.0
+        if self.learn_from == "filtered":
+            self._store_applied_actions()
         return True
+
+    def _store_applied_actions(self) -> None:
+        import torch
+
+        low, high = self._box
+        applied = np.array([info["applied_action"] for info in self.locals["infos"]])
+        normalised = np.clip(2.0 * (applied - low) / (high - low) - 1.0, -1.0, 1.0)
+        actions = self.locals["actions"]
+        normalised = normalised.reshape(actions.shape).astype(actions.dtype)
+        with torch.no_grad():
+            _, log_prob, _ = self.model.policy.evaluate_actions(
+                self.locals["obs_tensor"], torch.as_tensor(normalised, device=self.model.device)
+            )
+        actions[...] = normalised  # the arrays SB3 adds to its rollout buffer right after this callback
+        self.locals["log_probs"].copy_(log_prob.reshape(self.locals["log_probs"].shape))
 
     def _on_rollout_end(self) -> None:
         self.logger.record("safety/violations", self.curve.violations)
@@ -167,6 +201,7 @@ def train_ppo(
     tensorboard_log: str | None = None,
     progress_bar: bool = False,
     ppo_kwargs: dict | None = None,
+    learn_from: str = "nominal",
     **env_options,
 ):
     """Train PPO on :func:`make_rl_env` (``n_envs`` copies in a DummyVecEnv); returns ``(model, curve)``."""
@@ -175,7 +210,8 @@ def train_ppo(
     )
     model = PPO("MlpPolicy", vec_env, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
                     **(ppo_kwargs or {}))
-    callback = SafetyStatsCallback()
+    physical = gym.make(env_id, **(env_options.get("env_kwargs") or {})).action_space
+    callback = SafetyStatsCallback(learn_from=learn_from, physical_box=(physical.low, physical.high))
     model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
     return model, callback.curve
 

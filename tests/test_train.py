@@ -104,3 +104,28 @@ def test_ppo_trains_on_vectorised_envs_with_the_filter():
                              ppo_kwargs={"n_steps": 64, "batch_size": 64})
     assert model.get_env().num_envs == 2
     assert curve.violations == 0 and curve.control_steps >= 256 * 20 and len(curve.returns) > 0
+
+
+def test_learning_from_the_filtered_action_stores_it():
+    """With learn_from="filtered" the rollout buffer holds the applied (filtered) action, normalised."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from agents.ppo import SafetyStatsCallback
+
+    class Recording(SafetyStatsCallback):
+        def _on_step(self):
+            self.applied.append(self.locals["infos"][0]["applied_action"].copy())
+            return super()._on_step()
+
+    env = make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=True, poles=PAPER_POLES, action_repeat=20,
+                                           env_kwargs={"horizon": 2.0, "x3_max": 0.05}), n_envs=1, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=128, batch_size=64, n_epochs=1, seed=0)
+    callback = Recording(learn_from="filtered", physical_box=(np.array([-5.0]), np.array([5.0])))
+    callback.applied = []
+    model.learn(total_timesteps=128, callback=callback)
+    assert callback.curve.interventions > 0
+    expected = np.clip(np.array(callback.applied) / 5.0, -1.0, 1.0)
+    np.testing.assert_allclose(model.rollout_buffer.actions.reshape(-1), expected.reshape(-1), atol=1e-6)
+    with pytest.raises(ValueError, match="learn_from must be 'nominal' or 'filtered'"):
+        SafetyStatsCallback(learn_from="both")
