@@ -21,19 +21,38 @@ from pathlib import Path
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.comparison import CONTROLLERS, METHODS, EnvSetup, HeldPolicy, evaluate, run_controller, summarise_runs
+from agents.comparison import (
+    CONTROLLERS,
+    METHODS,
+    EnvSetup,
+    FilterSettings,
+    HeldPolicy,
+    evaluate,
+    run_controller,
+    summarise_runs,
+)
 from agents.report import format_table
 from agents.rollout import rollout
 
-# Per environment: the filter's poles, the agent's action repeat and the episode length used for the comparison.
+CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
+# The elastic arm (README, "What we noticed"): around the CLF-QP the paper's poles with the output metric and the
+# 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster and two
+# motor-speed barriers |dtheta_m| <= 30 rad/s.
+ARM_CONTROLLER_FILTER = FilterSettings(poles=[-5.0, -5.5, -6.0, -10.0], margin=0.005, metric="output")
+ARM_LEARNING_FILTER = FilterSettings(
+    barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
+    poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]],
+    margin=[0.005, 0.0, 0.0],
+)
+
+# Per environment: the filters, the agent's action repeat and the episode length used for the comparison.
 SETUPS = {
-    # Paper poles (Sec. IV.A). The agent acts every 0.1 s (20 control periods of 5 ms); 20 s episodes.
-    "CartSpring-v0": EnvSetup("CartSpring-v0", poles=(-0.12 * np.arange(10, 16)).tolist(), action_repeat=20,
+    # The agent acts every 0.1 s (20 control periods of 5 ms); 20 s episodes.
+    "CartSpring-v0": EnvSetup("CartSpring-v0", CART_SPRING_FILTER, CART_SPRING_FILTER, action_repeat=20,
                               env_kwargs={"horizon": 20.0}),
-    # Paper poles -[5 5.5 6 10] with the 5 mm sampling margin and the output metric (README, "What we noticed").
     # The agent acts every 20 ms (40 control periods of 0.5 ms); 6 s episodes.
-    "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", poles=[-5.0, -5.5, -6.0, -10.0], action_repeat=40,
-                                  env_kwargs={"horizon": 6.0}, margin=0.005, metric="output"),
+    "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
+                                  env_kwargs={"horizon": 6.0}),
 }
 
 COLUMNS = [
@@ -99,7 +118,7 @@ def run(args: argparse.Namespace) -> dict:
             for method in ppo_methods:
                 model, curve, train_wall = models[method == "ppo+ecbf"]
                 start = time.perf_counter()
-                env = setup.make(filtered=method != "ppo")
+                env = setup.make(None if method == "ppo" else setup.learning_filter)
                 policy = HeldPolicy(lambda obs, m=model: m.predict(obs, deterministic=True)[0], env.action_space,
                                     setup.action_repeat)
                 trajectory = rollout(env, policy)
@@ -114,12 +133,20 @@ def run(args: argparse.Namespace) -> dict:
     report = {
         "env": args.env,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "setup": {"poles": setup.poles, "action_repeat": setup.action_repeat, "env_kwargs": setup.env_kwargs,
-                  "margin": setup.margin, "metric": setup.metric},
+        "setup": {"action_repeat": setup.action_repeat, "env_kwargs": setup.env_kwargs,
+                  **{f"{name}_filter": _describe(settings) for name, settings in
+                     (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
         "versions": _versions(),
         "methods": {method: summarise_runs(runs) for method, runs in per_method.items()},
     }
     return report, trajectories, curves
+
+
+def _describe(settings: FilterSettings) -> dict:
+    """Filter settings for the report (barriers named, not serialised)."""
+    barriers = settings.barrier if isinstance(settings.barrier, (list, tuple)) else [settings.barrier]
+    return {"poles": settings.poles, "margin": settings.margin, "metric": settings.metric,
+            "barriers": ["environment's" if b is None else "user" for b in barriers]}
 
 
 def _versions() -> dict:

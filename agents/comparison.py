@@ -27,35 +27,51 @@ from agents.clf_qp import CLFQP, ECBFCLFQP
 from agents.rollout import Trajectory, rollout
 from wrappers import ECBFSafetyWrapper
 
-__all__ = ["METHODS", "EnvSetup", "HeldPolicy", "evaluate", "summarise_runs"]
+__all__ = ["METHODS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "summarise_runs"]
 
 METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
 CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
 
 
 @dataclass(frozen=True)
-class EnvSetup:
-    """One environment's settings for the whole comparison."""
+class FilterSettings:
+    """The arguments of :class:`wrappers.ECBFSafetyWrapper` (and of the ECBF-CLF-QP's barrier rows)."""
 
-    env_id: str
     poles: list
-    action_repeat: int
-    env_kwargs: dict
-    margin: float = 0.0
+    barrier: object = None
+    margin: object = 0.0
     metric: str = "input"
 
-    def make(self, filtered: bool) -> gym.Env:
-        """The control-rate environment, with the filter when ``filtered``."""
+    def wrap(self, env: gym.Env) -> gym.Env:
+        return ECBFSafetyWrapper(env, poles=self.poles, barrier=self.barrier, margin=self.margin,
+                                 metric=self.metric, on_corollary2_failure="ignore")
+
+
+@dataclass(frozen=True)
+class EnvSetup:
+    """One environment's settings for the whole comparison.
+
+    ``controller_filter`` serves the paper's controllers (the wrapper around the CLF-QP and the ECBF-CLF-QP's
+    rows); ``learning_filter`` serves PPO. They differ where the filtered policy decides which poles work (README,
+    "What we noticed").
+    """
+
+    env_id: str
+    controller_filter: FilterSettings
+    learning_filter: FilterSettings
+    action_repeat: int
+    env_kwargs: dict
+
+    def make(self, filter_settings: FilterSettings | None) -> gym.Env:
+        """The control-rate environment, under the filter when settings are given."""
         env = gym.make(self.env_id, **self.env_kwargs)
-        if filtered:
-            env = ECBFSafetyWrapper(env, poles=self.poles, margin=self.margin, metric=self.metric,
-                                    on_corollary2_failure="ignore")
-        return env
+        return env if filter_settings is None else filter_settings.wrap(env)
 
     def rl_options(self) -> dict:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
-        return dict(poles=self.poles, margin=self.margin, metric=self.metric, action_repeat=self.action_repeat,
-                    env_kwargs=self.env_kwargs)
+        f = self.learning_filter
+        return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric,
+                    action_repeat=self.action_repeat, env_kwargs=self.env_kwargs)
 
 
 class HeldPolicy:
@@ -95,9 +111,11 @@ def evaluate(trajectory: Trajectory) -> dict:
 def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, float]:
     """Evaluate one of the paper's controllers; returns (metrics, trajectory, wall seconds)."""
     start = time.perf_counter()
-    env = setup.make(filtered=(method == "clf_qp+ecbf"))
+    settings = setup.controller_filter
+    env = setup.make(settings if method == "clf_qp+ecbf" else None)
     if method == "ecbf_clf_qp":
-        controller = ECBFCLFQP(env, poles=setup.poles, margin=setup.margin, on_corollary2_failure="ignore")
+        controller = ECBFCLFQP(env, poles=settings.poles, barrier=settings.barrier, margin=settings.margin,
+                               on_corollary2_failure="ignore")
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller)
