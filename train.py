@@ -174,7 +174,8 @@ def plot(report, trajectories, curves, out: Path) -> None:
             label = f"{method} (seed {seed})"
             ax_return.plot(curve.timesteps, curve.returns, style, label=label)
             ax_violations.plot(curve.timesteps, curve.cumulative_violations, style, label=label)
-        ax_return.set_xlabel("agent steps"), ax_return.set_ylabel("episode return"), ax_return.legend(fontsize=7)
+        ax_return.set_yscale("symlog", linthresh=10.0)  # early episodes reach -1e4: keep the late ones readable
+        ax_return.set_xlabel("agent steps"), ax_return.set_ylabel("episode return (symlog)"), ax_return.legend(fontsize=7)
         ax_violations.set_xlabel("agent steps"), ax_violations.set_ylabel("cumulative violating control steps")
         ax_violations.legend(fontsize=7)
         fig.suptitle(f"{report['env']}: PPO training, unfiltered vs ECBF in the loop")

@@ -135,4 +135,5 @@ def summarise_runs(runs: list[dict]) -> dict:
         "intervention_rate_train": float(np.mean([r.get("intervention_rate_train", 0.0) for r in runs])),
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "seeds": [r.get("seed") for r in runs],
+        "returns": [float(r["return"]) for r in runs],
     }
