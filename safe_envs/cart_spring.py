@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import scipy.linalg
 import sympy
 from gymnasium import spaces
 
 from safe_envs import rendering
+from safe_envs.base import PlantEnv
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_vector
 
@@ -90,7 +90,7 @@ def cart_spring_plant(params: CartSpringParams) -> ControlAffinePlant:
     )
 
 
-class CartSpringEnv(gym.Env):
+class CartSpringEnv(PlantEnv):
     """Three carts joined by two springs; drive cart 3 to ``x3_target`` while keeping it below ``x3_max``.
 
     ## Description
@@ -201,40 +201,25 @@ class CartSpringEnv(gym.Env):
         self.last_action = np.zeros(m)
         self.time = 0.0
 
-    @property
-    def n_steps(self) -> int:
-        """Steps per episode: the horizon divided by the control period, rounded."""
-        return int(round(self.horizon / self.dt))
+    def _default_state(self) -> np.ndarray:
+        return np.zeros(self.plant.n_states)
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        state = None if options is None else options.get("state")
-        if state is None:
-            self.state = np.zeros(self.plant.n_states)
-        else:
-            self.state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
-        self.time = 0.0
-        self._step_count = 0
+    def _on_reset(self) -> None:
         self.last_action = np.zeros(self.plant.n_inputs)
-        if self.render_mode == "human":
-            self.render()
-        return self.state.copy(), self._info()
 
-    def step(self, action):
+    def _validated_action(self, action) -> np.ndarray:
         u = validated_vector(action, self.plant.n_inputs, "action", allow_scalar=True)
-        u = np.clip(u, -self.max_force, self.max_force)
+        return np.clip(u, -self.max_force, self.max_force)
+
+    def _reward(self, u: np.ndarray) -> float:
         x3_error = self.state[self.params.n_carts - 1] - self.params.x3_target
-        reward = -self.dt * (x3_error**2 + self.action_cost * float(u @ u))
-        self.state = self._a_discrete @ self.state + self._b_discrete @ u
+        return -self.dt * (x3_error**2 + self.action_cost * float(u @ u))
+
+    def _advance(self, u: np.ndarray) -> np.ndarray:
+        return self._a_discrete @ self.state + self._b_discrete @ u  # exact zero-order hold
+
+    def _on_step(self, u: np.ndarray) -> None:
         self.last_action = u.copy()
-        self.time += self.dt
-        self._step_count += 1
-        info = self._info()
-        terminated = self.terminate_on_violation and info["cost"] > 0
-        truncated = self._step_count >= self.n_steps
-        if self.render_mode == "human" and (self._step_count % self._render_every == 0 or terminated or truncated):
-            self.render()
-        return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
 
     def render(self):
         """The current state as an (H, W, 3) uint8 image ("rgb_array"), or drawn in a window ("human", None).
@@ -255,8 +240,3 @@ class CartSpringEnv(gym.Env):
     def close(self):
         if self._canvas is not None:
             self._canvas.close()
-
-    def _info(self) -> dict:
-        barrier = self.plant.evaluate_barrier(self.state)
-        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time}
-

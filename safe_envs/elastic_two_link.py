@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import sympy
 from gymnasium import spaces
 
 from safe_envs import rendering
+from safe_envs.base import PlantEnv
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_vector
 
@@ -152,7 +152,7 @@ def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
     )
 
 
-class ElasticTwoLinkEnv(gym.Env):
+class ElasticTwoLinkEnv(PlantEnv):
     """Swing a two-link arm through a full revolution while its end effector stays above ``p2y_min``.
 
     ## Description
@@ -265,43 +265,24 @@ class ElasticTwoLinkEnv(gym.Env):
         """The default start: links at ``theta_initial``, motors at the same angles, all at rest."""
         return np.concatenate([self.theta_initial, self.theta_initial, np.zeros(4)])
 
-    @property
-    def n_steps(self) -> int:
-        """Steps per episode: the horizon divided by the control period, rounded."""
-        return int(round(self.horizon / self.dt))
-
     def end_effector(self, state: np.ndarray | None = None) -> np.ndarray:
         """[p2x, p2y] [m] at ``state`` (default the current state)."""
         th1, th2 = (self.state if state is None else state)[:2]
         l1, l2 = self.params.link_length_1, self.params.link_length_2
         return np.array([l1 * np.sin(th1) + l2 * np.sin(th1 + th2), -l1 * np.cos(th1) - l2 * np.cos(th1 + th2)])
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        state = None if options is None else options.get("state")
-        self.state = self.initial_state if state is None else validated_vector(state, 8, 'options["state"]').copy()
-        self.time = 0.0
-        self._step_count = 0
-        if self.render_mode == "human":
-            self.render()
-        return self.state.copy(), self._info()
+    def _default_state(self) -> np.ndarray:
+        return self.initial_state
 
-    def step(self, action):
-        tau = np.clip(validated_vector(action, 2, "action"), -self.max_torque, self.max_torque)
+    def _validated_action(self, action) -> np.ndarray:
+        return np.clip(validated_vector(action, 2, "action"), -self.max_torque, self.max_torque)
+
+    def _reward(self, tau: np.ndarray) -> float:
         error = self.state[:2] - np.asarray(self.params.theta_target)
-        reward = -self.dt * (float(error @ error) + self.action_cost * float(tau @ tau))
-        next_state = self.plant.rk4_step(self.state, tau, self.dt, self.substeps)
-        if not np.all(np.isfinite(next_state)):
-            raise FloatingPointError(f"the integration diverged from state {self.state} with torque {tau}")
-        self.state = next_state
-        self.time += self.dt
-        self._step_count += 1
-        info = self._info()
-        terminated = self.terminate_on_violation and info["cost"] > 0
-        truncated = self._step_count >= self.n_steps
-        if self.render_mode == "human" and (self._step_count % self._render_every == 0 or terminated or truncated):
-            self.render()
-        return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+        return -self.dt * (float(error @ error) + self.action_cost * float(tau @ tau))
+
+    def _advance(self, tau: np.ndarray) -> np.ndarray:
+        return self.plant.rk4_step(self.state, tau, self.dt, self.substeps)
 
     def render(self):
         """The current state as an (H, W, 3) uint8 image ("rgb_array"), or drawn in a window ("human", None).
@@ -322,7 +303,5 @@ class ElasticTwoLinkEnv(gym.Env):
         if self._canvas is not None:
             self._canvas.close()
 
-    def _info(self) -> dict:
-        barrier = self.plant.evaluate_barrier(self.state)
-        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time,
-                "end_effector": self.end_effector()}
+    def _extra_info(self) -> dict:
+        return {"end_effector": self.end_effector()}

@@ -320,7 +320,6 @@ def _polished(z, p, c, g, h_u, x_l, x_u):
     The refined point is used only if it is feasible and its multipliers have the right signs (a valid KKT point of
     the convex QP, hence the optimum).
     """
-    n = z.size
     residual = h_u - g @ z
     candidates = [residual <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(h_u)), np.zeros(len(h_u), dtype=bool)]
     for active_rows in candidates:

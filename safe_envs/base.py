@@ -1,0 +1,71 @@
+"""What every environment here shares: the revealed plant, the clock, cost and truncation, and human rendering."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from safe_envs.validation import validated_vector
+
+__all__ = ["PlantEnv"]
+
+
+class PlantEnv(gym.Env):
+    """A Gymnasium environment stepping a :class:`safe_envs.ControlAffinePlant` with a held input.
+
+    Subclasses set ``plant``, ``dt`` [s], ``horizon`` [s], ``terminate_on_violation``, ``render_mode`` and
+    ``_render_every`` in ``__init__``, and define :meth:`_default_state`, :meth:`_validated_action` (clipped to the
+    action box), :meth:`_reward` and :meth:`_advance` (the state one control period later).
+
+    ``info`` carries ``barrier`` (B(x) after the step; >= 0 is safe), ``cost`` (1.0 when B < 0, the
+    Safety-Gymnasium convention) and ``time`` [s], plus :meth:`_extra_info`. The episode is truncated at
+    ``horizon``; leaving the safe set terminates it only with ``terminate_on_violation``.
+    """
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per episode: the horizon divided by the control period, rounded."""
+        return int(round(self.horizon / self.dt))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        state = None if options is None else options.get("state")
+        if state is None:
+            state = self._default_state()
+        else:
+            state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
+        self.state, self.time, self._step_count = state, 0.0, 0
+        self._on_reset()
+        if self.render_mode == "human":
+            self.render()
+        return self.state.copy(), self._info()
+
+    def step(self, action):
+        u = self._validated_action(action)  # raises before anything changes: a rejected action loses nothing
+        reward = self._reward(u)
+        next_state = self._advance(u)
+        if not np.all(np.isfinite(next_state)):
+            raise FloatingPointError(f"the integration diverged from state {self.state} with input {u}")
+        self.state = next_state
+        self.time += self.dt
+        self._step_count += 1
+        self._on_step(u)
+        info = self._info()
+        terminated = self.terminate_on_violation and info["cost"] > 0
+        truncated = self._step_count >= self.n_steps
+        if self.render_mode == "human" and (self._step_count % self._render_every == 0 or terminated or truncated):
+            self.render()
+        return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
+
+    def _info(self) -> dict:
+        barrier = self.plant.evaluate_barrier(self.state)
+        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time, **self._extra_info()}
+
+    def _on_reset(self) -> None:
+        """Hook after the state is reset (for example to clear the last action drawn)."""
+
+    def _on_step(self, u: np.ndarray) -> None:
+        """Hook after a step with the applied input ``u``."""
+
+    def _extra_info(self) -> dict:
+        return {}
