@@ -90,7 +90,8 @@ def rollout(
         barriers.append(info.get("barrier", np.nan))
         states.append(np.array(base.state, dtype=float))
         step += 1
-        times.append(step * getattr(base, "dt", 1.0))
+        # The environment's own clock where it reports one (an action-repeat wrapper advances several periods).
+        times.append(float(info.get("time", step * getattr(base, "dt", 1.0))))
         if terminated or truncated:
             break
     return Trajectory(

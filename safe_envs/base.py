@@ -47,8 +47,8 @@ class PlantEnv(gym.Env):
         if not np.all(np.isfinite(next_state)):
             raise FloatingPointError(f"the integration diverged from state {self.state} with input {u}")
         self.state = next_state
-        self.time += self.dt
         self._step_count += 1
+        self.time = self._step_count * self.dt  # derived, not accumulated: no drift over long episodes
         self._on_step(u)
         info = self._info()
         terminated = self.terminate_on_violation and info["cost"] > 0

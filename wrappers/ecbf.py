@@ -131,9 +131,7 @@ class ExponentialCBF:
     def row(self, x: np.ndarray) -> BarrierRow:
         """The ECBF condition at state ``x`` as ``a @ u >= b`` (eq. 38 with eq. 32)."""
         eta, lie_f_r, lie_g_lie_f = self.lie(x)
-        tightened = eta.copy()
-        tightened[0] -= self.margin
-        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ tightened), eta=eta)
+        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ self._tightened(eta)), eta=eta)
 
     def outputs(self, x: np.ndarray) -> np.ndarray:
         """The outputs y_0 .. y_{r_b-1} of eq. (39) at ``x`` (of the tightened barrier); Corollary 2 asks them all
@@ -142,9 +140,13 @@ class ExponentialCBF:
         y_{r_b} >= 0 is the ECBF row itself (Remark 6), which the QP enforces.
         """
         eta, _, _ = self.lie(x)
-        eta = eta.copy()
-        eta[0] -= self.margin
-        return self._output_coefficients @ eta
+        return self._output_coefficients @ self._tightened(eta)
+
+    def _tightened(self, eta: np.ndarray) -> np.ndarray:
+        """eta_b of the tightened barrier B - margin (only its first entry changes)."""
+        tightened = eta.copy()
+        tightened[0] -= self.margin
+        return tightened
 
     def corollary2_failures(self, x0: np.ndarray, tolerance: float = 1e-9) -> list[int]:
         """Indices i with y_i(x0) < 0 (below ``-tolerance``): empty when Corollary 2 holds at ``x0``."""
