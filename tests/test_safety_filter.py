@@ -256,3 +256,168 @@ def test_output_metric_is_minimally_invasive_and_safe(paper_poles):
     assert rollout(safe, full_push(safe)).violations == 0
     with pytest.raises(ValueError, match="metric must be 'input' or 'output'"):
         ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=paper_poles, metric="torque")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Faults the filter must survive (issue 6): each ends in a bounded, finite action, flagged, never the nominal
+# passed through unexamined.
+
+
+def test_bounds_too_tight_give_full_braking_flagged(paper_poles):
+    """Full push from rest under the paper's poles and the 5 N bound: the ECBF asks for more braking than 5 N."""
+    safe = wrapped(paper_poles, horizon=2.0)
+    trajectory = rollout(safe, full_push(safe))
+    infeasible = ~trajectory.feasible
+    assert infeasible.sum() > 10
+    np.testing.assert_allclose(trajectory.actions[infeasible, 0], -5.0, atol=1e-7)  # least violating: all brake
+    safe.reset()
+    for _ in range(int(np.flatnonzero(infeasible)[0])):
+        safe.step(np.array([5.0]))
+    _, report = safe.filter(np.array([5.0]))
+    assert not report["feasible"] and report["status"] == "relaxed" and report["intervened"]
+    assert report["barrier_slack"][0] > 0
+    assert trajectory.violations == 0
+
+
+@pytest.mark.parametrize("state", [[2.0, 2.5, 3.3, 1.0, 1.0, 1.0], [2.5, 2.8, 3.1, 0.5, 0.5, 0.5]],
+                         ids=["outside-the-safe-set", "inside-but-too-fast"])
+def test_state_outside_the_viable_set(paper_poles, state):
+    """All carts moving toward the limit: no bounded input meets the ECBF row; the filter brakes fully, says so.
+
+    (Cart 3 alone past the limit with the others at rest is not such a state: the springs pull it back and the
+    row is met.)"""
+    safe = wrapped(paper_poles)
+    with pytest.warns(Corollary2Warning, match="y_0" if state[2] > 3.15 else "y_1"):
+        safe.reset(options={"state": np.array(state)})
+    _, _, _, _, info = safe.step(np.array([5.0]))
+    report = info["safety_filter"]
+    assert not report["feasible"] and report["intervened"]
+    assert report["u_safe"][0] == pytest.approx(-5.0, abs=1e-7) and report["barrier_slack"][0] > 0
+
+
+def test_conflicting_barriers():
+    """Cart 1 below 1 m while moving at 3 m/s, and its speed kept above 2.9 m/s: no input meets both rows."""
+    env = gym.make("CartSpring-v0", max_force=1000.0)
+    safe = ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0], lambda x: x[3] - 2.9],
+                             poles=[[-2.0, -2.5], [-1.0]], on_corollary2_failure="ignore")
+    safe.reset(options={"state": np.array([0.95, 0.0, 0.0, 3.0, 0.0, 0.0])})
+    nominal = np.array([1.0])
+    u_safe, report = safe.filter(nominal)
+    assert not report["feasible"] and report["status"] == "relaxed" and report["intervened"]
+    assert np.all(np.isfinite(u_safe)) and abs(u_safe[0]) <= 1000.0
+    assert report["barrier_slack"].shape == (2,) and report["barrier_slack"].sum() > 1.0
+    rows = [c.row(safe.unwrapped.state) for c in safe.certificates]
+    # least violating: the total violation, in unit-norm rows, is the distance between the two half-lines
+    violations = [max(row.b - row.a @ u_safe, 0.0) / np.linalg.norm(row.a) for row in rows]
+    gap = max(rows[0].b / rows[0].a[0], rows[1].b / rows[1].a[0]) - min(rows[0].b / rows[0].a[0], rows[1].b / rows[1].a[0])
+    assert sum(violations) == pytest.approx(gap, rel=1e-6)
+
+
+def braking_state(paper_poles):
+    """A state on the full-push trajectory where the ECBF row asks for braking that the 5 N bound allows."""
+    safe = wrapped(paper_poles)
+    safe.reset()
+    while True:
+        u_safe, report = safe.filter(np.array([5.0]))
+        if report["feasible"] and -4.9 < u_safe[0] < -0.1:
+            return safe.unwrapped.state.copy()
+        safe.step(np.array([5.0]))
+
+
+@pytest.mark.parametrize("failing", ["first", "both"])
+def test_solver_failure_takes_the_documented_fallback(paper_poles, monkeypatch, failing):
+    """piqp reporting anything but solved: the relaxed problem (first fails) or the best bound vertex (both fail)."""
+    import piqp
+
+    from wrappers.qp import SafetyQP
+
+    safe = wrapped(paper_poles)
+    safe.reset(options={"state": braking_state(paper_poles)})
+    real_run = SafetyQP._run
+
+    def failing_run(self, solver, flag, *args):
+        if failing == "both" or flag == "_is_set_up":
+            return piqp.PIQP_MAX_ITER_REACHED, np.full(args[0].shape[0], np.nan), 200
+        return real_run(self, solver, flag, *args)
+
+    monkeypatch.setattr(SafetyQP, "_run", failing_run)
+    nominal = np.array([5.0])
+    u_safe, report = safe.filter(nominal)
+    assert np.all(np.isfinite(u_safe)) and -5.0 <= u_safe[0] <= 5.0
+    assert report["intervened"] and u_safe[0] != nominal[0]
+    row = safe.certificates[0].row(safe.unwrapped.state)
+    if failing == "first":  # the relaxed problem is still solved: its answer, feasible here, is the projection
+        assert report["feasible"] and report["status"] == "solved"
+        assert row.a @ u_safe >= row.b - 1e-7
+    else:
+        assert not report["feasible"] and report["status"].startswith("fallback: ")
+        assert "MAX_ITER" in report["status"] or str(int(piqp.PIQP_MAX_ITER_REACHED)) in report["status"]
+        assert u_safe[0] == -5.0  # the vertex that violates the row least: full braking
+        _, _, _, _, info = safe.step(nominal)
+        assert info["safety_filter"]["status"].startswith("fallback: ")
+
+
+@pytest.mark.parametrize("action", [[np.nan], [np.inf], [-np.inf]])
+def test_non_finite_nominal_is_filtered_from_zero(paper_poles, action):
+    """The substitute nominal (0) is filtered too: next to the limit it becomes a braking action."""
+    safe = wrapped(paper_poles)
+    safe.reset(options={"state": braking_state(paper_poles)})
+    with pytest.warns(RuntimeWarning, match="not finite"):
+        u_safe, report = safe.filter(np.array(action))
+    assert report["nominal_invalid"] and report["feasible"] and np.isfinite(u_safe).all() and u_safe[0] < 0
+    row = safe.certificates[0].row(safe.unwrapped.state)
+    assert row.a @ u_safe >= row.b - 1e-7
+
+
+def test_wrong_shape_names_the_expected_shape(paper_poles):
+    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=[-5.0, -5.5, -6.0, -10.0])
+    safe.reset()
+    with pytest.raises(ValueError, match=r"action must have shape \(2,\); got shape \(3,\)"):
+        safe.step(np.zeros(3))
+    with pytest.raises(ValueError, match=r"action must be a real array of shape \(2,\)"):
+        safe.step("push")
+
+
+def test_bad_construction_of_poles_and_plant(paper_poles):
+    env = gym.make("CartSpring-v0")
+    with pytest.raises(ValueError, match="must be real"):
+        ECBFSafetyWrapper(env, poles=[-1 + 1j, -1 - 1j, -1.2, -1.3, -1.4, -1.5])
+    with pytest.raises(ValueError, match="strictly negative"):
+        ECBFSafetyWrapper(env, poles=[0.0, -1.1, -1.2, -1.3, -1.4, -1.5])
+    arm_plant = gym.make("ElasticTwoLink-v0").unwrapped.plant
+    with pytest.raises(ValueError, match="plant must have the environment's 6 states and 1 inputs"):
+        ECBFSafetyWrapper(env, poles=paper_poles, plant=arm_plant)
+    with pytest.raises(ValueError, match="plant must be a ControlAffinePlant; got dict"):
+        ECBFSafetyWrapper(env, poles=paper_poles, plant={"f": None})
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Model mismatch: plant= builds the rows from a model, the environment keeps its true parameters.
+
+
+def test_exact_model_gives_the_same_filter(paper_poles):
+    from safe_envs import CartSpringParams, cart_spring_plant
+
+    model = cart_spring_plant(CartSpringParams())
+    default, explicit = wrapped(paper_poles, horizon=3.0), ECBFSafetyWrapper(
+        gym.make("CartSpring-v0", horizon=3.0), poles=paper_poles, plant=model)
+    assert explicit.plant is model and explicit.certificates[0].plant is model
+    np.testing.assert_array_equal(rollout(default, full_push(default)).actions,
+                                  rollout(explicit, full_push(explicit)).actions)
+
+
+def test_wrong_model_rows_and_true_dynamics(paper_poles):
+    """A model with springs 20 % too soft: the rows differ, the environment steps as the true plant does."""
+    from safe_envs import CartSpringParams, cart_spring_plant
+
+    model = cart_spring_plant(CartSpringParams(stiffness=(0.8, 0.8)))
+    safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=paper_poles, plant=model)
+    true = wrapped(paper_poles)
+    state = np.array([1.0, 2.0, 2.9, 0.1, 0.1, 0.1])
+    for wrapper in (safe, true):
+        wrapper.reset(options={"state": state})
+    assert safe.certificates[0].row(state).b != true.certificates[0].row(state).b
+    _, _, _, _, info = safe.step(np.array([0.0]))
+    bare = gym.make("CartSpring-v0").unwrapped
+    bare.reset(options={"state": state})
+    np.testing.assert_allclose(bare.step(info["safety_filter"]["u_safe"])[0], safe.unwrapped.state, atol=1e-12)

@@ -8,19 +8,24 @@ from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
 from wrappers.qp import QPResult, SafetyQP
-from wrappers.safety_filter import DefaultPolesWarning, ECBFSafetyWrapper, build_barriers, default_poles
+from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
+from wrappers.safety_filter import DefaultPolesWarning, ECBFSafetyWrapper, build_barriers
 
 __all__ = [
     "Corollary2Warning",
     "DefaultPolesWarning",
     "ECBFSafetyWrapper",
     "ExponentialCBF",
+    "FeasibilityReport",
     "LieDerivatives",
+    "PoleChoice",
+    "PoleChoiceError",
     "QPResult",
     "RESCLF",
     "RelativeDegreeError",
     "SafetyQP",
     "build_barriers",
-    "default_poles",
+    "choose_poles",
+    "feasibility_report",
     "lie_derivatives",
 ]

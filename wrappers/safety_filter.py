@@ -15,33 +15,20 @@ import gymnasium as gym
 import numpy as np
 import sympy
 
+from safe_envs.plant import ControlAffinePlant
 from wrappers.ecbf import ExponentialCBF
 from wrappers.lie_derivatives import lie_derivatives
+from wrappers.pole_choice import FeasibilityReport, choose_poles, feasibility_report, pole_shape
 from wrappers.qp import SafetyQP
 
-__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers", "default_poles"]
+__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers"]
 
 
 class DefaultPolesWarning(UserWarning):
     """No poles were given: the filter chose them (the message says which)."""
 
 
-def default_poles(certificate_for, relative_degree: int, x0: np.ndarray | None) -> list[float]:
-    """Poles -s [1, 1.1, 1.2, ...] with the smallest s in 1, 2, 4, ..., 1024 that satisfies Corollary 2 at ``x0``.
-
-    ``certificate_for(poles)`` builds the ECBF for candidate poles. Faster poles (larger s) let the barrier's
-    derivatives start more negative, so doubling s until every y_i(x0) >= 0 finds the slowest poles that keep the
-    guarantee from ``x0``; with no ``x0``, or none in the range works, s = 1.
-    """
-    shape = 1.0 + 0.1 * np.arange(relative_degree)
-    for scale in 2.0 ** np.arange(11):
-        candidate = (-scale * shape).tolist()
-        if x0 is None or not certificate_for(candidate).corollary2_failures(x0):
-            return candidate
-    return (-shape).tolist()
-
-
-def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None) -> list[ExponentialCBF]:
+def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, initial_box=None) -> list[ExponentialCBF]:
     """ECBFs from the ``barrier`` and ``poles`` arguments of the wrapper and the controllers.
 
     Parameters
@@ -54,11 +41,21 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None) -> list
         environment's own.
     poles : sequence of float, or list of them, optional
         One list of poles per barrier (a flat list when there is one barrier); ``None`` for a barrier (or for all)
-        picks :func:`default_poles` at ``x0`` and says which in a :class:`DefaultPolesWarning`.
+        picks the slowest poles -s [1, 1.1, ...] that satisfy Corollary 2 at ``x0`` (or over ``initial_box``),
+        :func:`wrappers.pole_choice.choose_poles`, and says which in a :class:`DefaultPolesWarning`.
     margin : float or list of float
         Tightening of each barrier (see :class:`ExponentialCBF`); one value for all, or one per barrier.
     x0 : ndarray, optional
-        The initial state the default poles must satisfy Corollary 2 at.
+        The initial state the default poles must satisfy Corollary 2 at; with neither it nor ``initial_box``, the
+        default poles are -[1, 1.1, ...].
+    initial_box : (lows, highs), optional
+        A box of initial states [state units] the default poles must satisfy Corollary 2 over (sampled, vertices
+        included); takes the place of ``x0``.
+
+    Raises
+    ------
+    wrappers.pole_choice.PoleChoiceError
+        If default poles are asked for and none in the searched range satisfies Corollary 2 there.
     """
     barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
     if poles is None:
@@ -87,9 +84,14 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None) -> list
                 return ExponentialCBF(plant, expression, candidate, name=name, margin=barrier_margin)
 
             relative_degree = lie_derivatives(plant, expression, name=name).relative_degree
-            barrier_poles = default_poles(certificate_for, relative_degree, x0)
-            warnings.warn(f"no poles given for {name}: using {np.round(barrier_poles, 4).tolist()}",
-                          DefaultPolesWarning, stacklevel=3)
+            if x0 is None and initial_box is None:
+                barrier_poles = (-pole_shape(relative_degree)).tolist()
+                chosen = f"{barrier_poles} (no initial state to check Corollary 2 at)"
+            else:
+                choice = choose_poles(certificate_for, relative_degree, None if initial_box is not None else x0,
+                                      box=initial_box, name=name)
+                barrier_poles, chosen = choice.poles.tolist(), str(choice)
+            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=3)
         certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=barrier_margin))
     return certificates
 
@@ -103,8 +105,9 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         An environment whose ``unwrapped`` has ``plant`` (a :class:`safe_envs.ControlAffinePlant`) and ``state``.
         Its action space must be a Box: the bounds enter the QP.
     poles : sequence of float, or list of them, optional
-        ECBF poles, one list per barrier; omitted, the filter picks :func:`default_poles` for the environment's
-        current state and says which. See :func:`build_barriers`.
+        ECBF poles, one list per barrier; omitted, the filter picks the slowest poles -s [1, 1.1, ...] that satisfy
+        Corollary 2 at the environment's current state (or over ``initial_box``) and says which
+        (:func:`wrappers.pole_choice.choose_poles`). See :func:`build_barriers`.
     barrier : None, callable or list, optional
         The barrier(s); default the environment's own constraint. See :func:`build_barriers`.
     margin : float or list of float
@@ -117,6 +120,13 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         CLF-QP, spins the motors up until the ECBF is infeasible; the output metric keeps that loop safe.
     on_corollary2_failure : {"warn", "raise", "ignore"}
         What to do when the state after ``reset`` fails Corollary 2 for the poles.
+    plant : ControlAffinePlant, optional
+        The model the ECBF rows are built from; default ``env.unwrapped.plant``, the environment's own. Give a
+        model with other parameters to study model error: the environment still evolves with its true parameters.
+        It must have the environment's state and input dimensions.
+    initial_box : (lows, highs), optional
+        With no poles given: choose them to satisfy Corollary 2 over this box of initial states [state units]
+        rather than at the current state only.
 
     Notes
     -----
@@ -141,10 +151,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         margin: float | Sequence[float] = 0.0,
         metric: str = "input",
         on_corollary2_failure: str = "warn",
+        plant: ControlAffinePlant | None = None,
+        initial_box=None,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
-            on_corollary2_failure=on_corollary2_failure,
+            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box,
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -157,8 +169,18 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
             raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
-        self.plant = base.plant
-        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float))
+        if plant is None:
+            plant = base.plant
+        elif not isinstance(plant, ControlAffinePlant):
+            raise ValueError(f"plant must be a ControlAffinePlant; got {type(plant).__name__}")
+        elif (plant.n_states, plant.n_inputs) != (base.plant.n_states, base.plant.n_inputs):
+            raise ValueError(
+                f"plant must have the environment's {base.plant.n_states} states and {base.plant.n_inputs} inputs; "
+                f"{plant.name!r} has {plant.n_states} states and {plant.n_inputs} inputs"
+            )
+        self.plant = plant
+        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float),
+                                           initial_box=initial_box)
         self.on_corollary2_failure = on_corollary2_failure
         if metric not in ("input", "output"):
             raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
@@ -184,6 +206,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         for certificate in self.certificates:
             certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
         return obs, info
+
+    def feasibility_report(self, lows, highs, n_samples: int = 1000, seed: int = 0) -> FeasibilityReport:
+        """Before a run: over sampled states of the box [lows, highs] inside the ECBF's safe set, how often this
+        filter's rows cannot be met within the action bounds (:func:`wrappers.pole_choice.feasibility_report`)."""
+        return feasibility_report(self.certificates, self._qp.u_min, self._qp.u_max, box=(lows, highs),
+                                  n_samples=n_samples, seed=seed)
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
         """The safe action for the environment's current state, and the diagnostics put in ``info``."""
