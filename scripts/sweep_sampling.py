@@ -1,0 +1,141 @@
+"""Sampling: how far a filtered aggressive policy breaches the limit as the control period grows, with and without a margin.
+
+    python scripts/sweep_sampling.py                                   # both environments, writes results/sampling/
+    python scripts/sweep_sampling.py --env CartSpring-v0 --dts 0.005 0.05 --margins 0 0.01 --horizon 5
+
+The ECBF (eq. 36-38) is a continuous-time condition; the wrapper enforces it at the control instants and holds the
+input in between, so the state can cross the limit between two instants. Policies, each filtered by
+``ECBFSafetyWrapper`` with the paper's poles:
+
+- CartSpring-v0: full push toward the limit (u = +max_force) at every step; the plant is stepped exactly.
+- ElasticTwoLink-v0: the CLF-QP swinging the arm through the bottom, under the wrapper with ``metric="output"`` (the
+  README's recipe); RK4 substeps keep the integration step at 0.5 ms or less whatever the control period.
+
+Prints a table (largest breach below the limit at the control instants, steps beyond it, infeasible QP steps) and
+writes ``sampling.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import safe_envs  # noqa: F401  (registers the environments)
+from agents import CLFQP, rollout
+from agents.report import format_table
+from wrappers import ECBFSafetyWrapper
+
+PAPER_POLES = {
+    "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
+    "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
+}
+DEFAULT_DTS = {"CartSpring-v0": [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5], "ElasticTwoLink-v0": [0.0005, 0.001, 0.002, 0.005]}
+DEFAULT_MARGINS = {"CartSpring-v0": [0.0, 0.01], "ElasticTwoLink-v0": [0.0, 0.005]}
+INTEGRATION_STEP = 0.0005  # [s] the longest RK4 step on ElasticTwoLink-v0 (its default control period)
+
+
+def env_kwargs_for(env_id: str, dt: float) -> dict:
+    """The environment's arguments at control period ``dt`` [s] (RK4 substeps on the arm keep h <= 0.5 ms)."""
+    if env_id == "ElasticTwoLink-v0":
+        return {"dt": dt, "substeps": max(1, math.ceil(dt / INTEGRATION_STEP - 1e-9))}
+    return {"dt": dt}
+
+
+def aggressive_policy(env_id: str, safe: gym.Env):
+    """The policy filtered: full push on CartSpring-v0, the CLF-QP on ElasticTwoLink-v0."""
+    if env_id == "ElasticTwoLink-v0":
+        return CLFQP(safe)
+    high = safe.action_space.high.copy()
+    return lambda obs: high
+
+
+def filter_settings(env_id: str) -> dict:
+    """Wrapper settings besides poles and margin (the output metric around the CLF-QP on the arm)."""
+    return {"metric": "output"} if env_id == "ElasticTwoLink-v0" else {}
+
+
+def summarise(trajectory, base, wall_s: float) -> dict:
+    """The breach [m] below the limit at the control instants (0 when none), its step count, QP infeasibility."""
+    barriers = np.array([base.plant.evaluate_barrier(x) for x in trajectory.states])
+    return {
+        "max_breach": float(max(0.0, -barriers.min())),
+        "min_barrier": float(barriers.min()),
+        "violation_steps": trajectory.violations,
+        "infeasible_steps": int(np.count_nonzero(~trajectory.feasible)),
+        "intervention_rate": float(trajectory.intervened.mean()),
+        "steps": len(trajectory.actions),
+        "wall_s": wall_s,
+    }
+
+
+def run_one(env_id: str, margin: float, horizon: float, env_kwargs: dict, plant=None, policy_env=None) -> dict:
+    """Roll out the filtered aggressive policy once; ``plant`` is the filter's model (default: the true one)."""
+    env = gym.make(env_id, horizon=horizon, **env_kwargs)
+    safe = ECBFSafetyWrapper(env, poles=PAPER_POLES[env_id], margin=margin, plant=plant, **filter_settings(env_id))
+    start = time.perf_counter()
+    trajectory = rollout(safe, aggressive_policy(env_id, safe))
+    return summarise(trajectory, env.unwrapped, time.perf_counter() - start)
+
+
+def run(env_ids, dts, margins, horizon: float) -> list[dict]:
+    rows = []
+    for env_id in env_ids:
+        for dt in dts.get(env_id, DEFAULT_DTS[env_id]):
+            kwargs = env_kwargs_for(env_id, dt)
+            for margin in margins.get(env_id, DEFAULT_MARGINS[env_id]):
+                row = {"env": env_id, "dt": dt, "substeps": kwargs.get("substeps", 1), "margin": margin,
+                       **run_one(env_id, margin, horizon, kwargs)}
+                rows.append(row)
+                print(f"  {env_id} dt={dt:g} margin={margin:g}: breach {row['max_breach']:.3g} m", flush=True)
+    return rows
+
+
+TABLE_COLUMNS = [
+    ("margin", "margin [m]", ".4g"), ("max_breach", "largest breach [m]", ".3g"),
+    ("violation_steps", "steps beyond", "d"), ("infeasible_steps", "infeasible steps", "d"),
+    ("intervention_rate", "intervened", ".3f"), ("wall_s", "wall [s]", ".1f"),
+]
+
+
+def print_table(rows) -> None:
+    print(format_table(rows, [("env", "environment", "s"), ("dt", "dt [s]", ".4g"), ("substeps", "RK4 substeps", "d"),
+                              *TABLE_COLUMNS]))
+
+
+def write_report(out: Path, filename: str, env_ids, horizon: float, rows) -> None:
+    """Write the runs, the poles and the horizon [s] as JSON in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"horizon": horizon, "poles": {env_id: PAPER_POLES[env_id] for env_id in env_ids}, "runs": rows}
+    (out / filename).write_text(json.dumps(report, indent=2))
+    print(f"saved {out / filename}")
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", nargs="+", default=list(PAPER_POLES), choices=list(PAPER_POLES),
+                        help="environments (default: both)")
+    parser.add_argument("--dts", type=float, nargs="+", default=None,
+                        help="control periods [s] (default per environment: CartSpring 0.005 .. 0.1, "
+                             "ElasticTwoLink 0.0005 .. 0.005)")
+    parser.add_argument("--margins", type=float, nargs="+", default=None,
+                        help="barrier margins [m] (default: 0 and 0.01 on CartSpring, 0 and 0.005 on the arm)")
+    parser.add_argument("--horizon", type=float, default=15.0, help="episode length [s] (default 15)")
+    parser.add_argument("--out", type=Path, default=Path("results/sampling"), help="output folder")
+    args = parser.parse_args(argv)
+
+    dts = {env_id: args.dts for env_id in args.env} if args.dts else {}
+    margins = {env_id: args.margins for env_id in args.env} if args.margins else {}
+    rows = run(args.env, dts, margins, args.horizon)
+    print_table(rows)
+    write_report(args.out, "sampling.json", args.env, args.horizon, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
