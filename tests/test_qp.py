@@ -413,3 +413,22 @@ def test_non_finite_target_raises():
     qp = SafetyQP(2, 1)
     with pytest.raises((ValueError, FloatingPointError), match=r"cost"):
         qp.solve(np.eye(2), [np.nan, 0.0], [[1.0, 2.0]], [1.0])
+
+
+@pytest.mark.parametrize("status_name", ["PIQP_MAX_ITER_REACHED", "PIQP_NUMERICS", "PIQP_SOLVED"])
+def test_solver_failure_falls_back_to_the_least_violating_vertex(monkeypatch, status_name):
+    """piqp reporting anything but solved (or 'solved' with a non-finite x): the bound vertex, or the clipped zero,
+    that violates the hard rows least; flagged infeasible with the status named; never the target passed through."""
+    import piqp
+
+    status = getattr(piqp, status_name)
+    monkeypatch.setattr(SafetyQP, "_run", lambda self, solver, flag, p, *rest: (status, np.full(p.shape[0], np.nan), 7))
+    qp = SafetyQP(2, 2, u_min=[-1.0, -2.0], u_max=[1.0, 2.0])
+    target = np.array([0.9, 1.9])
+    result = qp.solve(np.eye(2), target, [[-1.0, 0.0], [0.0, -1.0]], [0.5, -0.5])  # u1 <= -0.5, u2 <= 0.5
+    assert result.status == f"fallback: {status}" and not result.feasible
+    np.testing.assert_array_equal(result.u, [-1.0, -2.0])  # the one vertex that meets both rows
+    assert not np.array_equal(result.u, target) and np.all(np.isfinite(result.u))
+    np.testing.assert_array_equal(result.hard_slack, [0.0, 0.0])
+    conflicting = qp.solve(np.eye(2), target, [[1.0, 0.0], [-1.0, 0.0]], [0.5, 0.5])  # u1 >= 0.5 and u1 <= -0.5
+    assert conflicting.status.startswith("fallback: ") and conflicting.hard_slack.sum() == pytest.approx(1.0)
