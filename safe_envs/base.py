@@ -44,7 +44,7 @@ class PlantEnv(gym.Env):
         u = self._validated_action(action)  # raises before anything changes: a rejected action loses nothing
         reward = self._reward(u)
         next_state = self._advance(u)
-        if not np.all(np.isfinite(next_state)):
+        if not np.isfinite(next_state).all():
             raise FloatingPointError(f"the integration diverged from state {self.state} with input {u}")
         self.state = next_state
         self._step_count += 1

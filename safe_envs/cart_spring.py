@@ -12,7 +12,7 @@ from gymnasium import spaces
 from safe_envs import rendering
 from safe_envs.base import PlantEnv
 from safe_envs.plant import ControlAffinePlant
-from safe_envs.validation import validated_vector
+from safe_envs.validation import clipped_symmetric, validated_vector
 
 __all__ = ["CartSpringParams", "CartSpringEnv", "cart_spring_plant"]
 
@@ -135,9 +135,12 @@ class CartSpringEnv(PlantEnv):
     ```python
     gym.make("CartSpring-v0", masses=(1.0, 1.0, 1.0), stiffness=(1.0, 1.0), x3_max=3.15, x3_target=3.0,
              dt=0.005, horizon=30.0, max_force=5.0, action_cost=0.01, terminate_on_violation=False,
-             render_mode=None)
+             render_mode=None, n_carts=None)
     ```
     ``masses`` [kg] (its length sets the number of carts), ``stiffness`` [N/m] (a float applies to every spring),
+    ``n_carts`` the number of carts N when ``masses`` is not given (default 3): N carts of 1 kg joined by springs
+    of ``stiffness``, a barrier of relative degree 2 N on the last one (``ValueError`` if it disagrees with
+    ``masses``; ``x3_max`` and ``x3_target`` then refer to cart N),
     ``dt`` the control period [s], ``horizon`` the episode length [s], ``max_force`` the force bound [N].
     The default bound (5 N) is about three times the largest force of the paper's controllers (about 1.7 N).
     ``render_mode``: None, ``"human"`` (a pygame window, drawn every ``round(1 / (render_fps * dt))`` steps) or
@@ -151,7 +154,7 @@ class CartSpringEnv(PlantEnv):
 
     def __init__(
         self,
-        masses: tuple[float, ...] = (1.0, 1.0, 1.0),
+        masses: tuple[float, ...] | None = None,
         stiffness: float | tuple[float, ...] = 1.0,
         x3_max: float = 3.15,
         x3_target: float = 3.0,
@@ -161,8 +164,16 @@ class CartSpringEnv(PlantEnv):
         action_cost: float = 0.01,
         terminate_on_violation: bool = False,
         render_mode: str | None = None,
+        n_carts: int | None = None,
     ):
+        if n_carts is not None and (int(n_carts) != n_carts or n_carts < 1):
+            raise ValueError(f"n_carts must be a positive integer; got {n_carts!r}")
+        if masses is None:
+            masses = (1.0,) * (3 if n_carts is None else int(n_carts))
         masses = tuple(float(m) for m in np.atleast_1d(masses))
+        if n_carts is not None and len(masses) != n_carts:
+            raise ValueError(f"n_carts is {n_carts} but masses has {len(masses)} entries, one per cart; give one or "
+                             "make them agree")
         if np.ndim(stiffness) == 0:
             stiffness = (float(stiffness),) * (len(masses) - 1)
         self.params = CartSpringParams(
@@ -209,7 +220,7 @@ class CartSpringEnv(PlantEnv):
 
     def _validated_action(self, action) -> np.ndarray:
         u = validated_vector(action, self.plant.n_inputs, "action", allow_scalar=True)
-        return np.clip(u, -self.max_force, self.max_force)
+        return clipped_symmetric(u, self.max_force)
 
     def _reward(self, u: np.ndarray) -> float:
         x3_error = self.state[self.params.n_carts - 1] - self.params.x3_target

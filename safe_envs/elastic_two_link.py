@@ -11,7 +11,7 @@ from gymnasium import spaces
 from safe_envs import rendering
 from safe_envs.base import PlantEnv
 from safe_envs.plant import ControlAffinePlant
-from safe_envs.validation import validated_vector
+from safe_envs.validation import clipped_symmetric, validated_vector
 
 __all__ = ["ElasticTwoLinkEnv", "ElasticTwoLinkParams", "elastic_two_link_plant"]
 
@@ -275,7 +275,7 @@ class ElasticTwoLinkEnv(PlantEnv):
         return self.initial_state
 
     def _validated_action(self, action) -> np.ndarray:
-        return np.clip(validated_vector(action, 2, "action"), -self.max_torque, self.max_torque)
+        return clipped_symmetric(validated_vector(action, 2, "action"), self.max_torque)
 
     def _reward(self, tau: np.ndarray) -> float:
         error = self.state[:2] - np.asarray(self.params.theta_target)

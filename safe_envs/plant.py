@@ -112,11 +112,15 @@ class ControlAffinePlant:
         """The state after ``dt`` [s] with ``u`` held (zero-order hold), by ``substeps`` classical RK4 steps."""
         h = dt / substeps
         x = np.asarray(x, dtype=float)
+        # The compiled f + g u called directly, with u unpacked once: the same arithmetic as :meth:`dynamics`
+        # (bit for bit), without re-validating the held input four times per substep.
+        closed_loop = self._dynamics
+        inputs = tuple(np.asarray(u, dtype=float).reshape(self.n_inputs))
         for _ in range(substeps):
-            k1 = self.dynamics(x, u)
-            k2 = self.dynamics(x + 0.5 * h * k1, u)
-            k3 = self.dynamics(x + 0.5 * h * k2, u)
-            k4 = self.dynamics(x + h * k3, u)
+            k1 = np.array(closed_loop(*x, *inputs), dtype=float)
+            k2 = np.array(closed_loop(*(x + 0.5 * h * k1), *inputs), dtype=float)
+            k3 = np.array(closed_loop(*(x + 0.5 * h * k2), *inputs), dtype=float)
+            k4 = np.array(closed_loop(*(x + h * k3), *inputs), dtype=float)
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return x
 

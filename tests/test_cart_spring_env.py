@@ -137,3 +137,20 @@ def test_plant_is_revealed():
     assert plant.evaluate_barrier(x) == pytest.approx(1.5)
     assert [str(s) for s in plant.state_symbols] == ["x1", "x2", "x3", "v1", "v2", "v3"]
     assert safe_envs.ControlAffinePlant is type(plant)
+
+
+def test_n_carts_builds_a_longer_chain_of_relative_degree_two_n():
+    from wrappers.lie_derivatives import lie_derivatives
+
+    env = make(n_carts=5)
+    assert env.params.masses == (1.0,) * 5 and env.params.stiffness == (1.0,) * 4
+    assert env.plant.n_states == 10 and env.observation_space.shape == (10,)
+    assert lie_derivatives(env.plant, env.plant.barrier).relative_degree == 10
+
+
+def test_n_carts_must_agree_with_masses():
+    assert make(n_carts=2, masses=(1.0, 2.0)).params.n_carts == 2
+    with pytest.raises(ValueError, match="n_carts is 4 but masses has 3 entries"):
+        make(n_carts=4, masses=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="n_carts must be a positive integer"):
+        make(n_carts=0)

@@ -1,0 +1,89 @@
+"""PPO training wall time with the ECBF filter in the loop against without it, on the same budget.
+
+Both runs use :func:`agents.ppo.train_ppo` with train.py's settings for CartSpring-v0 (the filter's poles, the
+action repeat of 20 control periods, 20 s episodes) and the same seed; only ``filtered`` differs. A cProfile of
+the filtered environment's step (the agent's view: filter, action repeat, rescaling) says where the time goes.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from benchmarks.timing import cumulative_times, profile_top
+
+__all__ = ["FILTERED_STEP_PARTS", "ppo_cost", "profile_filtered_step"]
+
+ENV_ID = "CartSpring-v0"
+TARGET_RATIO = 1.15  # filtered training at most 15 % slower (issue 5)
+# (file name ending, function name) of the parts of one agent step, for the cumulative-time breakdown.
+FILTERED_STEP_PARTS = {
+    "agent step (ActionRepeat.step)": ("agents/ppo.py", "step"),
+    "ECBFSafetyWrapper.step": ("wrappers/safety_filter.py", "step"),
+    "ECBFSafetyWrapper.filter": ("wrappers/safety_filter.py", "filter"),
+    "ExponentialCBF.row (Lie derivatives + row)": ("wrappers/ecbf.py", "row"),
+    "LieDerivatives.__call__ (compiled chain)": ("wrappers/lie_derivatives.py", "__call__"),
+    "SafetyQP.solve (scaling, checks, piqp)": ("wrappers/qp.py", "solve"),
+    "SafetyQP._run (piqp update + solve)": ("wrappers/qp.py", "_run"),
+    "_polished (KKT refinement)": ("wrappers/qp.py", "_polished"),
+    "SafetyQP._relaxed (second QP)": ("wrappers/qp.py", "_relaxed"),
+    "PlantEnv.step (the plant)": ("safe_envs/base.py", "step"),
+}
+
+
+def _setup():
+    from train import SETUPS  # train.py's settings, so the benchmark trains what the project trains
+
+    return SETUPS[ENV_ID]
+
+
+def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = None) -> dict:
+    """Wall time [s] of PPO training unfiltered and filtered on ``timesteps`` agent steps, and their ratio.
+
+    ``ppo_kwargs`` (default none: train.py's PPO, which collects 2048 agent steps per update) is for tiny test
+    runs only.
+    """
+    from agents.ppo import train_ppo
+
+    setup = _setup()
+    # One tiny untimed run first: torch's and SB3's one-time set-up would otherwise land on the first timed run.
+    train_ppo(setup.env_id, filtered=False, timesteps=32, seed=seed,
+              ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, **setup.rl_options())
+    walls = {}
+    for filtered in (False, True):
+        start = time.perf_counter()
+        _, curve = train_ppo(setup.env_id, filtered=filtered, timesteps=timesteps, seed=seed, ppo_kwargs=ppo_kwargs,
+                             **setup.rl_options())
+        walls[filtered] = time.perf_counter() - start
+        if filtered:
+            intervention_rate = curve.intervention_rate
+    return {
+        "env": ENV_ID, "timesteps": timesteps, "control_steps": timesteps * setup.action_repeat,
+        "unfiltered_s": walls[False], "filtered_s": walls[True], "ratio": walls[True] / walls[False],
+        "target": TARGET_RATIO, "meets_target": bool(walls[True] / walls[False] <= TARGET_RATIO),
+        "intervention_rate": float(intervention_rate),
+    }
+
+
+def profile_filtered_step(agent_steps: int = 500, top: int = 12, seed: int = 0) -> dict:
+    """cProfile of ``agent_steps`` steps of the filtered training environment under random agent actions.
+
+    Returns the cumulative time and share of each of :data:`FILTERED_STEP_PARTS` and the ``top`` functions by own
+    time.
+    """
+    from agents.ppo import make_rl_env
+
+    env = make_rl_env(ENV_ID, filtered=True, **_setup().rl_options())
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(-1.0, 1.0, (agent_steps, *env.action_space.shape))
+
+    def steps():
+        env.reset(seed=seed)
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+
+    steps()  # warm-up outside the profile
+    return {"parts": cumulative_times(steps, FILTERED_STEP_PARTS), "top": profile_top(steps, top=top)}

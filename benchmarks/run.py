@@ -1,0 +1,230 @@
+"""Run the benchmark suite: print its tables and optionally write them as JSON.
+
+    python -m benchmarks                      # the full run (about half an hour on a 2-core machine)
+    python -m benchmarks --quick --out DIR    # a short version; DIR/benchmarks.json
+    python benchmarks/run.py --sections filter env
+
+Sections: ``filter`` (filter cost per step against cvxpy and piqp), ``env`` (environment step against Gymnasium's
+classic control), ``growth`` (barriers, relative degree, number of environments), ``ppo`` (training wall time with
+and without the filter) and ``stability`` (a long filtered run's time and memory). Every figure is a ratio to a
+baseline measured in the same process; times are medians and 99th percentiles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.report import format_table  # noqa: E402
+
+__all__ = ["FULL", "QUICK", "SECTIONS", "Sizes", "main", "run"]
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """How much each section measures."""
+
+    filter_samples: int  # (state, action) samples per environment and outcome
+    filter_rollout_steps: int  # steps per rollout that collects the states
+    env_samples: int  # timed steps per environment
+    barrier_counts: tuple
+    barrier_steps: int
+    n_carts: tuple
+    relative_degree_steps: int
+    n_envs: tuple
+    n_envs_env_steps: int  # environment steps per N (rounds = this / N, at least n_envs_min_rounds)
+    n_envs_min_rounds: int
+    ppo_timesteps: int
+    ppo_profile_agent_steps: int
+    stability_steps: int
+    ppo_kwargs: dict | None = None
+
+
+FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
+             5, 20000, 500, 1_000_000)
+QUICK = Sizes(100, 1000, 5000, (1, 2, 4, 8), 600, (1, 3, 5, 8), 1000, (1, 16, 256, 1024), 2048, 3, 4096, 100, 20000)
+SECTIONS = ("filter", "env", "growth", "ppo", "stability")
+
+
+def machine() -> dict:
+    """What the numbers were measured on."""
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as info:
+            cpu = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "platform": platform.platform(),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def _progress(section: str, started: float) -> None:
+    print(f"[benchmarks] {section} (after {time.perf_counter() - started:.0f} s)", file=sys.stderr, flush=True)
+
+
+def run(sizes: Sizes, sections=SECTIONS) -> dict:
+    """Every requested section, as a JSON-ready dict keyed by section."""
+    results = {"machine": machine(), "sizes": asdict(sizes)}
+    started = time.perf_counter()
+    if "filter" in sections:
+        _progress("filter", started)
+        from benchmarks.filter_cost import filter_cost
+
+        results["filter"] = filter_cost(n_samples=sizes.filter_samples, rollout_steps=sizes.filter_rollout_steps)
+    if "env" in sections:
+        _progress("env", started)
+        from benchmarks.env_step import env_step_cost, profile_env_step
+
+        results["env"] = env_step_cost(n_samples=sizes.env_samples)
+        results["env"]["profiles"] = {env_id: profile_env_step(env_id, n_steps=sizes.env_samples)
+                                      for env_id in ("CartSpring-v0", "ElasticTwoLink-v0")}
+    if "growth" in sections:
+        _progress("growth", started)
+        from benchmarks.growth import barrier_count_cost, n_envs_cost, relative_degree_cost
+
+        results["growth"] = {
+            "barriers": barrier_count_cost(sizes.barrier_counts, sizes.barrier_steps),
+            "relative_degree": relative_degree_cost(sizes.n_carts, sizes.relative_degree_steps),
+            "n_envs": n_envs_cost(sizes.n_envs, sizes.n_envs_env_steps, sizes.n_envs_min_rounds,
+                                  pool_steps=sizes.filter_rollout_steps),
+        }
+    if "ppo" in sections:
+        _progress("ppo", started)
+        from benchmarks.ppo_cost import ppo_cost, profile_filtered_step
+
+        results["ppo"] = ppo_cost(sizes.ppo_timesteps, ppo_kwargs=sizes.ppo_kwargs)
+        results["ppo"]["profile"] = profile_filtered_step(sizes.ppo_profile_agent_steps)
+    if "stability" in sections:
+        _progress("stability", started)
+        from benchmarks.stability import stability
+
+        results["stability"] = stability(sizes.stability_steps)
+    results["wall_s"] = time.perf_counter() - started
+    results["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    return results
+
+
+def _pair(value: dict) -> str:
+    """A {median, p99} ratio as 'median / p99'."""
+    return f"{value['median']:.2f} / {value['p99']:.2f}"
+
+
+def _profile_table(profile: dict, top: int = 10) -> str:
+    rows = [{**f, "per_call_us": 1e6 * f["tottime_s"] / max(f["calls"], 1)} for f in profile["functions"][:top]]
+    return format_table(rows, [("function", "function", "s"), ("calls", "calls", "d"),
+                               ("per_call_us", "own time/call [us]", ".2f"), ("share", "share", ".2f")])
+
+
+def tables(results: dict) -> str:
+    """The results as plain-text tables, one per section."""
+    out = []
+    if "filter" in results:
+        rows = [{**row, "vs_cvxpy": _pair(row["overhead_vs_cvxpy"]), "vs_piqp": _pair(row["overhead_vs_piqp"]),
+                 "vs_bare": _pair(row["overhead_vs_bare"])} for row in results["filter"]["rows"]]
+        out.append("Filter cost per step [us, median]; ratios median / p99\n" + format_table(rows, [
+            ("env", "env", "s"), ("outcome", "outcome", "s"), ("bare_median_us", "bare step", ".1f"),
+            ("overhead_median_us", "wrapper overhead", ".1f"), ("overhead_p99_us", "p99", ".0f"),
+            ("cvxpy_median_us", "cvxpy", ".1f"), ("piqp_median_us", "piqp floor", ".1f"),
+            ("vs_cvxpy", "overhead/cvxpy", "s"), ("vs_piqp", "overhead/piqp", "s"), ("vs_bare", "overhead/bare", "s"),
+        ]))
+    if "env" in results:
+        rows = [{**row, "ratio_text": _pair(row["ratio"]), "ok": "yes" if row["meets_target"] else "NO"}
+                for row in results["env"]["rows"]]
+        out.append("Environment step [us, median]; ratio median / p99; target <= 2x\n" + format_table(rows, [
+            ("env", "env", "s"), ("baseline", "baseline", "s"), ("stack", "stack", "s"),
+            ("env_median_us", "env", ".1f"), ("baseline_median_us", "baseline", ".1f"),
+            ("ratio_text", "ratio", "s"), ("ok", "meets", "s"),
+        ]))
+        for env_id, profile in results["env"]["profiles"].items():
+            out.append(f"{env_id} step profile (unwrapped, cProfile own time)\n" + _profile_table(profile))
+    if "growth" in results:
+        growth = results["growth"]
+        rows = [{**row, "vs_first": _pair(row["overhead_vs_first"]), "vs_bare": _pair(row["overhead_vs_bare"])}
+                for row in growth["barriers"]["rows"]]
+        out.append("Filter overhead against the number of barriers (CartSpring-v0)\n" + format_table(rows, [
+            ("barriers", "barriers", "d"), ("added", "added", "s"), ("overhead_median_us", "overhead [us]", ".1f"),
+            ("vs_first", "vs 1 barrier", "s"), ("vs_bare", "vs bare step", "s"), ("solved_share", "QP share", ".2f"),
+        ]))
+        rows = [{**row, "vs_first": _pair(row["overhead_vs_first"])} for row in growth["relative_degree"]["rows"]]
+        out.append("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy\n" + format_table(rows, [
+            ("relative_degree", "r", "d"), ("overhead_median_us", "overhead [us]", ".1f"),
+            ("vs_first", "vs r=2", "s"), ("place_gain_error", "K err place", ".1e"),
+            ("np_poly_gain_error", "K err np.poly", ".1e"), ("pole_error", "pole err", ".1e"),
+            ("pole_error_exact_gains", "pole err exact K", ".1e"), ("worst_ecbf_residual", "worst residual", ".1e"),
+            ("largest_b", "max |b|", ".2e"), ("infeasible_share", "infeasible", ".2f"),
+            ("min_barrier", "min B [m]", ".3f"),
+        ]))
+        columns = [("n_envs", "N", "d"), ("bare_per_env_us", "bare/env", ".1f"),
+                   ("wrapped_per_env_us", "wrapped/env", ".1f"), ("wrapped_text", "wrapped/bare", "s"),
+                   ("loop_filter_per_env_us", "filter loop/env", ".1f"), ("first_text", "loop vs N=1", "s")]
+        for name in growth["n_envs"]["batch_columns"]:
+            columns += [(f"{name}_per_env_us", f"{name}/env", ".2f"), (f"{name}_text", f"loop/{name}", "s")]
+        rows = [{**row, "wrapped_text": _pair(row["wrapped_vs_bare"]), "first_text": _pair(row["loop_filter_vs_first"]),
+                 **{f"{name}_text": _pair(row[f"loop_vs_{name}"]) for name in growth["n_envs"]["batch_columns"]}}
+                for row in growth["n_envs"]["rows"]]
+        out.append("Number of environments (CartSpring-v0), time per environment [us, median]\n"
+                   + format_table(rows, columns))
+    if "ppo" in results:
+        ppo = results["ppo"]
+        out.append("PPO training wall time (CartSpring-v0, train.py settings)\n" + format_table([ppo], [
+            ("timesteps", "agent steps", "d"), ("unfiltered_s", "unfiltered [s]", ".1f"),
+            ("filtered_s", "filtered [s]", ".1f"), ("ratio", "ratio", ".2f"), ("target", "target", ".2f"),
+            ("intervention_rate", "interventions", ".3f"),
+        ]))
+        out.append("Where the filtered training step spends its time (cProfile, cumulative)\n" + format_table(
+            ppo["profile"]["parts"]["parts"], [("part", "part", "s"), ("cumtime_s", "time [s]", ".3f"),
+                                               ("share", "share", ".2f")]))
+        out.append("... and its most expensive functions (own time)\n" + _profile_table(ppo["profile"]["top"]))
+    if "stability" in results:
+        s = results["stability"]
+        row = {**s, "first": s["first_tenth"]["median_us"], "last": s["last_tenth"]["median_us"],
+               "ratio_text": _pair(s["last_vs_first"]), "rss_mb": s["rss_growth_bytes"] / 2**20}
+        out.append("Long filtered run (CartSpring-v0, random policy)\n" + format_table([row], [
+            ("n_steps", "steps", "d"), ("first", "first tenth [us]", ".1f"), ("last", "last tenth [us]", ".1f"),
+            ("ratio_text", "last/first", "s"), ("rss_mb", "RSS growth [MiB]", ".2f"),
+            ("rss_growth_per_step_bytes", "RSS B/step", ".3f"), ("traced_steps", "traced steps", "d"),
+            ("traced_growth_per_step_bytes", "traced B/step", ".3f"),
+        ]))
+    return "\n\n".join(out)
+
+
+def _finite_or_null(value):
+    """``value`` with every NaN or infinity replaced by None, so that the file is strict JSON."""
+    if isinstance(value, dict):
+        return {key: _finite_or_null(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(item) for item in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="a short version of every section")
+    parser.add_argument("--out", type=Path, default=None, help="write DIR/benchmarks.json")
+    parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="sections to run")
+    args = parser.parse_args(argv)
+    results = run(QUICK if args.quick else FULL, args.sections)
+    results["command"] = " ".join(["python -m benchmarks", *(argv if argv is not None else sys.argv[1:])])
+    print(tables(results))
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "benchmarks.json"
+        path.write_text(json.dumps(_finite_or_null(results), indent=2, allow_nan=False))
+        print(f"\nwrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
