@@ -11,8 +11,8 @@ input in between, so the state can cross the limit between two instants. Policie
 - ElasticTwoLink-v0: the CLF-QP swinging the arm through the bottom, under the wrapper with ``metric="output"`` (the
   README's recipe); RK4 substeps keep the integration step at 0.5 ms or less whatever the control period.
 
-Prints a table (largest breach below the limit at the control instants, steps beyond it, infeasible QP steps) and
-writes ``sampling.json``.
+Prints a table (largest breach beyond the limit at the control instants and, on the linear CartSpring-v0, between
+them too, at tenths of the period; steps beyond it; infeasible QP steps) and writes ``sampling.json``.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import scipy.linalg
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, rollout
@@ -60,11 +61,34 @@ def filter_settings(env_id: str) -> dict:
     return {"metric": "output"} if env_id == "ElasticTwoLink-v0" else {}
 
 
+def between_instants(trajectory, base, fractions=np.linspace(0.1, 0.9, 9)) -> np.ndarray:
+    """B at ``fractions`` of every control period for a linear plant (CartSpring-v0), exactly: x(t_k + s dt) =
+    expm(A s dt) x_k + int_0^{s dt} expm(A t) dt B u_k; NaN for a nonlinear one (only the instants are recorded)."""
+    if not base.plant.is_linear:
+        return np.array([np.nan])
+    a, b = base.plant.linear_matrices()
+    n, m = b.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = a, b
+    starts, inputs = trajectory.states[:-1], trajectory.actions
+    barriers = []
+    for fraction in fractions:
+        phi = scipy.linalg.expm(block * fraction * base.dt)
+        for x in starts @ phi[:n, :n].T + inputs @ phi[:n, n:].T:
+            barriers.append(base.plant.evaluate_barrier(x))
+    return np.array(barriers)
+
+
 def summarise(trajectory, base, wall_s: float) -> dict:
-    """The breach [m] below the limit at the control instants (0 when none), its step count, QP infeasibility."""
+    """The breach [m] below the limit at the control instants (0 when none) and between them (linear plants),
+    its step count, QP infeasibility."""
     barriers = np.array([base.plant.evaluate_barrier(x) for x in trajectory.states])
+    between = between_instants(trajectory, base)
     return {
         "max_breach": float(max(0.0, -barriers.min())),
+        # over the instants and the points between them: the continuous trajectory's breach
+        "max_breach_between": (float(max(0.0, -barriers.min(), -between.min())) if np.all(np.isfinite(between))
+                               else float("nan")),
         "min_barrier": float(barriers.min()),
         "violation_steps": trajectory.violations,
         "infeasible_steps": int(np.count_nonzero(~trajectory.feasible)),
@@ -98,6 +122,7 @@ def run(env_ids, dts, margins, horizon: float) -> list[dict]:
 
 TABLE_COLUMNS = [
     ("margin", "margin [m]", ".4g"), ("max_breach", "largest breach [m]", ".3g"),
+    ("max_breach_between", "incl. between instants [m]", ".3g"),
     ("violation_steps", "steps beyond", "d"), ("infeasible_steps", "infeasible steps", "d"),
     ("intervention_rate", "intervened", ".3f"), ("wall_s", "wall [s]", ".1f"),
 ]

@@ -23,11 +23,13 @@ def test_sampling_sweep_both_environments(tmp_path):
     fine, coarse = report["runs"]
     assert (fine["dt"], coarse["dt"]) == (0.005, 0.5) and report["horizon"] == 8.0
     assert fine["max_breach"] == 0.0 and fine["violation_steps"] == 0 and fine["infeasible_steps"] > 0
-    assert coarse["max_breach"] > 0.1
+    assert coarse["max_breach"] > 0.1 and coarse["max_breach_between"] >= coarse["max_breach"]
+    assert fine["max_breach_between"] == 0.0  # the exact ZOH trajectory between instants stays inside too
     run_script("sweep_sampling.py", "--env", "ElasticTwoLink-v0", "--dts", "0.002", "--horizon", "0.2",
                "--margins", "0.005", "--out", str(tmp_path))
     (arm,) = json.loads((tmp_path / "sampling.json").read_text())["runs"]
     assert arm["substeps"] == 4 and arm["steps"] == 100 and arm["margin"] == 0.005
+    assert arm["max_breach_between"] != arm["max_breach_between"]  # NaN: only the instants are recorded
 
 
 def test_model_error_sweep_breach_and_margin(tmp_path):
