@@ -10,10 +10,22 @@ from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_de
 from wrappers.qp import QPResult, SafetyQP
 from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
 from wrappers.safety_filter import DefaultPolesWarning, ECBFSafetyWrapper, build_barriers
+from wrappers.vector_filter import (
+    BatchFilterReport,
+    BatchProjection,
+    BatchSafetyFilter,
+    ECBFSafetyVectorWrapper,
+    project_onto_halfspace_box,
+)
 
 __all__ = [
+    "BatchFilterReport",
+    "BatchProjection",
+    "BatchSafetyFilter",
     "Corollary2Warning",
     "DefaultPolesWarning",
+    "ECBFSafetyVecEnv",
+    "ECBFSafetyVectorWrapper",
     "ECBFSafetyWrapper",
     "ExponentialCBF",
     "FeasibilityReport",
@@ -28,4 +40,14 @@ __all__ = [
     "choose_poles",
     "feasibility_report",
     "lie_derivatives",
+    "project_onto_halfspace_box",
 ]
+
+
+def __getattr__(name: str):
+    # The stable-baselines3 vector wrapper imports stable-baselines3 (and torch) on first use only.
+    if name == "ECBFSafetyVecEnv":
+        from wrappers import vector_filter
+
+        return vector_filter.ECBFSafetyVecEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

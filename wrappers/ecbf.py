@@ -22,7 +22,7 @@ import numpy as np
 from safe_envs.plant import ControlAffinePlant
 from wrappers.lie_derivatives import LieDerivatives, lie_derivatives
 
-__all__ = ["Corollary2Warning", "ExponentialCBF", "chain_of_integrators", "validated_poles"]
+__all__ = ["BarrierRows", "Corollary2Warning", "ExponentialCBF", "chain_of_integrators", "validated_poles"]
 
 
 class Corollary2Warning(UserWarning):
@@ -68,6 +68,15 @@ class BarrierRow:
     a: np.ndarray  # L_g L_f^{r_b-1} B(x), shape (m,)
     b: float  # -L_f^{r_b} B(x) - K_b eta_b(x)
     eta: np.ndarray  # eta_b(x), shape (r_b,)
+
+
+@dataclass(frozen=True)
+class BarrierRows:
+    """The ECBF inequality at N states, ``a[k] @ u_k >= b[k]`` for state k (eq. 38 with eq. 32, batched)."""
+
+    a: np.ndarray  # L_g L_f^{r_b-1} B(x_k), shape (N, m)
+    b: np.ndarray  # -L_f^{r_b} B(x_k) - K_b eta_b(x_k), shape (N,)
+    eta: np.ndarray  # eta_b(x_k), shape (N, r_b)
 
 
 class ExponentialCBF:
@@ -132,6 +141,16 @@ class ExponentialCBF:
         """The ECBF condition at state ``x`` as ``a @ u >= b`` (eq. 38 with eq. 32)."""
         eta, lie_f_r, lie_g_lie_f = self.lie(x)
         return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ self._tightened(eta)), eta=eta)
+
+    def rows(self, states: np.ndarray) -> BarrierRows:
+        """The ECBF condition at each of N states (rows of ``states``, shape (N, n)); row k equals ``row(states[k])``.
+
+        One call of the compiled Lie derivatives for the whole batch (see :meth:`LieDerivatives.evaluate_batch`).
+        """
+        eta, lie_f_r, lie_g_lie_f = self.lie.evaluate_batch(states)
+        tightened = eta.copy()
+        tightened[:, 0] -= self.margin
+        return BarrierRows(a=lie_g_lie_f, b=-lie_f_r - tightened @ self.gains, eta=eta)
 
     def outputs(self, x: np.ndarray) -> np.ndarray:
         """The outputs y_0 .. y_{r_b-1} of eq. (39) at ``x`` (of the tightened barrier); Corollary 2 asks them all

@@ -67,6 +67,55 @@ class LieDerivatives:
         eta = np.array(values[:r], dtype=float)
         return eta, float(values[r]), np.array(values[r + 1 :], dtype=float).reshape(self._n_inputs)
 
+    def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Evaluate the chain at N states in one call of the compiled function.
+
+        Parameters
+        ----------
+        states : ndarray, shape (N, n)
+            One state per row.
+
+        Returns
+        -------
+        eta : ndarray, shape (N, r)
+            [h, L_f h, ..., L_f^{r-1} h] at each state (paper eqs. 6 and 21).
+        lie_f_r : ndarray, shape (N,)
+            L_f^r h.
+        lie_g_lie_f_r1 : ndarray, shape (N, m)
+            L_g L_f^{r-1} h.
+
+        Notes
+        -----
+        The function lambdify compiled is fed whole columns: numpy broadcasts it over the batch, except that
+        entries constant in x come back as scalars (they are broadcast here). An expression whose numpy translation
+        does not broadcast (an entry of the wrong shape, or an error) is evaluated state by state instead, with the
+        same numbers as :meth:`__call__`. So are batches of fewer than 16 states: each array operation costs about
+        a microsecond whatever its length, against tens of nanoseconds on scalars, and the elastic arm's chain has
+        hundreds of them.
+        """
+        states = np.asarray(states, dtype=float)
+        if states.ndim != 2:
+            raise ValueError(f"states must have shape (N, n), one state per row; got shape {states.shape}")
+        n_batch = states.shape[0]
+        broadcasts = False
+        if n_batch >= _SMALLEST_BROADCAST_BATCH:
+            try:
+                with np.errstate(all="ignore"):  # as for one state: non-finite values are the caller's to check
+                    values = self._evaluate(*states.T)
+                columns = [np.asarray(value, dtype=float) for value in values]
+                broadcasts = all(column.shape in ((), (n_batch,)) for column in columns)
+            except (TypeError, ValueError):
+                pass
+        if broadcasts:
+            table = np.stack([np.broadcast_to(column, (n_batch,)) for column in columns], axis=1)
+        else:
+            table = np.array([np.asarray(self._evaluate(*x), dtype=float).reshape(-1) for x in states])
+            table = table.reshape(n_batch, self.relative_degree + 1 + self._n_inputs)
+        r = self.relative_degree
+        return table[:, :r].copy(), table[:, r].copy(), table[:, r + 1 :].copy()
+
+
+_SMALLEST_BROADCAST_BATCH = 16  # below this many states, evaluating one by one is faster (see evaluate_batch)
 
 # Each (plant, expression) pair is derived once: the wrapper and the controllers on the same plant share it.
 _CACHE: "weakref.WeakKeyDictionary[ControlAffinePlant, dict]" = weakref.WeakKeyDictionary()

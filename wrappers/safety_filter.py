@@ -96,6 +96,36 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
     return certificates
 
 
+def _model_plant(plant, env_plant) -> ControlAffinePlant:
+    """The model the ECBF rows are built from: ``plant`` when given (checked against the environment's state and
+    input dimensions), else the environment's own ``env_plant``. Shared with :mod:`wrappers.vector_filter`."""
+    if plant is None:
+        return env_plant
+    if not isinstance(plant, ControlAffinePlant):
+        raise ValueError(f"plant must be a ControlAffinePlant; got {type(plant).__name__}")
+    if (plant.n_states, plant.n_inputs) != (env_plant.n_states, env_plant.n_inputs):
+        raise ValueError(
+            f"plant must have the environment's {env_plant.n_states} states and {env_plant.n_inputs} inputs; "
+            f"{plant.name!r} has {plant.n_states} states and {plant.n_inputs} inputs"
+        )
+    return plant
+
+
+def _output_chains(plant, metric: str):
+    """The Lie-derivative chains of the tracking outputs for ``metric="output"`` (their L_g L_f^{r-1} rows make the
+    decoupling matrix A(x), eq. 4); None for ``"input"``. Shared with :mod:`wrappers.vector_filter`."""
+    if metric not in ("input", "output"):
+        raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
+    if metric == "input":
+        return None
+    if plant.output is None or len(plant.output) != plant.n_inputs:
+        raise ValueError(
+            "metric='output' needs a tracking output with one entry per input (a square decoupling matrix); "
+            f"plant {plant.name!r} has {0 if plant.output is None else len(plant.output)}"
+        )
+    return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
+
+
 class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action through the exponential CBF quadratic program, solved with piqp.
 
@@ -169,31 +199,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
             raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
-        if plant is None:
-            plant = base.plant
-        elif not isinstance(plant, ControlAffinePlant):
-            raise ValueError(f"plant must be a ControlAffinePlant; got {type(plant).__name__}")
-        elif (plant.n_states, plant.n_inputs) != (base.plant.n_states, base.plant.n_inputs):
-            raise ValueError(
-                f"plant must have the environment's {base.plant.n_states} states and {base.plant.n_inputs} inputs; "
-                f"{plant.name!r} has {plant.n_states} states and {plant.n_inputs} inputs"
-            )
-        self.plant = plant
+        self.plant = _model_plant(plant, base.plant)
         self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float),
                                            initial_box=initial_box)
         self.on_corollary2_failure = on_corollary2_failure
-        if metric not in ("input", "output"):
-            raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
         self.metric = metric
-        self._output_chains = None
-        if metric == "output":
-            if self.plant.output is None or len(self.plant.output) != self.plant.n_inputs:
-                raise ValueError(
-                    "metric='output' needs a tracking output with one entry per input (a square decoupling matrix); "
-                    f"plant {self.plant.name!r} has {0 if self.plant.output is None else len(self.plant.output)}"
-                )
-            self._output_chains = [lie_derivatives(self.plant, y, name=f"output {j}")
-                                   for j, y in enumerate(self.plant.output)]
+        self._output_chains = _output_chains(self.plant, metric)
         low = np.asarray(env.action_space.low, dtype=float)
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
