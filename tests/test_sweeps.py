@@ -33,12 +33,13 @@ def test_sampling_sweep_both_environments(tmp_path):
 
 
 def test_model_error_sweep_breach_and_margin(tmp_path):
-    """Carts 20 % lighter in the model than in the plant: the limit is breached by about 0.15 m; a 0.2 m margin holds."""
+    """Carts 20 % lighter in the model than in the plant: the limit is breached by 0.15 m; the
+    recommended 0.15 m margin (zero violations over the +-20 % sweep) holds."""
     run_script("sweep_model_error.py", "--env", "CartSpring-v0", "--parameters", "masses", "--scales", "0.8", "1.0",
-               "--margins", "0", "0.2", "--out", str(tmp_path))
+               "--margins", "0", "0.15", "--out", str(tmp_path))
     runs = json.loads((tmp_path / "model_error.json").read_text())["runs"]
     assert [(r["parameter"], r["scale"], r["margin"]) for r in runs] == [
-        ("none (exact)", 1.0, 0.0), ("none (exact)", 1.0, 0.2), ("masses", 0.8, 0.0), ("masses", 0.8, 0.2)]
+        ("none (exact)", 1.0, 0.0), ("none (exact)", 1.0, 0.15), ("masses", 0.8, 0.0), ("masses", 0.8, 0.15)]
     exact, _, wrong, wrong_with_margin = runs
     assert exact["violation_steps"] == 0 and wrong_with_margin["violation_steps"] == 0
     assert 0.1 < wrong["max_breach"] < 0.2
