@@ -212,16 +212,16 @@ def looped_filter(wrappers) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     return filter_batch
 
 
-def batch_filter_cost(filter_batch: Callable[[np.ndarray, np.ndarray], np.ndarray], states: np.ndarray,
-                      actions: np.ndarray, n_rounds: int) -> dict:
-    """:func:`summary` of the wall time [s] of ``filter_batch(states, actions)`` over ``n_rounds`` calls.
+def batch_filter_cost(filter_batch: Callable[[np.ndarray, np.ndarray], np.ndarray], batches) -> dict:
+    """:func:`summary` of the wall time [s] of ``filter_batch(states, actions)``, one call per batch.
 
     ``filter_batch`` takes states (N, n) and nominal actions (N, m) and returns the safe actions (N, m): the hook
-    for a batched filter, timed the same way as :func:`looped_filter`.
+    for a batched filter, timed the same way as :func:`looped_filter`. ``batches`` is a sequence of
+    (states, actions) pairs.
     """
-    filter_batch(states, actions)  # warm-up: first calls compile and set up solvers
+    filter_batch(*batches[0])  # warm-up: first calls compile and set up solvers
     times = []
-    for _ in range(n_rounds):
+    for states, actions in batches:
         start = time.perf_counter()
         filter_batch(states, actions)
         times.append(time.perf_counter() - start)
@@ -240,18 +240,27 @@ def vector_filter_factory():
         batch = BatchSafetyFilter(prototype.plant, prototype.action_space, poles=scaled_poles(6))
         return lambda states, actions: batch.filter(states, actions)[0]
 
+    # The vector filter is written alongside this suite: a version that does not fit this call is left out (the
+    # column is then missing) rather than failing every benchmark.
+    prototype = gym.make("CartSpring-v0").unwrapped
+    try:
+        factory(prototype)(np.zeros((1, prototype.plant.n_states)), np.zeros((1, prototype.plant.n_inputs)))
+    except (AttributeError, TypeError, ValueError):
+        return None
     return factory
 
 
 def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, min_rounds: int = 5,
-                batch_factories: dict | None = None, pool_steps: int = 2000, seed: int = 0) -> dict:
+                batch_factories: dict | None = None, pool_steps: int = 2000, pool_size: int = 64,
+                seed: int = 0) -> dict:
     """Cost per environment of N CartSpring-v0 copies, filtered one by one, as N grows.
 
     The copies are shallow copies of one unwrapped environment: each has its own state, clock and wrapper (with
     its own QP), and they share the compiled plant, as a vector environment's copies would. Every round starts each
     copy at a state, with a nominal force, where the filter solves a QP (cycled from the ``active`` states of
-    :func:`benchmarks.filter_cost.states_by_outcome`), so that the work per environment is the same for every N and
-    only the scaling differs. Each N runs ``max(min_rounds, env_steps // N)`` rounds.
+    :func:`benchmarks.filter_cost.states_by_outcome`); round j gives copy k the pool entry (j N + k) mod P of a pool
+    of P = ``pool_size`` states, so that every N sees the same mix of states and only the scaling differs. Each N
+    runs ``max(min_rounds, env_steps // N)`` rounds.
 
     Per N: the time per environment [us] of one round of N filtered steps and of N bare steps (median and p99 over
     rounds), their ratio, the loop of single filters alone (:func:`looped_filter`) and, for each entry of
@@ -266,19 +275,23 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
     pool_states, pool_actions = states_by_outcome(
         ECBFSafetyWrapper(copy.copy(prototype), poles=poles, on_corollary2_failure="ignore"), pool_steps, seed
     )["active"]
+    spread = np.linspace(0, len(pool_states) - 1, min(pool_size, len(pool_states))).astype(int)  # along the rollouts
+    pool_states, pool_actions = pool_states[spread], pool_actions[spread]
     rows = []
     for n_envs in n_envs_list:
         rounds = max(min_rounds, env_steps // n_envs)
         bare_envs = [copy.copy(prototype) for _ in range(n_envs)]
         wrappers = [ECBFSafetyWrapper(copy.copy(prototype), poles=poles, on_corollary2_failure="ignore")
                     for _ in range(n_envs)]
-        take = np.resize(np.arange(len(pool_states)), n_envs)
-        states, actions = pool_states[take], pool_actions[take]
+        batches = []
+        for j in range(rounds):
+            take = (j * n_envs + np.arange(n_envs)) % len(pool_states)
+            batches.append((pool_states[take], pool_actions[take]))
         for k in range(n_envs):
             wrappers[k].reset(seed=seed)
             bare_envs[k].reset(seed=seed)
         stepped = {"wrapped": [], "bare": []}
-        for _ in range(rounds):
+        for states, actions in batches:
             for name, envs in (("wrapped", wrappers), ("bare", bare_envs)):
                 for k, env in enumerate(envs):
                     env.unwrapped.state = states[k].copy()
@@ -287,7 +300,7 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
                     env.step(actions[k])
                 stepped[name].append((time.perf_counter() - start) / n_envs)
         stats = {name: summary(samples) for name, samples in stepped.items()}
-        loop = batch_filter_cost(looped_filter(wrappers), states, actions, rounds)
+        loop = batch_filter_cost(looped_filter(wrappers), batches)
         row = {
             "n_envs": n_envs, "rounds": rounds,
             "wrapped_per_env_us": stats["wrapped"]["median_us"], "bare_per_env_us": stats["bare"]["median_us"],
@@ -296,7 +309,7 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
             "_loop": loop,
         }
         for name, make_filter in batch_factories.items():
-            batch = batch_filter_cost(make_filter(prototype), states, actions, rounds)
+            batch = batch_filter_cost(make_filter(prototype), batches)
             row[f"{name}_per_env_us"] = batch["median_us"] / n_envs
             row[f"loop_vs_{name}"] = ratio(loop, batch)
         rows.append(row)

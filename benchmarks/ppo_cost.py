@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from benchmarks.timing import cumulative_times, profile_top
+from benchmarks.timing import StepTimer, cumulative_times, interleaved_samples, profile_top, ratio, summary
 
 __all__ = ["FILTERED_STEP_PARTS", "ppo_cost", "profile_filtered_step"]
 
@@ -38,14 +38,23 @@ def _setup():
     return SETUPS[ENV_ID]
 
 
-def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = None) -> dict:
+def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = None, torch_threads: int | None = 1,
+             env_agent_steps: int = 500) -> dict:
     """Wall time [s] of PPO training unfiltered and filtered on ``timesteps`` agent steps, and their ratio.
 
     ``ppo_kwargs`` (default none: train.py's PPO, which collects 2048 agent steps per update) is for tiny test
-    runs only.
+    runs only. ``torch_threads`` (default 1) is set with ``torch.set_num_threads`` for the whole section: on a
+    small shared machine torch's default of one thread per core spends the PPO update waiting for cores other
+    processes hold, which swamps the filter's share (None keeps torch's default). Also reported: the environment
+    alone, filtered over unfiltered, per agent step (``env_agent_steps`` random agent actions, interleaved), the
+    part of training the filter can change.
     """
+    import torch
+
     from agents.ppo import train_ppo
 
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
     setup = _setup()
     # One tiny untimed run first: torch's and SB3's one-time set-up would otherwise land on the first timed run.
     train_ppo(setup.env_id, filtered=False, timesteps=32, seed=seed,
@@ -58,12 +67,29 @@ def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = No
         walls[filtered] = time.perf_counter() - start
         if filtered:
             intervention_rate = curve.intervention_rate
+    env_step = _agent_step_cost(env_agent_steps, seed)
     return {
         "env": ENV_ID, "timesteps": timesteps, "control_steps": timesteps * setup.action_repeat,
+        "torch_threads": torch.get_num_threads(), **env_step,
         "unfiltered_s": walls[False], "filtered_s": walls[True], "ratio": walls[True] / walls[False],
         "target": TARGET_RATIO, "meets_target": bool(walls[True] / walls[False] <= TARGET_RATIO),
         "intervention_rate": float(intervention_rate),
     }
+
+
+def _agent_step_cost(agent_steps: int, seed: int) -> dict:
+    """Per agent step of the training environment [us], filtered and unfiltered, interleaved; and the ratio."""
+    from agents.ppo import make_rl_env
+
+    timers = {}
+    for filtered in (False, True):
+        env = make_rl_env(ENV_ID, filtered=filtered, **_setup().rl_options())
+        env.action_space.seed(seed)
+        timers[filtered] = StepTimer(env, [env.action_space.sample() for _ in range(agent_steps)], seed=seed)
+    samples = interleaved_samples(timers, agent_steps, block=20)
+    unfiltered, filtered = summary(samples[False]), summary(samples[True])
+    return {"agent_step_unfiltered_us": unfiltered["median_us"], "agent_step_filtered_us": filtered["median_us"],
+            "agent_step_ratio": ratio(filtered, unfiltered)}
 
 
 def profile_filtered_step(agent_steps: int = 500, top: int = 12, seed: int = 0) -> dict:

@@ -102,7 +102,8 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         _progress("ppo", started)
         from benchmarks.ppo_cost import ppo_cost, profile_filtered_step
 
-        results["ppo"] = ppo_cost(sizes.ppo_timesteps, ppo_kwargs=sizes.ppo_kwargs)
+        results["ppo"] = ppo_cost(sizes.ppo_timesteps, ppo_kwargs=sizes.ppo_kwargs,
+                                  env_agent_steps=sizes.ppo_profile_agent_steps)
         results["ppo"]["profile"] = profile_filtered_step(sizes.ppo_profile_agent_steps)
     if "stability" in sections:
         _progress("stability", started)
@@ -176,10 +177,13 @@ def tables(results: dict) -> str:
                    + format_table(rows, columns))
     if "ppo" in results:
         ppo = results["ppo"]
-        out.append("PPO training wall time (CartSpring-v0, train.py settings)\n" + format_table([ppo], [
+        ppo_row = {**ppo, "agent_ratio": _pair(ppo["agent_step_ratio"])}
+        out.append("PPO training wall time (CartSpring-v0, train.py settings)\n" + format_table([ppo_row], [
             ("timesteps", "agent steps", "d"), ("unfiltered_s", "unfiltered [s]", ".1f"),
             ("filtered_s", "filtered [s]", ".1f"), ("ratio", "ratio", ".2f"), ("target", "target", ".2f"),
-            ("intervention_rate", "interventions", ".3f"),
+            ("intervention_rate", "interventions", ".3f"), ("torch_threads", "torch threads", "d"),
+            ("agent_step_unfiltered_us", "env/agent step [us]", ".0f"),
+            ("agent_step_filtered_us", "filtered env/agent step [us]", ".0f"), ("agent_ratio", "env ratio", "s"),
         ]))
         out.append("Where the filtered training step spends its time (cProfile, cumulative)\n" + format_table(
             ppo["profile"]["parts"]["parts"], [("part", "part", "s"), ("cumtime_s", "time [s]", ".3f"),

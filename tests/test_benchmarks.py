@@ -115,5 +115,5 @@ def test_batch_hook_times_any_filter_a_batch_callable():
         wrapper.reset(seed=0)
     states, actions = np.zeros((2, 6)), np.full((2, 1), 1.0)
     np.testing.assert_array_equal(looped_filter(wrappers)(states, actions), actions)  # safe at rest: unchanged
-    summary = batch_filter_cost(lambda s, a: a, states, actions, n_rounds=3)
+    summary = batch_filter_cost(lambda s, a: a, [(states, actions)] * 3)
     assert summary["n"] == 3 and positive_finite(summary["median_us"])
