@@ -1,4 +1,5 @@
-"""Choosing ECBF poles (the paper's open "pole choice", Sec. III-C) and checking them against the action bounds.
+"""Choosing ECBF poles and checking them against the action bounds (the paper's Sec. IV-C: the poles depend on the
+initial conditions through Corollary 2, and with bounded initial conditions they can be chosen from the bounds).
 
 Two questions before a run:
 
