@@ -171,6 +171,14 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     >>> safe = ECBFSafetyWrapper(env, poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8])
     >>> obs, info = safe.reset(seed=0)
     >>> obs, reward, terminated, truncated, info = safe.step(np.array([5.0]))
+
+    Before a run: how often the rows cannot be met within the 5 N bound over a box of states (21 % here), and a
+    filter built from a wrong model (carts 20 % lighter) while the environment keeps its own:
+
+    >>> print(safe.feasibility_report([-0.5] * 3 + [-0.3] * 3, [2.5, 2.8, 3.0] + [0.3] * 3))
+    >>> from safe_envs import CartSpringParams, cart_spring_plant
+    >>> model = cart_spring_plant(CartSpringParams(masses=(0.8, 0.8, 0.8)))
+    >>> robust = ECBFSafetyWrapper(env, poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8], plant=model, margin=0.15)
     """
 
     def __init__(
