@@ -3,8 +3,10 @@
     python train.py                                   # CartSpring-v0, all six methods, seed 0
     python train.py --seed 0 1 2 --timesteps 100000   # more seeds, a larger PPO budget
     python train.py --env ElasticTwoLink-v0 --methods clf_qp ecbf_clf_qp ppo ppo+ecbf
+    python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
 
-Methods: clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf (see agents/comparison.py). Writes
+Methods: clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf (see agents/comparison.py); the grid of
+jobs behind them is agents/grid.py. Writes
 DIR/report.json (report["methods"][name][metric]), prints the same as a table, and saves DIR/learning_curves.png
 and DIR/evaluation.png.
 """
@@ -12,48 +14,14 @@ and DIR/evaluation.png.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
-import time
 from pathlib import Path
 
-import numpy as np
-
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.comparison import (
-    CONTROLLERS,
-    METHODS,
-    EnvSetup,
-    FilterSettings,
-    HeldPolicy,
-    evaluate,
-    run_controller,
-    summarise_runs,
-)
+from agents.comparison import METHODS, SETUPS, FilterSettings, summarise_runs
+from agents.grid import PPOSettings, plan_jobs, run_grid
 from agents.report import format_table
-from agents.rollout import rollout
-
-CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
-# The elastic arm (README, "What we noticed"): around the CLF-QP the paper's poles with the output metric and the
-# 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster and two
-# motor-speed barriers |dtheta_m| <= 30 rad/s.
-ARM_CONTROLLER_FILTER = FilterSettings(poles=[-5.0, -5.5, -6.0, -10.0], margin=0.005, metric="output")
-ARM_LEARNING_FILTER = FilterSettings(
-    barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
-    poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]],
-    margin=[0.005, 0.0, 0.0],
-)
-
-# Per environment: the filters, the agent's action repeat and the episode length used for the comparison.
-SETUPS = {
-    # The agent acts every 0.1 s (20 control periods of 5 ms); 20 s episodes.
-    "CartSpring-v0": EnvSetup("CartSpring-v0", CART_SPRING_FILTER, CART_SPRING_FILTER, action_repeat=20,
-                              env_kwargs={"horizon": 20.0}),
-    # The agent acts every 20 ms (40 control periods of 0.5 ms); 6 s episodes.
-    "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
-                                  env_kwargs={"horizon": 6.0}),
-}
 
 COLUMNS = [
     ("method", "method", "s"), ("return_mean", "return", ".2f"), ("return_std", "± std", ".2f"),
@@ -65,7 +33,8 @@ COLUMNS = [
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", choices=sorted(SETUPS), default="CartSpring-v0", help="environment id")
+    parser.add_argument("--env", nargs="+", choices=sorted(SETUPS), default=["CartSpring-v0"],
+                        help="environment id(s); with several, each writes DIR/<id>/ (default CartSpring-v0)")
     parser.add_argument("--timesteps", type=int, default=50_000, help="agent steps per PPO run (default 50000)")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="one or more seeds (default 0)")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run")
@@ -81,59 +50,44 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
+    parser.add_argument("--backend", choices=["local", "ray"], default="local",
+                        help="run the grid's jobs in this process (default) or as Ray tasks (the ray extra)")
+    parser.add_argument("--ray-address", default=None,
+                        help="with --backend ray: the cluster to join (e.g. auto or ray://head:10001); "
+                             "default a local Ray")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="with --backend ray and no address: local worker processes (default: all cores)")
     args = parser.parse_args(argv)
     if args.timesteps < 1:
         parser.error("--timesteps must be a positive integer")
     return args
 
 
-def run(args: argparse.Namespace) -> dict:
-    setup = SETUPS[args.env]
-    if args.horizon is not None:
-        setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": args.horizon})
+def run(args: argparse.Namespace, env_id: str, out: Path):
+    """The grid for one environment; returns (report, one evaluation trajectory per method, training curves)."""
+    ppo = PPOSettings(
+        timesteps=args.timesteps, n_envs=args.n_envs, device=args.device,
+        progress_bar=not args.no_progress and args.backend == "local",
+        tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
+        intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
+    )
+    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo)
+    results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)
     per_method = {method: [] for method in args.methods}
     trajectories, curves = {}, {}
-    for method in args.methods:
-        if method in CONTROLLERS:  # deterministic: one evaluation serves every seed
-            metrics, trajectory, wall = run_controller(method, setup)
-            per_method[method] = [{**metrics, "wall_s": wall, "seed": seed} for seed in args.seed]
-            trajectories[method] = trajectory
-    ppo_methods = [m for m in args.methods if m.startswith("ppo")]
-    if ppo_methods:
-        from agents.ppo import train_ppo  # optional extra: imported only when PPO runs
-
-        for seed in args.seed:
-            models = {}
-            for filtered in sorted({m == "ppo+ecbf" for m in ppo_methods}):
-                start = time.perf_counter()
-                model, curve = train_ppo(
-                    setup.env_id, filtered=filtered, timesteps=args.timesteps, seed=seed, n_envs=args.n_envs,
-                    device=args.device, progress_bar=not args.no_progress,
-                    tensorboard_log=str(args.out / "tensorboard") if args.tensorboard else None,
-                    intervention_penalty=args.intervention_penalty if filtered else 0.0,
-                    learn_from=args.learn_from if filtered else "nominal", **setup.rl_options(),
-                )
-                models[filtered] = (model, curve, time.perf_counter() - start)
-                curves[("ppo+ecbf" if filtered else "ppo", seed)] = curve
-            for method in ppo_methods:
-                model, curve, train_wall = models[method == "ppo+ecbf"]
-                start = time.perf_counter()
-                env = setup.make(None if method == "ppo" else setup.learning_filter)
-                policy = HeldPolicy(lambda obs, m=model: m.predict(obs, deterministic=True)[0], env.action_space,
-                                    setup.action_repeat)
-                trajectory = rollout(env, policy)
-                metrics = evaluate(trajectory)
-                per_method[method].append({
-                    **metrics, "seed": seed, "wall_s": train_wall + time.perf_counter() - start,
-                    # ppo@ecbf reuses the unfiltered run: its training violations are ppo's, reported there.
-                    "violations_train": curve.violations if method != "ppo@ecbf" else 0,
-                    "intervention_rate_train": curve.intervention_rate,
-                })
-                trajectories.setdefault(method, trajectory)
+    for result in results:
+        for method, metrics in result.metrics.items():
+            seeds = args.seed if result.job.seed is None else [result.job.seed]  # a controller serves every seed
+            per_method[method] += [{**metrics, "seed": seed} for seed in seeds]
+            trajectories.setdefault(method, result.trajectories[method])  # the first seed's, for the plot
+        if result.curve is not None:
+            curves[(result.job.kind, result.job.seed)] = result.curve
+    setup = jobs[0].setup()
     report = {
-        "env": args.env,
+        "env": env_id,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "setup": {"action_repeat": setup.action_repeat, "env_kwargs": setup.env_kwargs,
+        "setup": {"action_repeat": setup.action_repeat, "action_fraction": setup.action_fraction,
+                  "env_kwargs": setup.env_kwargs,
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
         "versions": _versions(),
@@ -195,16 +149,22 @@ def plot(report, trajectories, curves, out: Path) -> None:
 
 
 def main(argv=None) -> dict:
+    """Run the comparison; returns the report (a dict of reports, one per environment, when several are given)."""
     args = parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    report, trajectories, curves = run(args)
-    rows = [{"method": method, **metrics} for method, metrics in report["methods"].items()]
-    print(format_table(rows, COLUMNS))
-    (args.out / "report.json").write_text(json.dumps(report, indent=2))
-    if not args.no_plot:
-        plot(report, trajectories, curves, args.out)
-    print(f"wrote {args.out / 'report.json'}")
-    return report
+    reports = {}
+    for env_id in args.env:
+        out = args.out if len(args.env) == 1 else args.out / env_id
+        out.mkdir(parents=True, exist_ok=True)
+        report, trajectories, curves = run(args, env_id, out)
+        rows = [{"method": method, **metrics} for method, metrics in report["methods"].items()]
+        print(f"{env_id}:")
+        print(format_table(rows, COLUMNS))
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+        if not args.no_plot:
+            plot(report, trajectories, curves, out)
+        print(f"wrote {out / 'report.json'}")
+        reports[env_id] = report
+    return reports[args.env[0]] if len(args.env) == 1 else reports
 
 
 if __name__ == "__main__":

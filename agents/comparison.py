@@ -27,7 +27,7 @@ from agents.clf_qp import CLFQP, ECBFCLFQP
 from agents.rollout import Trajectory, rollout
 from wrappers import ECBFSafetyWrapper
 
-__all__ = ["METHODS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "summarise_runs"]
+__all__ = ["METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "narrowed_box", "summarise_runs"]
 
 METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
 CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
@@ -61,6 +61,7 @@ class EnvSetup:
     learning_filter: FilterSettings
     action_repeat: int
     env_kwargs: dict
+    action_fraction: float = 1.0  # share of the action box the agent's [-1, 1] spans (agents.ppo.ActionRange)
 
     def make(self, filter_settings: FilterSettings | None) -> gym.Env:
         """The control-rate environment, under the filter when settings are given."""
@@ -71,7 +72,18 @@ class EnvSetup:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
         f = self.learning_filter
         return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric,
-                    action_repeat=self.action_repeat, env_kwargs=self.env_kwargs)
+                    action_repeat=self.action_repeat, action_fraction=self.action_fraction,
+                    env_kwargs=self.env_kwargs)
+
+    def agent_box(self, env: gym.Env) -> gym.spaces.Box:
+        """The physical box the agent's normalised action spans on ``env`` (for :class:`HeldPolicy`)."""
+        return narrowed_box(env.action_space, self.action_fraction)
+
+
+def narrowed_box(box: gym.spaces.Box, fraction: float) -> gym.spaces.Box:
+    """``fraction`` of ``box`` about its centre: the agent's action space under :class:`agents.ppo.ActionRange`."""
+    centre, half = (box.high + box.low) / 2.0, (box.high - box.low) / 2.0
+    return gym.spaces.Box(centre - fraction * half, centre + fraction * half, dtype=box.dtype)
 
 
 class HeldPolicy:
@@ -137,3 +149,26 @@ def summarise_runs(runs: list[dict]) -> dict:
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],
     }
+
+
+CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
+# The elastic arm (README, "What we noticed"): around the CLF-QP the paper's poles with the output metric and the
+# 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster and two
+# motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m, see
+# agents.ppo.ActionRange), the filter keeps the whole 600 N m.
+ARM_CONTROLLER_FILTER = FilterSettings(poles=[-5.0, -5.5, -6.0, -10.0], margin=0.005, metric="output")
+ARM_LEARNING_FILTER = FilterSettings(
+    barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
+    poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]],
+    margin=[0.005, 0.0, 0.0],
+)
+
+# Per environment: the filters, the agent's action repeat and the episode length used for the comparison.
+SETUPS = {
+    # The agent acts every 0.1 s (20 control periods of 5 ms); 20 s episodes.
+    "CartSpring-v0": EnvSetup("CartSpring-v0", CART_SPRING_FILTER, CART_SPRING_FILTER, action_repeat=20,
+                              env_kwargs={"horizon": 20.0}),
+    # The agent acts every 20 ms (40 control periods of 0.5 ms) with up to 150 N m; 6 s episodes.
+    "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
+                                  env_kwargs={"horizon": 6.0}, action_fraction=0.25),
+}

@@ -2,7 +2,8 @@
 
 The environment an agent sees is built in one place, :func:`make_rl_env`, in this order::
 
-    gym.make(env_id)  ->  ECBFSafetyWrapper (optional)  ->  ActionRepeat  ->  RescaleAction([-1, 1])
+    gym.make(env_id)  ->  ECBFSafetyWrapper (optional)  ->  ActionRepeat  ->  ActionRange (optional)
+                      ->  RescaleAction([-1, 1])
 
 so the filter acts every control period in physical units, while the agent acts every ``action_repeat`` periods on
 a normalised action (PPO's Gaussian policy wants [-1, 1]).
@@ -26,6 +27,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
+from agents.comparison import narrowed_box
 from wrappers import ECBFSafetyWrapper
 
 try:
@@ -35,7 +37,7 @@ try:
 except ImportError as error:  # pragma: no cover - only without the extra
     raise ImportError('agents.ppo needs stable-baselines3 and torch: pip install -e ".[rl]"') from error
 
-__all__ = ["ActionRepeat", "InterventionPenalty", "SafetyStatsCallback", "TrainingCurve", "make_rl_env", "train_ppo"]
+__all__ = ["ActionRange", "ActionRepeat", "InterventionPenalty", "SafetyStatsCallback", "TrainingCurve", "make_rl_env", "train_ppo"]
 
 
 class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -74,6 +76,27 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, total_reward, terminated, truncated, info
 
 
+class ActionRange(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """Narrow the action space the agent sees to ``fraction`` of the plant's box, about its centre.
+
+    Under :class:`gymnasium.wrappers.RescaleAction` the agent's [-1, 1] then spans this sub-box, while the safety
+    filter below keeps the whole box for its corrections. On ElasticTwoLink-v0 a random policy holding torques of
+    up to 600 N m for 20 ms puts the arm where no bounded torque can keep the end effector above the limit; a
+    quarter of the range (150 N m, above the ECBF-CLF-QP's peak) keeps exploration inside what the filter can
+    catch (README, "train.py on ElasticTwoLink-v0").
+    """
+
+    def __init__(self, env: gym.Env, fraction: float):
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"fraction must be in (0, 1]; got {fraction!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, fraction=fraction)
+        gym.ActionWrapper.__init__(self, env)
+        self.action_space = narrowed_box(env.action_space, fraction)
+
+    def action(self, action):
+        return np.clip(action, self.action_space.low, self.action_space.high)
+
+
 class InterventionPenalty(gym.Wrapper):
     """Subtract ``penalty * ||(u_safe - u_nominal) / half-range||^2`` from each step's reward."""
 
@@ -100,10 +123,14 @@ def make_rl_env(
     margin=0.0,
     metric: str = "input",
     action_repeat: int = 1,
+    action_fraction: float = 1.0,
     intervention_penalty: float = 0.0,
     env_kwargs: dict | None = None,
 ) -> gym.Env:
-    """The environment a learning agent sees (see the module docstring for the order of the wrappers)."""
+    """The environment a learning agent sees (see the module docstring for the order of the wrappers).
+
+    ``action_fraction`` < 1 narrows the agent's range (:class:`ActionRange`) above the action repeat.
+    """
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
         env = ECBFSafetyWrapper(env, poles=poles, barrier=barrier, margin=margin, metric=metric,
@@ -111,6 +138,8 @@ def make_rl_env(
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
     env = ActionRepeat(env, action_repeat)
+    if action_fraction != 1.0:
+        env = ActionRange(env, action_fraction)
     return gym.wrappers.RescaleAction(env, -1.0, 1.0)
 
 
@@ -210,7 +239,9 @@ def train_ppo(
     )
     model = PPO("MlpPolicy", vec_env, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
                     **(ppo_kwargs or {}))
-    physical = gym.make(env_id, **(env_options.get("env_kwargs") or {})).action_space
+    # The box the agent's [-1, 1] spans: the plant's, narrowed when the setup narrows it.
+    physical = narrowed_box(gym.make(env_id, **(env_options.get("env_kwargs") or {})).action_space,
+                            env_options.get("action_fraction", 1.0))
     callback = SafetyStatsCallback(learn_from=learn_from, physical_box=(physical.low, physical.high))
     model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
     return model, callback.curve

@@ -129,3 +129,34 @@ def test_learning_from_the_filtered_action_stores_it():
     np.testing.assert_allclose(model.rollout_buffer.actions.reshape(-1), expected.reshape(-1), atol=1e-6)
     with pytest.raises(ValueError, match="learn_from must be 'nominal' or 'filtered'"):
         SafetyStatsCallback(learn_from="both")
+
+
+def test_grid_plans_one_training_per_seed_and_filter():
+    from agents.grid import plan_jobs
+
+    jobs = plan_jobs("CartSpring-v0", list(METHODS), [0, 1])
+    kinds = [(job.kind, job.seed, job.serves) for job in jobs]
+    assert kinds[:3] == [("clf_qp", None, ("clf_qp",)), ("clf_qp+ecbf", None, ("clf_qp+ecbf",)),
+                         ("ecbf_clf_qp", None, ("ecbf_clf_qp",))]
+    assert kinds[3:] == [("ppo", 0, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 0, ("ppo+ecbf",)),
+                         ("ppo", 1, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 1, ("ppo+ecbf",))]
+    assert [job.kind for job in plan_jobs("CartSpring-v0", ["ppo@ecbf"], [3])] == ["ppo"]
+
+
+def test_grid_on_a_local_ray_matches_the_local_run():
+    """The same jobs on a local Ray of 2 workers give the same metrics as in this process."""
+    pytest.importorskip("ray")
+    from agents.grid import plan_jobs, run_grid
+
+    jobs = plan_jobs("CartSpring-v0", ["clf_qp", "clf_qp+ecbf", "ecbf_clf_qp"], [0], horizon=4.0)
+    local = run_grid(jobs)
+    remote = run_grid(jobs, backend="ray", workers=2)
+    assert [r.job for r in remote] == jobs
+    for here, there in zip(local, remote):
+        for method, metrics in here.metrics.items():
+            assert there.metrics[method]["return"] == pytest.approx(metrics["return"], rel=1e-12)
+            assert there.metrics[method]["violations"] == metrics["violations"]
+        np.testing.assert_array_equal(here.trajectories[here.job.kind].states,
+                                      there.trajectories[there.job.kind].states)
+    with pytest.raises(ValueError, match="backend must be 'local' or 'ray'"):
+        run_grid(jobs, backend="dask")

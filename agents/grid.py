@@ -1,0 +1,150 @@
+"""The comparison as a grid of independent jobs, run in this process or on Ray.
+
+One job is one unit of work that shares nothing with the others:
+
+- ``Job(env_id, "clf_qp", seed=None)`` (and ``"clf_qp+ecbf"``, ``"ecbf_clf_qp"``): evaluate a controller. They are
+  deterministic, so one evaluation serves every seed;
+- ``Job(env_id, "ppo", seed)``: train PPO without the filter and evaluate it bare (``ppo``) and under the filter
+  (``ppo@ecbf``), whichever of the two were asked for;
+- ``Job(env_id, "ppo+ecbf", seed)``: train PPO with the filter in the loop and evaluate it filtered.
+
+:func:`run_grid` runs the jobs one after another here (``backend="local"``, the default), or as Ray tasks
+(``backend="ray"``, the ``ray`` extra): on a local Ray of ``workers`` processes, or on the cluster at ``address``.
+Either way the results come back as :class:`JobResult` objects in the order of the jobs, so the report is the same.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+from agents.comparison import CONTROLLERS, SETUPS, EnvSetup, HeldPolicy, evaluate, run_controller
+from agents.rollout import Trajectory, rollout
+
+__all__ = ["Job", "JobResult", "PPOSettings", "plan_jobs", "run_grid", "run_job"]
+
+
+@dataclass(frozen=True)
+class PPOSettings:
+    """What every PPO job of one grid shares (``train.py``'s options)."""
+
+    timesteps: int = 50_000
+    n_envs: int = 1
+    device: str = "cpu"
+    progress_bar: bool = False
+    tensorboard_log: str | None = None
+    intervention_penalty: float = 0.0  # ppo+ecbf only
+    learn_from: str = "nominal"  # ppo+ecbf only
+
+
+@dataclass(frozen=True)
+class Job:
+    """One cell of the grid; ``serves`` lists the report's methods it produces."""
+
+    env_id: str
+    kind: str  # a controller's method name, "ppo" or "ppo+ecbf"
+    seed: int | None
+    serves: tuple[str, ...]
+    horizon: float | None = None  # [s], overrides the setup's episode length
+    ppo: PPOSettings = field(default_factory=PPOSettings)
+
+    def setup(self) -> EnvSetup:
+        setup = SETUPS[self.env_id]
+        if self.horizon is not None:
+            setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
+        return setup
+
+
+@dataclass
+class JobResult:
+    """Per-method metrics (one dict per method served), their evaluation episodes, the training curve (PPO)."""
+
+    job: Job
+    metrics: dict  # method -> metrics of agents.comparison.evaluate, plus wall_s and the training figures
+    trajectories: dict  # method -> Trajectory
+    curve: object = None  # agents.ppo.TrainingCurve
+
+
+def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None) -> list[Job]:
+    """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
+    ppo = ppo or PPOSettings()
+    jobs = [Job(env_id, method, None, (method,), horizon, ppo) for method in methods if method in CONTROLLERS]
+    unfiltered = tuple(m for m in ("ppo", "ppo@ecbf") if m in methods)
+    for seed in seeds:
+        if unfiltered:
+            jobs.append(Job(env_id, "ppo", int(seed), unfiltered, horizon, ppo))
+        if "ppo+ecbf" in methods:
+            jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), horizon, ppo))
+    return jobs
+
+
+def run_job(job: Job) -> JobResult:
+    """Run one job in this process."""
+    setup = job.setup()
+    if job.kind in CONTROLLERS:
+        metrics, trajectory, wall = run_controller(job.kind, setup)
+        return JobResult(job, {job.kind: {**metrics, "wall_s": wall}}, {job.kind: trajectory})
+    from agents.ppo import train_ppo  # the rl extra: imported only when PPO runs
+
+    filtered = job.kind == "ppo+ecbf"
+    start = time.perf_counter()
+    settings = job.ppo
+    model, curve = train_ppo(
+        setup.env_id, filtered=filtered, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
+        device=settings.device, progress_bar=settings.progress_bar, tensorboard_log=settings.tensorboard_log,
+        intervention_penalty=settings.intervention_penalty if filtered else 0.0,
+        learn_from=settings.learn_from if filtered else "nominal", **setup.rl_options(),
+    )
+    train_wall = time.perf_counter() - start
+    metrics, trajectories = {}, {}
+    for method in job.serves:
+        start = time.perf_counter()
+        env = setup.make(None if method == "ppo" else setup.learning_filter)
+        policy = HeldPolicy(lambda obs: model.predict(obs, deterministic=True)[0], setup.agent_box(env),
+                            setup.action_repeat)
+        trajectory: Trajectory = rollout(env, policy)
+        metrics[method] = {
+            **evaluate(trajectory),
+            "wall_s": train_wall + time.perf_counter() - start,
+            # ppo@ecbf reuses the unfiltered training run: its training violations are ppo's, reported there.
+            "violations_train": 0 if method == "ppo@ecbf" else curve.violations,
+            "intervention_rate_train": curve.intervention_rate,
+        }
+        trajectories[method] = trajectory
+    return JobResult(job, metrics, trajectories, curve)
+
+
+def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None, workers: int | None = None):
+    """Run ``jobs`` and return their :class:`JobResult` in order.
+
+    Parameters
+    ----------
+    backend : {"local", "ray"}
+        ``"local"`` runs the jobs one after another in this process; ``"ray"`` submits each as a Ray task.
+    address : str, optional
+        Ray only: the cluster to connect to (``ray.init(address=...)``, e.g. ``"ray://head:10001"`` or
+        ``"auto"``). Without one a local Ray is started with ``workers`` CPUs (default: all of this machine's).
+    workers : int, optional
+        Ray only, local: the number of worker processes (one CPU each; a PPO job uses one core).
+    """
+    if backend == "local":
+        return [run_job(job) for job in jobs]
+    if backend != "ray":
+        raise ValueError(f"backend must be 'local' or 'ray'; got {backend!r}")
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError('backend="ray" needs Ray: pip install -e ".[ray]"') from error
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address is not None:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote_job = ray.remote(num_cpus=1)(run_job)
+        return ray.get([remote_job.remote(job) for job in jobs])
+    finally:
+        if started_here:
+            ray.shutdown()
