@@ -21,7 +21,6 @@ import collections
 import contextlib
 import os
 import sys
-import time
 import warnings
 
 import gymnasium as gym
@@ -29,7 +28,7 @@ import numpy as np
 import piqp
 
 import safe_envs  # noqa: F401  (registers the environments)
-from benchmarks.timing import ratio, summary
+from benchmarks.timing import cpu_clock, ratio, summary
 from wrappers import ECBFSafetyWrapper
 
 __all__ = [
@@ -85,30 +84,32 @@ def states_by_outcome(wrapped, n_steps: int, seed: int = 0) -> dict:
 
 
 def paired_step_times(wrapped, bare, states, actions, extra=None) -> dict:
-    """Per-sample wall times [s] of the filtered step and the bare step from the same states.
+    """Per-sample CPU times [s] of the filtered step and the bare step from the same states.
 
     For each (state, nominal action): put both environments at the state, time ``wrapped.step(action)``, then
     ``bare.step`` with the input the filter applied. ``extra`` maps names to callables ``(state, action) -> None``
-    timed at the same sample (the baselines). Returns arrays under ``"wrapped"``, ``"bare"``, ``"overhead"``
-    (their difference) and each extra name.
+    (the baselines), each timed at the same samples in a pass of its own: interleaved sample by sample, cvxpy's
+    large working set would evict the wrapper's from the caches and slow both. Returns arrays under ``"wrapped"``,
+    ``"bare"``, ``"overhead"`` (their difference) and each extra name.
     """
     extra = extra or {}
     times = {name: np.empty(len(states)) for name in ("wrapped", "bare", *extra)}
     wrapped_base, bare_base = wrapped.unwrapped, bare.unwrapped
     for i, (state, action) in enumerate(zip(states, actions)):
         wrapped_base.state = state.copy()
-        start = time.perf_counter()
+        start = cpu_clock()
         _, _, _, _, info = wrapped.step(action)
-        times["wrapped"][i] = time.perf_counter() - start
+        times["wrapped"][i] = cpu_clock() - start
         applied = info["safety_filter"]["u_safe"]
         bare_base.state = state.copy()
-        start = time.perf_counter()
+        start = cpu_clock()
         bare.step(applied)
-        times["bare"][i] = time.perf_counter() - start
-        for name, call in extra.items():
-            start = time.perf_counter()
+        times["bare"][i] = cpu_clock() - start
+    for name, call in extra.items():
+        for i, (state, action) in enumerate(zip(states, actions)):
+            start = cpu_clock()
             call(state, action)
-            times[name][i] = time.perf_counter() - start
+            times[name][i] = cpu_clock() - start
     times["overhead"] = times["wrapped"] - times["bare"]
     return times
 

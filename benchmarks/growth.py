@@ -18,7 +18,6 @@ uses r = 6).
 from __future__ import annotations
 
 import copy
-import time
 import warnings
 from collections.abc import Callable
 
@@ -28,7 +27,7 @@ import sympy
 
 import safe_envs  # noqa: F401  (registers the environments)
 from benchmarks.filter_cost import LONG_HORIZON, paired_step_times, states_by_outcome
-from benchmarks.timing import ratio, summary
+from benchmarks.timing import cpu_clock, ratio, summary
 from wrappers import ECBFSafetyWrapper
 from wrappers.ecbf import chain_of_integrators
 
@@ -213,7 +212,7 @@ def looped_filter(wrappers) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
 
 
 def batch_filter_cost(filter_batch: Callable[[np.ndarray, np.ndarray], np.ndarray], batches) -> dict:
-    """:func:`summary` of the wall time [s] of ``filter_batch(states, actions)``, one call per batch.
+    """:func:`summary` of the CPU time [s] of ``filter_batch(states, actions)``, one call per batch.
 
     ``filter_batch`` takes states (N, n) and nominal actions (N, m) and returns the safe actions (N, m): the hook
     for a batched filter, timed the same way as :func:`looped_filter`. ``batches`` is a sequence of
@@ -222,9 +221,9 @@ def batch_filter_cost(filter_batch: Callable[[np.ndarray, np.ndarray], np.ndarra
     filter_batch(*batches[0])  # warm-up: first calls compile and set up solvers
     times = []
     for states, actions in batches:
-        start = time.perf_counter()
+        start = cpu_clock()
         filter_batch(states, actions)
-        times.append(time.perf_counter() - start)
+        times.append(cpu_clock() - start)
     return summary(times)
 
 
@@ -262,8 +261,8 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
     of P = ``pool_size`` states, so that every N sees the same mix of states and only the scaling differs. Each N
     runs ``max(min_rounds, env_steps // N)`` rounds.
 
-    Per N: the time per environment [us] of one round of N filtered steps and of N bare steps (median and p99 over
-    rounds), their ratio, the loop of single filters alone (:func:`looped_filter`) and, for each entry of
+    Per N: the CPU time per environment [us] of one round of N filtered steps and of N bare steps (median and p99
+    over rounds), their ratio, the loop of single filters alone (:func:`looped_filter`) and, for each entry of
     ``batch_factories`` (name -> factory(prototype env) -> filter a batch; default: the vector filter when it is
     there), that callable's time per environment and its speed-up over the loop.
     """
@@ -295,10 +294,10 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
             for name, envs in (("wrapped", wrappers), ("bare", bare_envs)):
                 for k, env in enumerate(envs):
                     env.unwrapped.state = states[k].copy()
-                start = time.perf_counter()
+                start = cpu_clock()
                 for k, env in enumerate(envs):
                     env.step(actions[k])
-                stepped[name].append((time.perf_counter() - start) / n_envs)
+                stepped[name].append((cpu_clock() - start) / n_envs)
         stats = {name: summary(samples) for name, samples in stepped.items()}
         loop = batch_filter_cost(looped_filter(wrappers), batches)
         row = {

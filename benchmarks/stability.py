@@ -9,7 +9,6 @@ lines that grew most. Nothing is asserted: the figures go in a table.
 
 from __future__ import annotations
 
-import time
 import tracemalloc
 
 import gymnasium as gym
@@ -17,7 +16,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from benchmarks.filter_cost import PAPER_POLES
-from benchmarks.timing import ratio, summary
+from benchmarks.timing import cpu_clock, ratio, summary
 from wrappers import ECBFSafetyWrapper
 
 __all__ = ["resident_set_bytes", "stability"]
@@ -49,10 +48,10 @@ def _run(env, actions, times=None, on_tenth=None):
     tenth = max(n_steps // 10, 1)
     interventions = 0
     for i in range(n_steps):
-        start = time.perf_counter()
+        start = cpu_clock()
         _, _, terminated, truncated, info = env.step(actions[i])
         if times is not None:
-            times[i] = time.perf_counter() - start
+            times[i] = cpu_clock() - start
         interventions += info["safety_filter"]["intervened"]
         if terminated or truncated:
             env.reset()
@@ -64,7 +63,7 @@ def _run(env, actions, times=None, on_tenth=None):
 def stability(n_steps: int = 1_000_000, tracemalloc_steps: int | None = None, seed: int = 0) -> dict:
     """Section 5: ``n_steps`` filtered steps timed, then ``tracemalloc_steps`` (default n_steps / 20) traced.
 
-    Returns per-step time summaries of the first and last tenth [us] and their ratio (last / first), RSS at the end
+    Returns per-step CPU-time summaries of the first and last tenth [us] and their ratio (last / first), RSS at the end
     of the first tenth and at the end [bytes] and its growth per step, and the traced growth [bytes] with the top
     three growing lines.
     """
@@ -73,7 +72,7 @@ def stability(n_steps: int = 1_000_000, tracemalloc_steps: int | None = None, se
     env.reset(seed=seed)
     box = env.action_space
     actions = rng.uniform(box.low, box.high, (n_steps, *box.shape))
-    times = np.empty(n_steps)
+    times = np.full(n_steps, np.nan)  # written now, not lazily: its pages must not count as the run's RSS growth
     _run(env, actions[: min(1000, n_steps)])  # warm-up: caches, lazy set-up of the solvers
     env.reset(seed=seed)
     rss = {}

@@ -15,8 +15,12 @@ from pathlib import Path
 import numpy as np
 
 REPO_ROOT = Path(__file__).resolve().parents[1]  # stripped from profiled file names
+# The thread's CPU time: on a shared machine wall time also counts other processes' scheduler slices (4 ms each),
+# which would make every 99th percentile a slice. It costs about 0.3 us a call against 0.05 us for perf_counter, so
+# the few-microsecond environment steps are timed with perf_counter (their medians are not affected by the slices).
+cpu_clock = time.thread_time
 
-__all__ = ["StepTimer", "cumulative_times", "interleaved_samples", "profile_top", "ratio", "summary"]
+__all__ = ["StepTimer", "cpu_clock", "cumulative_times", "interleaved_samples", "profile_top", "ratio", "summary"]
 
 
 def summary(samples_s: Sequence[float]) -> dict:
