@@ -1,8 +1,9 @@
 """PPO training wall time with the ECBF filter in the loop against without it, on the same budget.
 
-Both runs use :func:`agents.ppo.train_ppo` with train.py's settings for CartSpring-v0 (the filter's poles, the
-action repeat of 20 control periods, 20 s episodes) and the same seed; only ``filtered`` differs. A cProfile of
-the filtered environment's step (the agent's view: filter, action repeat, rescaling) says where the time goes.
+Both runs use :func:`agents.ppo.train_ppo` with train.py's settings for CartSpring-v0 (``agents.comparison.SETUPS``:
+the filter's poles, the action repeat of 20 control periods, 20 s episodes) and the same seed; only ``filtered``
+differs. A cProfile of the filtered environment's step (the agent's view: filter, action repeat, rescaling) says
+where the time goes.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ FILTERED_STEP_PARTS = {
 
 
 def _setup():
-    from train import SETUPS  # train.py's settings, so the benchmark trains what the project trains
+    from agents.comparison import SETUPS  # train.py's settings, so the benchmark trains what the project trains
 
     return SETUPS[ENV_ID]
 
