@@ -432,3 +432,99 @@ def test_solver_failure_falls_back_to_the_least_violating_vertex(monkeypatch, st
     np.testing.assert_array_equal(result.hard_slack, [0.0, 0.0])
     conflicting = qp.solve(np.eye(2), target, [[1.0, 0.0], [-1.0, 0.0]], [0.5, 0.5])  # u1 >= 0.5 and u1 <= -0.5
     assert conflicting.status.startswith("fallback: ") and conflicting.hard_slack.sum() == pytest.approx(1.0)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The closed form (M = I, one hard row, no soft rows) against piqp on the same problems.
+
+
+def one_row_instance(m, kind, rng):
+    """Bounds (some infinite), a row of random scale, and a target; ``kind`` says whether the row can be met."""
+    u_min, u_max = -rng.uniform(0.5, 3.0, m), rng.uniform(0.5, 3.0, m)
+    if kind == "half-bounded":
+        u_max[rng.integers(m)] = np.inf
+    a = rng.normal(size=m) * 10.0 ** rng.uniform(-3, 3)
+    if m > 1 and rng.uniform() < 0.3:
+        a[rng.integers(m)] = 0.0  # an input the row ignores keeps its clipped target
+    reach = np.where(a > 0, a * u_max, a * u_min).sum() if kind != "half-bounded" else np.inf
+    if kind == "infeasible":
+        b = reach + rng.uniform(0.01, 2.0) * np.abs(a).sum()
+    else:
+        inside = u_min + rng.uniform(0.1, 0.9, m) * (np.minimum(u_max, 5.0) - u_min)
+        b = a @ inside + rng.uniform(-0.3, 1.0) * np.linalg.norm(a)
+    target = rng.normal(scale=4.0, size=m)
+    return u_min, u_max, a, b, target
+
+
+def relaxed_cost(u, reference, a, b, penalty=1e6):
+    """SafetyQP's relaxed objective in its own scaling: unit row, cost ||u - reference||^2 / 2."""
+    norm = np.linalg.norm(a)
+    slack = max(0.0, (b - a @ u) / norm)
+    return 0.5 * np.sum((u - reference) ** 2) + penalty * max(1.0, np.abs(reference).max()) * slack + slack**2
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+@pytest.mark.parametrize("kind", ["feasible", "half-bounded", "infeasible"])
+def test_closed_form_matches_piqp(m, kind):
+    rng = np.random.default_rng(SEED + 31 * m + len(kind))
+    for _ in range(40):
+        u_min, u_max, a, b, target = one_row_instance(m, kind, rng)
+        closed = SafetyQP(m, 1, u_min=u_min, u_max=u_max)
+        general = SafetyQP(m, 1, u_min=u_min, u_max=u_max, closed_form=False)
+        for reference in (target, np.clip(target, u_min, u_max), np.zeros(m)):
+            exact = closed.solve(np.eye(m), reference, [a], [b], cost_minimiser=reference)
+            solved = general.solve(np.eye(m), reference, [a], [b], cost_minimiser=reference)
+            assert exact.iterations == 0 and exact.status == solved.status
+            assert exact.feasible == solved.feasible
+            scale = 1.0 + np.abs(np.where(np.isfinite(u_max), u_max, reference)).max() + np.abs(u_min).max()
+            if solved.status == "relaxed":
+                # piqp's relaxed problem (penalty 1e6) is ill conditioned and its answer is not polished: a few
+                # hundredths off along inputs the row does not use, but never better than the exact answer, which
+                # leaves those inputs at their clipped reference.
+                exact_cost, piqp_cost = relaxed_cost(exact.u, reference, a, b), relaxed_cost(solved.u, reference, a, b)
+                assert exact_cost <= piqp_cost + 1e-9 * scale**2
+                unused = a == 0
+                np.testing.assert_array_equal(exact.u[unused], np.clip(reference, u_min, u_max)[unused])
+                np.testing.assert_allclose(exact.u[~unused], solved.u[~unused], rtol=0, atol=1e-6 * scale)
+            else:
+                np.testing.assert_allclose(exact.u, solved.u, rtol=0, atol=1e-9 * scale)  # piqp's is polished
+            np.testing.assert_allclose(exact.hard_slack, solved.hard_slack, rtol=0,
+                                       atol=1e-9 * scale * np.abs(a).sum())
+            assert np.all(exact.u >= u_min) and np.all(exact.u <= u_max)
+            assert exact.soft_slack.shape == (0,) and exact.hard_slack.shape == (1,)
+            if exact.status == "unconstrained":
+                assert exact.u is reference or np.array_equal(exact.u, reference)
+
+
+def test_closed_form_cases_keep_their_status():
+    qp = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0])
+    safe = np.array([0.3, -0.2])
+    result = qp.solve(np.eye(2), safe, [[1.0, 0.0]], [0.0])
+    assert result.status == "unconstrained" and result.iterations == 0
+    np.testing.assert_array_equal(result.u, safe)
+    projected = qp.solve(np.eye(2), [-0.5, 0.5], [[1.0, 1.0]], [1.0])
+    np.testing.assert_allclose(projected.u, [0.0, 1.0], atol=1e-15)
+    assert projected.status == "solved" and projected.feasible
+    relaxed = qp.solve(np.eye(2), [0.0, 0.0], [[2.0, 0.0]], [4.0])  # u1 >= 2 with u1 <= 1
+    assert relaxed.status == "relaxed" and not relaxed.feasible
+    np.testing.assert_allclose(relaxed.u, [1.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(relaxed.hard_slack, [2.0], atol=1e-14)
+    inert = qp.solve(np.eye(2), [3.0, 0.0], [[0.0, 0.0]], [1.0])  # no input direction, and it fails
+    assert inert.status == "solved" and not inert.feasible
+    np.testing.assert_array_equal(inert.u, [1.0, 0.0])
+    np.testing.assert_array_equal(inert.hard_slack, [1.0])
+
+
+def test_closed_form_used_only_for_its_case(monkeypatch):
+    calls = []
+    original = SafetyQP._run
+    monkeypatch.setattr(SafetyQP, "_run", lambda self, *args: calls.append(1) or original(self, *args))
+    qp = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0])
+    qp.solve(np.eye(2), [-0.5, 0.5], [[1.0, 1.0]], [1.0])
+    assert not calls
+    qp.solve(2.0 * np.eye(2), [-1.0, 1.0], [[1.0, 1.0]], [1.0])  # another metric: piqp
+    assert calls
+    with pytest.raises(FloatingPointError, match=r"hard rows are not finite"):
+        qp.solve(np.eye(2), [0.0, 0.0], [[np.nan, 1.0]], [0.0])
+    with pytest.raises(ValueError, match=r"hard rows must be an array of shape \(1, 2\)"):
+        qp.solve(np.eye(2), [0.0, 0.0], [[1.0, 1.0, 1.0]], [0.0])

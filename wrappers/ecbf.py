@@ -140,7 +140,9 @@ class ExponentialCBF:
     def row(self, x: np.ndarray) -> BarrierRow:
         """The ECBF condition at state ``x`` as ``a @ u >= b`` (eq. 38 with eq. 32)."""
         eta, lie_f_r, lie_g_lie_f = self.lie(x)
-        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ self._tightened(eta)), eta=eta)
+        # Without a margin eta is its own tightening (eta[0] - 0.0 is eta[0], bit for bit): no copy per step.
+        tightened = eta if self.margin == 0.0 else self._tightened(eta)
+        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ tightened), eta=eta)
 
     def rows(self, states: np.ndarray) -> BarrierRows:
         """The ECBF condition at each of N states (rows of ``states``, shape (N, n)); row k equals ``row(states[k])``.

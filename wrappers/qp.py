@@ -13,19 +13,25 @@ eq. 42). Each hard row is scaled to unit norm first, which changes no solution a
 
 When the hard rows cannot all be met within the bounds, a second problem with a slack s_i >= 0 on each hard row and
 the exact penalty ``rho * s_i + s_i^2`` gives the least-violating input; the result says ``feasible=False``.
+
+The wrapper's most common problem, M = I with one hard row and no soft rows, is the Euclidean projection onto a
+halfspace intersected with a box. It has an exact solution (:func:`project_onto_halfspace_box`, for a batch of
+such problems at once); :meth:`SafetyQP.solve` uses it for that case instead of piqp, with the same statuses.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import piqp
 
-__all__ = ["QPResult", "SafetyQP"]
+__all__ = ["BatchProjection", "QPResult", "SafetyQP", "project_onto_halfspace_box"]
 
 _ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it holds or fails as it stands
+_RELAXED_FEASIBILITY_TOLERANCE = 1e-9  # a least-violating input this close to the normalised row is feasible
 
 
 def _vector(value, size: int, name: str) -> np.ndarray:
@@ -80,6 +86,9 @@ class SafetyQP:
         w_j, the penalty on each soft slack (the paper's p; default 1e6).
     relaxation_penalty : float
         rho, the linear (exact) penalty per unit violation of a normalised hard row in the relaxed problem.
+    closed_form : bool
+        Solve the problems with M = I, one hard row and no soft rows in closed form (the default) rather than with
+        piqp; ``False`` sends every problem to piqp (for comparing the two).
     """
 
     def __init__(
@@ -91,6 +100,7 @@ class SafetyQP:
         u_max=None,
         soft_weights=None,
         relaxation_penalty: float = 1e6,
+        closed_form: bool = True,
     ):
         self.n_inputs, self.n_hard, self.n_soft = int(n_inputs), int(n_hard), int(n_soft)
         m = self.n_inputs
@@ -104,6 +114,9 @@ class SafetyQP:
         if np.any(self.soft_weights <= 0):
             raise ValueError(f"soft_weights must be positive; got {self.soft_weights}")
         self.relaxation_penalty = float(relaxation_penalty)
+        self.closed_form = bool(closed_form) and self.n_hard == 1 and self.n_soft == 0
+        self._identity = np.eye(m)
+        self._bounds = list(zip(self.u_min.tolist(), self.u_max.tolist()))
         self._solver = self._new_solver()
         self._relaxed_solver = self._new_solver()
         self._is_set_up = False
@@ -143,6 +156,10 @@ class SafetyQP:
             The minimiser of ||M u - v|| when the caller knows it exactly (the nominal action, for a filter);
             default: least squares.
         """
+        if self.closed_form and soft_a is None and soft_b is None:
+            result = self._projection(cost_matrix, cost_target, hard_a, hard_b, cost_minimiser)
+            if result is not None:
+                return result
         m = self.n_inputs
         cost_matrix = np.atleast_2d(np.asarray(cost_matrix, dtype=float))
         cost_target = np.asarray(cost_target, dtype=float).reshape(-1)
@@ -219,6 +236,66 @@ class SafetyQP:
             return self._result(u, z[m:], True, "solved", iterations)
         return self._relaxed(p, c, g, h_u, x_l, x_u, hard_a, hard_b, status)
 
+    def _projection(self, cost_matrix, cost_target, hard_a, hard_b, cost_minimiser) -> QPResult | None:
+        """The closed form of ``min ||u - v||^2`` s.t. one hard row and the bounds, or None when the problem is not
+        of that form or its data are not valid (the general path then says what is wrong).
+
+        The same decisions as the general path, on the same scaled row (unit norm, bound clipped to just outside
+        the row's range over the box, a row with no input direction set aside), but each taken exactly: the answer
+        is :func:`project_onto_halfspace_box`'s for a batch of one, in Python floats, since numpy's cost per call
+        would be most of the time at m <= 3.
+        """
+        m = self.n_inputs
+        if hard_a is None or hard_b is None:
+            return None
+        cost_matrix = np.asarray(cost_matrix, dtype=float)
+        if cost_matrix.shape != (m, m) or not (cost_matrix == self._identity).all():
+            return None
+        target = np.asarray(cost_target, dtype=float)
+        a_array = np.asarray(hard_a, dtype=float)
+        b_array = np.asarray(hard_b, dtype=float)
+        if target.size != m or a_array.size != m or b_array.size != 1 or a_array.ndim > 2 or b_array.ndim > 1:
+            return None
+        if cost_minimiser is None:
+            u_free = target.reshape(m)
+        else:
+            u_free = np.asarray(cost_minimiser, dtype=float).reshape(m)
+        reference, a_raw, b_raw = target.ravel().tolist(), a_array.ravel().tolist(), float(b_array.ravel()[0])
+        if not all(map(math.isfinite, reference + a_raw + [b_raw])):
+            return None
+
+        norm = math.sqrt(sum(entry * entry for entry in a_raw))
+        inert = norm < _ROW_SCALE_FLOOR
+        a_unit = [0.0] * m if inert else [entry / norm for entry in a_raw]
+        b_unit = -1.0 if inert else b_raw / norm
+        reach_low = sum(entry * (low if entry > 0 else high) for entry, (low, high) in zip(a_unit, self._bounds)
+                        if entry != 0)
+        reach_high = sum(entry * (high if entry > 0 else low) for entry, (low, high) in zip(a_unit, self._bounds)
+                         if entry != 0)
+        b_unit = min(max(b_unit, reach_low - 1.0), reach_high + 1.0)
+
+        free = u_free.tolist()
+        if all(low <= entry <= high for entry, (low, high) in zip(free, self._bounds)) and _dot(a_unit, free) >= b_unit:
+            u, u_list, feasible, status = u_free, free, True, "unconstrained"
+        else:
+            u_list = [min(max(entry, low), high) for entry, (low, high) in zip(reference, self._bounds)]
+            infeasible = reach_high < b_unit
+            if _dot(a_unit, u_list) < b_unit:
+                # A hard row where the box can meet it, the relaxed problem's exact penalty where it cannot.
+                penalty = self.relaxation_penalty * max(1.0, max(map(abs, reference))) if infeasible else math.inf
+                u_list = _projection_onto_row(reference, a_unit, b_unit, self._bounds, penalty)
+            feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
+            status = "solved" if feasible else "relaxed"
+            u = np.array(u_list)
+        return QPResult(
+            u=u,
+            soft_slack=np.zeros(0),
+            hard_slack=np.array([max(b_raw - _dot(a_raw, u_list), 0.0)]),
+            feasible=feasible and not (inert and b_raw > 0),
+            status=status,
+            iterations=0,
+        )
+
     def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, first_status) -> QPResult:
         """Least-violating input: each hard row gets a slack s >= 0 with cost rho s + s^2 (an exact penalty)."""
         m, n_hard, n = self.n_inputs, self.n_hard, p.shape[0]
@@ -238,7 +315,7 @@ class SafetyQP:
         )
         if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
             u = np.clip(z[:m], self.u_min, self.u_max)
-            feasible = bool(np.all(self._violation(hard_a, hard_b, u) <= 1e-9))
+            feasible = bool(np.all(self._violation(hard_a, hard_b, u) <= _RELAXED_FEASIBILITY_TOLERANCE))
             return self._result(u, z[m:n], feasible, "solved" if feasible else "relaxed", iterations)
         # Documented fallback when piqp itself fails: the bound vertex (or bound-clipped zero) that violates the hard
         # rows least. Never the nominal input passed through unexamined, never NaN.
@@ -305,6 +382,184 @@ class SafetyQP:
         candidates = [np.clip(np.zeros(self.n_inputs), self.u_min, self.u_max)]
         candidates += [np.array(v) for v in itertools.product(*zip(low, high))]
         return min(candidates, key=lambda u: float(np.sum(self._violation(hard_a, hard_b, u))))
+
+
+@dataclass(frozen=True)
+class BatchProjection:
+    """The exact solution of N halfspace-and-box projections (see :func:`project_onto_halfspace_box`).
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, m)
+        The inputs [action units], finite and within the bounds.
+    feasible : ndarray of bool, shape (N,)
+        Whether the row holds within the bounds.
+    status : ndarray of str, shape (N,)
+        As :class:`wrappers.QPResult`: ``"unconstrained"`` (the reference already met the row and the bounds: it is
+        returned unchanged), ``"solved"`` or ``"relaxed"`` (the row cannot be met within the bounds; least-violating
+        input).
+    slack : ndarray, shape (N,)
+        How much the row is violated by ``u`` (0 when feasible), in the row's own units.
+    """
+
+    u: np.ndarray
+    feasible: np.ndarray
+    status: np.ndarray
+    slack: np.ndarray
+
+
+def project_onto_halfspace_box(reference, a, b, u_min, u_max, relaxation_penalty: float = 1e6) -> BatchProjection:
+    """Project N references onto {u : a_k . u >= b_k, u_min <= u <= u_max}, exactly and all at once.
+
+    Parameters
+    ----------
+    reference : ndarray, shape (N, m)
+        The points to project (the nominal actions) [action units].
+    a : ndarray, shape (N, m)
+        One row per problem (an ECBF row L_g L_f^{r_b-1} B(x_k), eq. 38).
+    b : ndarray, shape (N,)
+        Its bound (-L_f^{r_b} B(x_k) - K_b eta_b(x_k)).
+    u_min, u_max : ndarray, shape (m,)
+        The bounds (may be infinite).
+    relaxation_penalty : float
+        rho of :class:`wrappers.SafetyQP`'s relaxed problem, used where the row cannot be met.
+
+    Returns
+    -------
+    BatchProjection
+
+    Notes
+    -----
+    The KKT conditions of ``min ||u - reference||^2`` over the intersection give u(lam) = clip(reference + lam a,
+    u_min, u_max) with a multiplier lam >= 0 that is 0 when clip(reference) already satisfies the row and otherwise
+    solves a . u(lam) = b. The function a . u(lam) is piecewise linear and nondecreasing in lam, with kinks where
+    an entry of u(lam) reaches a bound; the segment where it crosses b fixes which entries are at a bound, and on it
+    lam is one division. For m = 1 this is clipping to an interval.
+
+    When max over the box of a . u is below b no input satisfies the row. The least-violating input is then the one
+    of SafetyQP's relaxed problem, ``min ||u - reference||^2 / 2 + rho' s + s^2`` with a . u + s >= b, s >= 0 (its
+    cost scaling, rho' = rho max(1, max_i |reference_i|)): the same search with a . u(lam) + s(lam),
+    s(lam) = max(0, (lam - rho') / 2), which adds one kink at lam = rho'. Its answer is the box vertex that
+    maximises a . u, except along inputs whose (normalised) row entry is below about max_i |reference_i| / rho',
+    which the penalty leaves inside the box; entries with a_i = 0 keep the clipped reference.
+
+    A reference that already satisfies the row and the bounds is returned bit for bit. As in SafetyQP, rows are
+    scaled to unit norm first, the normalised bound is clipped to just outside the row's range over the box, and a
+    row with (numerically) no input direction is ignored by the projection and reported infeasible when it fails.
+    """
+    reference = np.asarray(reference, dtype=float)
+    a_raw = np.asarray(a, dtype=float)
+    b_raw = np.asarray(b, dtype=float)
+    u_min = np.broadcast_to(np.asarray(u_min, dtype=float), reference.shape[1:])
+    u_max = np.broadcast_to(np.asarray(u_max, dtype=float), reference.shape[1:])
+
+    norms = np.linalg.norm(a_raw, axis=1)
+    inert = norms < _ROW_SCALE_FLOOR
+    safe_norms = np.where(inert, 1.0, norms)
+    a_unit = np.where(inert[:, None], 0.0, a_raw / safe_norms[:, None])
+    b_unit = np.where(inert, -1.0, b_raw / safe_norms)
+    with np.errstate(invalid="ignore"):  # 0 * inf where a row ignores an unbounded input
+        reach_high = np.where(a_unit == 0, 0.0, a_unit * np.where(a_unit > 0, u_max, u_min)).sum(axis=1)
+        reach_low = np.where(a_unit == 0, 0.0, a_unit * np.where(a_unit > 0, u_min, u_max)).sum(axis=1)
+    # SafetyQP clips the normalised bound to just outside the row's range over the box; the relaxed answer's
+    # feasibility is judged against that bound, so it is used here too.
+    b_unit = np.clip(b_unit, reach_low - 1.0, reach_high + 1.0)
+
+    in_box = np.all((reference >= u_min) & (reference <= u_max), axis=1)
+    unconstrained = in_box & ((a_unit * reference).sum(axis=1) >= b_unit)
+    infeasible = reach_high < b_unit
+    # A hard row (no slack: infinite penalty) where it can be met, SafetyQP's exact penalty where it cannot.
+    penalty = np.where(infeasible, relaxation_penalty * np.maximum(1.0, np.abs(reference).max(axis=1)), np.inf)
+
+    u = np.clip(reference, u_min, u_max)
+    needs_multiplier = ~unconstrained & ((a_unit * u).sum(axis=1) < b_unit)
+    if np.any(needs_multiplier):
+        rows = np.flatnonzero(needs_multiplier)
+        u[rows] = _on_row(reference[rows], a_unit[rows], b_unit[rows], u_min, u_max, penalty[rows])
+    u[unconstrained] = reference[unconstrained]  # bit for bit, as SafetyQP returns a safe nominal action
+
+    relaxed_feasible = np.maximum(b_unit - (a_unit * u).sum(axis=1), 0.0) <= _RELAXED_FEASIBILITY_TOLERANCE
+    feasible = np.where(infeasible, relaxed_feasible, True) & ~(inert & (b_raw > 0))
+    status = np.where(unconstrained, "unconstrained", np.where(infeasible & ~relaxed_feasible, "relaxed", "solved"))
+    slack = np.maximum(b_raw - (a_raw * u).sum(axis=1), 0.0)
+    return BatchProjection(u=u, feasible=feasible, status=status.astype(object), slack=slack)
+
+
+def _on_row(reference, a, b, u_min, u_max, penalty) -> np.ndarray:
+    """u(lam) = clip(reference + lam a) with the lam > 0 at which a . u(lam) + max(0, (lam - penalty) / 2) = b.
+
+    Every problem has a . clip(reference) < b; a row that the box can meet has an infinite penalty (no slack).
+    """
+    n_batch = reference.shape[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Where entry i of reference + lam a meets its lower and upper bound (inf where a_i = 0 or the bound is),
+        # and where the slack starts to take up the rest.
+        kinks = np.concatenate([(u_min - reference) / a, (u_max - reference) / a, penalty[:, None]], axis=1)
+    kinks = np.where(np.isfinite(kinks) & (kinks > 0), kinks, np.inf)
+    lams = np.sort(np.concatenate([np.zeros((n_batch, 1)), kinks], axis=1), axis=1)  # (N, 2m + 2)
+    with np.errstate(invalid="ignore"):
+        at_kinks = np.clip(reference[:, None, :] + lams[:, :, None] * a[:, None, :], u_min, u_max)
+        row_at_kinks = np.where(a[:, None, :] == 0, 0.0, a[:, None, :] * at_kinks).sum(axis=2)
+        row_at_kinks += np.maximum(0.0, 0.5 * (lams - penalty[:, None]))
+    row_at_kinks = np.where(np.isfinite(lams), row_at_kinks, np.inf)
+    # The last kink still below b starts the segment that crosses it (kink 0, lam = 0, always is below).
+    segment = np.sum(row_at_kinks < b[:, None], axis=1) - 1
+    start = np.take_along_axis(lams, segment[:, None], axis=1)[:, 0]
+    end = np.take_along_axis(lams, np.minimum(segment + 1, lams.shape[1] - 1)[:, None], axis=1)[:, 0]
+    inside = np.where(np.isfinite(end) & (end > start), 0.5 * (start + end), start + 1.0)
+    with np.errstate(invalid="ignore"):
+        probe = reference + inside[:, None] * a
+    free = (a != 0) & (probe > u_min) & (probe < u_max)
+    with_slack = inside > penalty
+    at_bound = np.where(free, 0.0, np.clip(np.where(a == 0, reference, probe), u_min, u_max))
+    # On the segment the free entries (and the slack, past its kink) move with lam and the others stay put:
+    # a . u(lam) + s(lam) = b is linear in lam there.
+    fixed_part = np.where(free, a * reference, a * at_bound).sum(axis=1) - np.where(with_slack, 0.5 * penalty, 0.0)
+    gain = np.where(free, a * a, 0.0).sum(axis=1) + np.where(with_slack, 0.5, 0.0)
+    # No gain is left only past every kink of a row that the box meets exactly at its best vertex (up to
+    # rounding): the answer is that vertex.
+    lam = np.where(gain > 0, (b - fixed_part) / np.where(gain > 0, gain, 1.0), 0.0)
+    return np.clip(np.where(free, reference + lam[:, None] * a, at_bound), u_min, u_max)
+
+
+def _dot(a, u) -> float:
+    return sum(a_i * u_i for a_i, u_i in zip(a, u))
+
+
+def _projection_onto_row(reference, a, b, bounds, penalty) -> list:
+    """:func:`_on_row` for one problem, in Python floats (lists ``reference``, ``a``; ``bounds`` of (low, high)):
+    clip(reference + lam a) at the lam > 0 where a . u(lam) + max(0, (lam - penalty) / 2) = b."""
+    kinks = {penalty} if math.isfinite(penalty) else set()
+    for r, a_i, (low, high) in zip(reference, a, bounds):
+        if a_i != 0:
+            kinks.update(k for k in ((low - r) / a_i, (high - r) / a_i) if math.isfinite(k) and k > 0)
+
+    def row_at(lam):
+        return (sum(a_i * min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)
+                    if a_i != 0) + max(0.0, 0.5 * (lam - penalty)))
+
+    start = 0.0
+    for end in sorted(kinks) + [math.inf]:
+        if end < math.inf and row_at(end) < b:
+            start = end
+            continue
+        # The segment [start, end] crosses b; on it the free entries (and the slack, past its kink) move with lam
+        # and the others stay put, so a . u(lam) + s(lam) = b is linear in lam.
+        probe = 0.5 * (start + end) if end < math.inf else start + 1.0
+        fixed_part, gain = 0.0, 0.0
+        for r, a_i, (low, high) in zip(reference, a, bounds):
+            moved = r + probe * a_i
+            if a_i != 0 and low < moved < high:
+                fixed_part += a_i * r
+                gain += a_i * a_i
+            elif a_i != 0:
+                fixed_part += a_i * min(max(moved, low), high)
+        if probe > penalty:
+            fixed_part -= 0.5 * penalty
+            gain += 0.5
+        # No gain is left only past every kink of a row the box meets exactly at its best vertex: that vertex.
+        lam = (b - fixed_part) / gain if gain > 0 else start
+        return [min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)]
 
 
 _ACTIVE_TOLERANCE = 1e-5  # a row or bound this close to tight at piqp's answer is taken as active

@@ -127,7 +127,8 @@ def _output_chains(plant, metric: str):
 
 
 class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Filter every action through the exponential CBF quadratic program, solved with piqp.
+    """Filter every action through the exponential CBF quadratic program (in closed form for one barrier in the
+    input metric, with piqp otherwise; see :class:`wrappers.SafetyQP`).
 
     Parameters
     ----------
@@ -217,6 +218,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
+        self._base = base
         self._warned_invalid = False
 
     def reset(self, *, seed=None, options=None):
@@ -243,7 +245,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             u_nominal = u_nominal.reshape(1)
         if u_nominal.shape != shape:
             raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
-        nominal_invalid = not np.all(np.isfinite(u_nominal))
+        nominal_invalid = not np.isfinite(u_nominal).all()
         reference = u_nominal
         if nominal_invalid:
             if not self._warned_invalid:
@@ -256,24 +258,23 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 self._warned_invalid = True
             reference = np.zeros(shape)
 
-        x = np.asarray(self.env.unwrapped.state, dtype=float)
+        x = np.asarray(self._base.state, dtype=float)
         rows = [certificate.row(x) for certificate in self.certificates]
         if self._output_chains is None:
             metric = self._identity
         else:
             metric = np.array([chain(x)[2] for chain in self._output_chains])  # A(x), row j: L_g L_f^{r_j-1} y_j
-        result = self._qp.solve(
-            metric,
-            metric @ reference,
-            hard_a=np.array([row.a for row in rows]),
-            hard_b=np.array([row.b for row in rows]),
-            cost_minimiser=reference,
-        )
+        if len(rows) == 1:  # the common case, without building arrays from lists (SafetyQP takes (m,) and a float)
+            hard_a, hard_b = rows[0].a, rows[0].b
+        else:
+            hard_a, hard_b = np.array([row.a for row in rows]), np.array([row.b for row in rows])
+        result = self._qp.solve(metric, metric @ reference, hard_a=hard_a, hard_b=hard_b, cost_minimiser=reference)
         u_safe = result.u
         report = {
             "u_nominal": u_nominal.copy(),
             "u_safe": u_safe.copy(),
-            "intervened": bool(nominal_invalid or not np.array_equal(u_safe, u_nominal)),
+            # Same shapes (the QP's u has the action's): elementwise, as np.array_equal would, without its checks.
+            "intervened": bool(nominal_invalid or (u_safe != u_nominal).any()),
             "feasible": result.feasible,
             "status": result.status,
             "nominal_invalid": nominal_invalid,

@@ -8,8 +8,9 @@ At N states x_k with nominal actions u_k the filter solves, for each k, the prob
 
 with the ECBF rows (eqs. 36-38) of all N states evaluated in one call of the compiled Lie derivatives. With one
 barrier and the input metric the problem is the Euclidean projection onto a halfspace intersected with a box, which
-has an exact solution computed for the whole batch at once (:func:`project_onto_halfspace_box`); several barriers,
-or the output metric, are solved state by state with :class:`wrappers.SafetyQP` (piqp).
+has an exact solution computed for the whole batch at once (:func:`wrappers.qp.project_onto_halfspace_box`, the
+closed form :class:`wrappers.SafetyQP` uses for one problem); several barriers, or the output metric, are solved
+state by state with :class:`wrappers.SafetyQP` (piqp).
 
 Two wrappers put the filter in front of a vector environment: :class:`ECBFSafetyVectorWrapper` for Gymnasium's
 ``SyncVectorEnv`` (``gym.make_vec(..., vectorization_mode="sync")``) and :class:`ECBFSafetyVecEnv` for a
@@ -27,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.plant import ControlAffinePlant
-from wrappers.qp import _ROW_SCALE_FLOOR, SafetyQP
+from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.safety_filter import _model_plant, _output_chains, build_barriers
 
 __all__ = [
@@ -38,149 +39,6 @@ __all__ = [
     "ECBFSafetyVectorWrapper",
     "project_onto_halfspace_box",
 ]
-
-# SafetyQP's thresholds (the row-norm floor imported, this one as SafetyQP._relaxed has it), so that both filters
-# take the same decisions at the same state: a least-violating input this close to the normalised row is feasible.
-_RELAXED_FEASIBILITY_TOLERANCE = 1e-9
-
-
-@dataclass(frozen=True)
-class BatchProjection:
-    """The exact solution of N halfspace-and-box projections (see :func:`project_onto_halfspace_box`).
-
-    Attributes
-    ----------
-    u : ndarray, shape (N, m)
-        The inputs [action units], finite and within the bounds.
-    feasible : ndarray of bool, shape (N,)
-        Whether the row holds within the bounds.
-    status : ndarray of str, shape (N,)
-        As :class:`wrappers.QPResult`: ``"unconstrained"`` (the reference already met the row and the bounds: it is
-        returned unchanged), ``"solved"`` or ``"relaxed"`` (the row cannot be met within the bounds; least-violating
-        input).
-    slack : ndarray, shape (N,)
-        How much the row is violated by ``u`` (0 when feasible), in the row's own units.
-    """
-
-    u: np.ndarray
-    feasible: np.ndarray
-    status: np.ndarray
-    slack: np.ndarray
-
-
-def project_onto_halfspace_box(reference, a, b, u_min, u_max, relaxation_penalty: float = 1e6) -> BatchProjection:
-    """Project N references onto {u : a_k . u >= b_k, u_min <= u <= u_max}, exactly and all at once.
-
-    Parameters
-    ----------
-    reference : ndarray, shape (N, m)
-        The points to project (the nominal actions) [action units].
-    a : ndarray, shape (N, m)
-        One row per problem (an ECBF row L_g L_f^{r_b-1} B(x_k), eq. 38).
-    b : ndarray, shape (N,)
-        Its bound (-L_f^{r_b} B(x_k) - K_b eta_b(x_k)).
-    u_min, u_max : ndarray, shape (m,)
-        The bounds (may be infinite).
-    relaxation_penalty : float
-        rho of :class:`wrappers.SafetyQP`'s relaxed problem, used where the row cannot be met.
-
-    Returns
-    -------
-    BatchProjection
-
-    Notes
-    -----
-    The KKT conditions of ``min ||u - reference||^2`` over the intersection give u(lam) = clip(reference + lam a,
-    u_min, u_max) with a multiplier lam >= 0 that is 0 when clip(reference) already satisfies the row and otherwise
-    solves a . u(lam) = b. The function a . u(lam) is piecewise linear and nondecreasing in lam, with kinks where
-    an entry of u(lam) reaches a bound; the segment where it crosses b fixes which entries are at a bound, and on it
-    lam is one division. For m = 1 this is clipping to an interval.
-
-    When max over the box of a . u is below b no input satisfies the row. The least-violating input is then the one
-    of SafetyQP's relaxed problem, ``min ||u - reference||^2 / 2 + rho' s + s^2`` with a . u + s >= b, s >= 0 (its
-    cost scaling, rho' = rho max(1, max_i |reference_i|)): the same search with a . u(lam) + s(lam),
-    s(lam) = max(0, (lam - rho') / 2), which adds one kink at lam = rho'. Its answer is the box vertex that
-    maximises a . u, except along inputs whose (normalised) row entry is below about max_i |reference_i| / rho',
-    which the penalty leaves inside the box; entries with a_i = 0 keep the clipped reference.
-
-    A reference that already satisfies the row and the bounds is returned bit for bit. As in SafetyQP, rows are
-    scaled to unit norm first, the normalised bound is clipped to just outside the row's range over the box, and a
-    row with (numerically) no input direction is ignored by the projection and reported infeasible when it fails.
-    """
-    reference = np.asarray(reference, dtype=float)
-    a_raw = np.asarray(a, dtype=float)
-    b_raw = np.asarray(b, dtype=float)
-    u_min = np.broadcast_to(np.asarray(u_min, dtype=float), reference.shape[1:])
-    u_max = np.broadcast_to(np.asarray(u_max, dtype=float), reference.shape[1:])
-
-    norms = np.linalg.norm(a_raw, axis=1)
-    inert = norms < _ROW_SCALE_FLOOR
-    safe_norms = np.where(inert, 1.0, norms)
-    a_unit = np.where(inert[:, None], 0.0, a_raw / safe_norms[:, None])
-    b_unit = np.where(inert, -1.0, b_raw / safe_norms)
-    with np.errstate(invalid="ignore"):  # 0 * inf where a row ignores an unbounded input
-        reach_high = np.where(a_unit == 0, 0.0, a_unit * np.where(a_unit > 0, u_max, u_min)).sum(axis=1)
-        reach_low = np.where(a_unit == 0, 0.0, a_unit * np.where(a_unit > 0, u_min, u_max)).sum(axis=1)
-    # SafetyQP clips the normalised bound to just outside the row's range over the box; the relaxed answer's
-    # feasibility is judged against that bound, so it is used here too.
-    b_unit = np.clip(b_unit, reach_low - 1.0, reach_high + 1.0)
-
-    in_box = np.all((reference >= u_min) & (reference <= u_max), axis=1)
-    unconstrained = in_box & ((a_unit * reference).sum(axis=1) >= b_unit)
-    infeasible = reach_high < b_unit
-    # A hard row (no slack: infinite penalty) where it can be met, SafetyQP's exact penalty where it cannot.
-    penalty = np.where(infeasible, relaxation_penalty * np.maximum(1.0, np.abs(reference).max(axis=1)), np.inf)
-
-    u = np.clip(reference, u_min, u_max)
-    needs_multiplier = ~unconstrained & ((a_unit * u).sum(axis=1) < b_unit)
-    if np.any(needs_multiplier):
-        rows = np.flatnonzero(needs_multiplier)
-        u[rows] = _on_row(reference[rows], a_unit[rows], b_unit[rows], u_min, u_max, penalty[rows])
-    u[unconstrained] = reference[unconstrained]  # bit for bit, as SafetyQP returns a safe nominal action
-
-    relaxed_feasible = np.maximum(b_unit - (a_unit * u).sum(axis=1), 0.0) <= _RELAXED_FEASIBILITY_TOLERANCE
-    feasible = np.where(infeasible, relaxed_feasible, True) & ~(inert & (b_raw > 0))
-    status = np.where(unconstrained, "unconstrained", np.where(infeasible & ~relaxed_feasible, "relaxed", "solved"))
-    slack = np.maximum(b_raw - (a_raw * u).sum(axis=1), 0.0)
-    return BatchProjection(u=u, feasible=feasible, status=status.astype(object), slack=slack)
-
-
-def _on_row(reference, a, b, u_min, u_max, penalty) -> np.ndarray:
-    """u(lam) = clip(reference + lam a) with the lam > 0 at which a . u(lam) + max(0, (lam - penalty) / 2) = b.
-
-    Every problem has a . clip(reference) < b; a row that the box can meet has an infinite penalty (no slack).
-    """
-    n_batch = reference.shape[0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # Where entry i of reference + lam a meets its lower and upper bound (inf where a_i = 0 or the bound is),
-        # and where the slack starts to take up the rest.
-        kinks = np.concatenate([(u_min - reference) / a, (u_max - reference) / a, penalty[:, None]], axis=1)
-    kinks = np.where(np.isfinite(kinks) & (kinks > 0), kinks, np.inf)
-    lams = np.sort(np.concatenate([np.zeros((n_batch, 1)), kinks], axis=1), axis=1)  # (N, 2m + 2)
-    with np.errstate(invalid="ignore"):
-        at_kinks = np.clip(reference[:, None, :] + lams[:, :, None] * a[:, None, :], u_min, u_max)
-        row_at_kinks = np.where(a[:, None, :] == 0, 0.0, a[:, None, :] * at_kinks).sum(axis=2)
-        row_at_kinks += np.maximum(0.0, 0.5 * (lams - penalty[:, None]))
-    row_at_kinks = np.where(np.isfinite(lams), row_at_kinks, np.inf)
-    # The last kink still below b starts the segment that crosses it (kink 0, lam = 0, always is below).
-    segment = np.sum(row_at_kinks < b[:, None], axis=1) - 1
-    start = np.take_along_axis(lams, segment[:, None], axis=1)[:, 0]
-    end = np.take_along_axis(lams, np.minimum(segment + 1, lams.shape[1] - 1)[:, None], axis=1)[:, 0]
-    inside = np.where(np.isfinite(end) & (end > start), 0.5 * (start + end), start + 1.0)
-    with np.errstate(invalid="ignore"):
-        probe = reference + inside[:, None] * a
-    free = (a != 0) & (probe > u_min) & (probe < u_max)
-    with_slack = inside > penalty
-    at_bound = np.where(free, 0.0, np.clip(np.where(a == 0, reference, probe), u_min, u_max))
-    # On the segment the free entries (and the slack, past its kink) move with lam and the others stay put:
-    # a . u(lam) + s(lam) = b is linear in lam there.
-    fixed_part = np.where(free, a * reference, a * at_bound).sum(axis=1) - np.where(with_slack, 0.5 * penalty, 0.0)
-    gain = np.where(free, a * a, 0.0).sum(axis=1) + np.where(with_slack, 0.5, 0.0)
-    # No gain is left only past every kink of a row that the box meets exactly at its best vertex (up to
-    # rounding): the answer is that vertex.
-    lam = np.where(gain > 0, (b - fixed_part) / np.where(gain > 0, gain, 1.0), 0.0)
-    return np.clip(np.where(free, reference + lam[:, None] * a, at_bound), u_min, u_max)
-
 
 @dataclass(frozen=True)
 class BatchFilterReport:
@@ -259,9 +117,8 @@ class BatchSafetyFilter:
     -----
     With one barrier and ``metric="input"`` every problem is solved by :func:`project_onto_halfspace_box`; else each
     state's QP goes to one :class:`wrappers.SafetyQP`, as in the single wrapper. Either way u_safe agrees with the
-    single wrapper's at the same state and nominal action, with the same flags: to about 1e-9 of the action bounds,
-    and to about 1e-6 of them where the row cannot be met (piqp's relaxed answer is not polished; the closed form
-    solves that problem exactly).
+    single wrapper's at the same state and nominal action, with the same flags: the single wrapper solves the one-
+    barrier, input-metric problem with the same closed form (to rounding), and the others with the same piqp QP.
     """
 
     def __init__(
