@@ -1,6 +1,6 @@
 """Run the benchmark suite: print its tables and optionally write them as JSON.
 
-    python -m benchmarks                      # the full run (about half an hour on a 2-core machine)
+    python -m benchmarks                      # the full run (3 to 15 minutes on a shared 2-core machine)
     python -m benchmarks --quick --out DIR    # a short version; DIR/benchmarks.json
     python benchmarks/run.py --sections filter env
 
