@@ -41,6 +41,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("results/train"), help="output folder")
     parser.add_argument("--device", default="cpu", help="torch device for PPO (default cpu)")
     parser.add_argument("--n-envs", type=int, default=1, help="environments in PPO's DummyVecEnv (default 1)")
+    parser.add_argument("--torch-threads", type=int, default=1,
+                        help="torch threads per PPO run (default 1, fastest for these small networks; 0: torch's default)")
     parser.add_argument("--horizon", type=float, default=None,
                         help="episode length [s] for every method (default: 20 for CartSpring-v0, 6 for ElasticTwoLink-v0)")
     parser.add_argument("--intervention-penalty", type=float, default=0.0,
@@ -70,6 +72,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         progress_bar=not args.no_progress and args.backend == "local",
         tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
+        torch_threads=args.torch_threads or None,
     )
     jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo)
     results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)

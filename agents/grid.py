@@ -36,6 +36,9 @@ class PPOSettings:
     tensorboard_log: str | None = None
     intervention_penalty: float = 0.0  # ppo+ecbf only
     learn_from: str = "nominal"  # ppo+ecbf only
+    # PPO's 64-unit networks are fastest on one thread: on 2 shared cores torch's default thread pool made training
+    # 13 times slower in the benchmarks (benchmarks/ppo_cost.py). None leaves torch's default.
+    torch_threads: int | None = 1
 
 
 @dataclass(frozen=True)
@@ -90,6 +93,10 @@ def run_job(job: Job) -> JobResult:
     filtered = job.kind == "ppo+ecbf"
     start = time.perf_counter()
     settings = job.ppo
+    if settings.torch_threads is not None:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)
     model, curve = train_ppo(
         setup.env_id, filtered=filtered, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
         device=settings.device, progress_bar=settings.progress_bar, tensorboard_log=settings.tensorboard_log,

@@ -34,6 +34,7 @@ try:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
 except ImportError as error:  # pragma: no cover - only without the extra
     raise ImportError('agents.ppo needs stable-baselines3 and torch: pip install -e ".[rl]"') from error
 
@@ -184,7 +185,9 @@ class SafetyStatsCallback(BaseCallback):
         self._episode_returns = np.zeros(self.training_env.num_envs)
 
     def _on_step(self) -> bool:
-        rewards, dones = self.locals["rewards"], self.locals["dones"]
+        dones = self.locals["dones"]
+        normaliser = self.model.get_vec_normalize_env()  # the curve keeps the environment's own rewards
+        rewards = self.locals["rewards"] if normaliser is None else normaliser.get_original_reward()
         self._episode_returns += rewards
         for i, info in enumerate(self.locals["infos"]):
             self.curve.violations += int(round(info.get("cost", 0.0)))
@@ -231,12 +234,24 @@ def train_ppo(
     progress_bar: bool = False,
     ppo_kwargs: dict | None = None,
     learn_from: str = "nominal",
+    normalize_reward: bool = True,
     **env_options,
 ):
-    """Train PPO on :func:`make_rl_env` (``n_envs`` copies in a DummyVecEnv); returns ``(model, curve)``."""
+    """Train PPO on :func:`make_rl_env` (``n_envs`` copies in a DummyVecEnv); returns ``(model, curve)``.
+
+    ``normalize_reward`` (default) divides the rewards PPO learns from by a running estimate of the discounted
+    return's standard deviation (SB3's ``VecNormalize(norm_obs=False)``). Exploring PPO on the undamped cart chain
+    pushes the carts metres away, with episode returns down to -1e4 against -33 for the CLF-QP; unscaled, the value
+    loss then dominates the gradient that SB3 clips to norm 0.5, and the policy barely learns (README, train.py).
+    Observations are left as they are, so the policy is a function of the plant's state, as the filter is. The
+    training curve records the environment's own rewards.
+    """
     vec_env = make_vec_env(
         lambda: make_rl_env(env_id, filtered=filtered, **env_options), n_envs=n_envs, seed=seed
     )
+    if normalize_reward:
+        vec_env = VecNormalize(vec_env, norm_obs=False, norm_reward=True,
+                               gamma=(ppo_kwargs or {}).get("gamma", 0.99))
     model = PPO("MlpPolicy", vec_env, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
                     **(ppo_kwargs or {}))
     # The box the agent's [-1, 1] spans: the plant's, narrowed when the setup narrows it.
@@ -246,7 +261,3 @@ def train_ppo(
     model.learn(total_timesteps=timesteps, callback=callback, progress_bar=progress_bar)
     return model, callback.curve
 
-
-def ppo_policy(model):
-    """The trained policy as obs -> normalised action (deterministic)."""
-    return lambda obs: model.predict(obs, deterministic=True)[0]

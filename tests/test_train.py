@@ -160,3 +160,37 @@ def test_grid_on_a_local_ray_matches_the_local_run():
                                       there.trajectories[there.job.kind].states)
     with pytest.raises(ValueError, match="backend must be 'local' or 'ray'"):
         run_grid(jobs, backend="dask")
+
+
+def test_training_curve_keeps_the_environments_rewards_under_reward_normalisation():
+    """PPO learns from normalised rewards; the curve records the returns Monitor sees on the environment."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.ppo import SafetyStatsCallback
+
+    class Recording(SafetyStatsCallback):
+        def _on_step(self):
+            self.monitored += [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
+            return super()._on_step()
+
+    env = VecNormalize(make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=False, action_repeat=20,
+                                                        env_kwargs={"horizon": 2.0}), n_envs=2, seed=0),
+                       norm_obs=False)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
+    callback = Recording()
+    callback.monitored = []
+    model.learn(total_timesteps=128, callback=callback)
+    assert len(curve_returns := callback.curve.returns) == 6  # 2 envs x 64 agent steps, 20 per episode
+    np.testing.assert_allclose(curve_returns, callback.monitored, rtol=1e-5)  # Monitor rounds to 6 digits
+    stored = model.rollout_buffer.rewards  # what PPO learnt from: scaled by the running return estimate
+    assert not np.allclose(np.sort(stored.ravel())[:5], np.sort(np.ravel(curve_returns))[:5])
+
+
+def test_train_ppo_normalises_rewards_unless_told_not_to():
+    for normalize in (True, False):
+        model, _ = train_ppo("CartSpring-v0", filtered=False, timesteps=64, seed=0, action_repeat=20,
+                             env_kwargs={"horizon": 1.0}, normalize_reward=normalize,
+                             ppo_kwargs={"n_steps": 64, "batch_size": 64, "n_epochs": 1})
+        assert (model.get_vec_normalize_env() is not None) == normalize
