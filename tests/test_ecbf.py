@@ -335,3 +335,16 @@ def test_real_valued_complex_poles_accepted(paper_plant):
 def test_barrier_without_relative_degree(paper_plant):
     with pytest.raises(RelativeDegreeError, match="barrier"):
         ExponentialCBF(paper_plant, sympy.Integer(1), [-1.0])
+
+
+def test_gains_stay_exact_at_high_relative_degree():
+    """A chain of 8 carts (r = 16): place alone is off by about 3e-2; the gains are the exact coefficients."""
+    from safe_envs.cart_spring import CartSpringParams, cart_spring_plant
+
+    plant = cart_spring_plant(CartSpringParams(masses=(1.0,) * 8, stiffness=(1.0,) * 7))
+    poles = (-1.2 * (1.0 + 0.1 * np.arange(16))).tolist()
+    cbf = ExponentialCBF(plant, plant.barrier, poles)
+    assert cbf.relative_degree == 16
+    exact = np.poly(poles)[1:][::-1]
+    np.testing.assert_allclose(cbf.gains, exact, rtol=1e-14)
+    assert cbf.gains[0] == pytest.approx(np.prod(-np.array(poles)), rel=1e-12)

@@ -101,7 +101,8 @@ class ExponentialCBF:
     ----------
     gains : ndarray, shape (r_b,)
         K_b, from ``control.place`` (``control.acker`` when poles repeat, which ``place`` does not allow for one
-        input); eig(F_b - G_b K_b) = poles.
+        input); eig(F_b - G_b K_b) = poles. Where they differ from the exact coefficients of prod(s - p_i) by more
+        than 1e-9 (relative; from r_b of about 8), the exact coefficients.
     """
 
     def __init__(
@@ -118,6 +119,12 @@ class ExponentialCBF:
         repeated = len(np.unique(np.round(self.poles, 12))) < len(self.poles)
         place = control.acker if repeated else control.place
         self.gains = np.asarray(place(f_b, g_b, self.poles), dtype=float).reshape(self.relative_degree)
+        # For a chain of integrators the exact gains are the characteristic polynomial's coefficients. place drifts
+        # from them as r_b grows (1e-10 at r_b = 6, 3e-5 at 12, 3e-2 at 16: benchmarks/growth.py); past a
+        # relative 1e-9 the exact ones are used, so high-relative-degree barriers get the poles they ask for.
+        exact = np.poly(self.poles)[1:][::-1].real
+        if not np.allclose(self.gains, exact, rtol=1e-9, atol=0.0):
+            self.gains = exact
         # The coefficients of the outputs y_i in eta_b: y_0 = B = e_1 . eta_b; y_i = shift(y_{i-1}) + p_i y_{i-1}
         # (eq. 41), since d/dt L_f^k B = L_f^{k+1} B for k < r_b - 1.
         coefficients = np.zeros((self.relative_degree, self.relative_degree))
