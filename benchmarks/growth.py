@@ -21,6 +21,7 @@ import copy
 import warnings
 from collections.abc import Callable
 
+import control
 import gymnasium as gym
 import numpy as np
 import sympy
@@ -150,7 +151,7 @@ def relative_degree_cost(n_carts_list=range(1, 9), n_steps: int = 3000) -> dict:
 
     For each chain: the overhead per step [us] (and its ratio to the bare step and to the first chain's), the
     largest relative error of K_b from python-control and from ``np.poly`` against :func:`exact_gains`, the
-    closed-loop pole error of python-control's K_b (eigenvalues of F_b - G_b K_b against the poles; with the exact
+    closed-loop pole error of the ECBF's K_b (eigenvalues of F_b - G_b K_b against the poles; with the exact
     K_b for comparison, since those eigenvalues are ill-conditioned themselves), and along a
     filtered rollout pushing at full force for ``n_steps`` steps: the worst ECBF residual (a u - b) / (|a| |u| +
     |b|) at the applied input where the QP was solved (negative: the row is violated; a few 1e-16 is rounding),
@@ -184,7 +185,9 @@ def relative_degree_cost(n_carts_list=range(1, 9), n_steps: int = 3000) -> dict:
         barrier_values = [certificate.lie(state)[0][0] for state in states]
         rows.append({
             "n_carts": n_carts, "relative_degree": degree,
-            "place_gain_error": _relative_error(certificate.gains, reference),
+            # python-control on its own, and the ECBF's K_b (which falls back to the exact coefficients past 1e-9)
+            "place_gain_error": _relative_error(np.ravel(control.place(f_b, g_b, poles)), reference),
+            "ecbf_gain_error": _relative_error(certificate.gains, reference),
             "np_poly_gain_error": _relative_error(np.poly(poles)[1:][::-1], reference),
             "pole_error": _relative_error(achieved, np.sort(poles)),
             "pole_error_exact_gains": _relative_error(floor, np.sort(poles)),

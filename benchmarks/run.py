@@ -160,7 +160,7 @@ def tables(results: dict) -> str:
         out.append("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy\n" + format_table(rows, [
             ("relative_degree", "r", "d"), ("overhead_median_us", "overhead [us]", ".1f"),
             ("vs_first", "vs r=2", "s"), ("place_gain_error", "K err place", ".1e"),
-            ("np_poly_gain_error", "K err np.poly", ".1e"), ("pole_error", "pole err", ".1e"),
+            ("np_poly_gain_error", "K err np.poly", ".1e"), ("ecbf_gain_error", "K err ECBF", ".1e"), ("pole_error", "pole err", ".1e"),
             ("pole_error_exact_gains", "pole err exact K", ".1e"), ("worst_ecbf_residual", "worst residual", ".1e"),
             ("largest_b", "max |b|", ".2e"), ("infeasible_share", "infeasible", ".2f"),
             ("min_barrier", "min B [m]", ".3f"),
