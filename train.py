@@ -142,7 +142,7 @@ def plot(report, trajectories, curves, out: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for method, trajectory in trajectories.items():
         ax.plot(trajectory.times[1:], trajectory.barriers, label=method)
-    ax.axhline(0.0, color="r", lw=1, label="limit (B = 0)")
+    ax.axhline(0.0, color="k", ls="--", lw=1, label="limit (B = 0)")
     ax.set_xlabel("time [s]"), ax.set_ylabel("barrier B(x) (>= 0 is safe)")
     ax.set_title(f"{report['env']}: evaluation episode of each method (first seed)")
     ax.legend(fontsize=7)
