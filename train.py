@@ -27,7 +27,8 @@ COLUMNS = [
     ("method", "method", "s"), ("return_mean", "return", ".2f"), ("return_std", "± std", ".2f"),
     ("violations_train", "viol. train", "d"), ("violations_eval", "viol. eval", "d"),
     ("max_breach", "max breach", ".4f"), ("intervention_rate", "interv. eval", ".3f"),
-    ("intervention_rate_train", "interv. train", ".3f"), ("wall_s", "wall [s]", ".1f"),
+    ("intervention_rate_train", "interv. train", ".3f"), ("infeasible_train", "infeas. train", "d"),
+    ("infeasible_eval", "infeas. eval", "d"), ("wall_s", "wall [s]", ".1f"),
 ]
 
 

@@ -117,6 +117,7 @@ def evaluate(trajectory: Trajectory) -> dict:
         "violations": int(np.count_nonzero(trajectory.costs > 0)),
         "max_breach": float(max(0.0, -float(np.min(trajectory.barriers)))),
         "intervention_rate": float(np.mean(trajectory.intervened)),
+        "infeasible": int(np.count_nonzero(~trajectory.feasible)),  # steps the filter (or the QP) could not meet
     }
 
 
@@ -145,6 +146,8 @@ def summarise_runs(runs: list[dict]) -> dict:
         "max_breach": float(max(r["max_breach"] for r in runs)),
         "intervention_rate": float(np.mean([r["intervention_rate"] for r in runs])),
         "intervention_rate_train": float(np.mean([r.get("intervention_rate_train", 0.0) for r in runs])),
+        "infeasible_eval": int(sum(r["infeasible"] for r in runs)),
+        "infeasible_train": int(sum(r.get("infeasible_train", 0) for r in runs)),
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],

@@ -117,6 +117,7 @@ def run_job(job: Job) -> JobResult:
             # ppo@ecbf reuses the unfiltered training run: its training violations are ppo's, reported there.
             "violations_train": 0 if method == "ppo@ecbf" else curve.violations,
             "intervention_rate_train": curve.intervention_rate,
+            "infeasible_train": 0 if method == "ppo@ecbf" else curve.infeasible,
         }
         trajectories[method] = trajectory
     return JobResult(job, metrics, trajectories, curve)

@@ -46,8 +46,9 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     The reward is the sum over the held steps; ``info["cost"]`` is the number of held steps that ended outside the
     safe set, ``info["control_steps"]`` the number of steps taken, ``info["interventions"]`` how many of them the
-    safety filter changed (0 without a filter), and ``info["applied_action"]`` the mean action the plant received. ``info["barrier"]`` is the smallest barrier value seen, and
-    ``info["safety_filter"]`` the last step's report, when there is one.
+    safety filter changed (0 without a filter), ``info["infeasible"]`` how many it reported infeasible, and
+    ``info["applied_action"]`` the mean action the plant received. ``info["barrier"]`` is the smallest barrier value
+    seen, and ``info["safety_filter"]`` the last step's report, when there is one.
     """
 
     def __init__(self, env: gym.Env, repeat: int):
@@ -58,7 +59,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.repeat = int(repeat)
 
     def step(self, action):
-        total_reward, cost, interventions, lowest_barrier = 0.0, 0.0, 0, np.inf
+        total_reward, cost, interventions, infeasible, lowest_barrier = 0.0, 0.0, 0, 0, np.inf
         box = self.env.action_space
         applied = np.zeros(box.shape)
         for steps in range(1, self.repeat + 1):
@@ -68,11 +69,13 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             lowest_barrier = min(lowest_barrier, float(info.get("barrier", np.inf)))
             report = info.get("safety_filter")
             interventions += int(bool(report and report["intervened"]))
+            infeasible += int(bool(report and not report["feasible"]))
             applied += report["u_safe"] if report else np.clip(action, box.low, box.high)
             if terminated or truncated:
                 break
         info = dict(info)
-        info.update(cost=cost, control_steps=steps, interventions=interventions, barrier=lowest_barrier,
+        info.update(cost=cost, control_steps=steps, interventions=interventions, infeasible=infeasible,
+                    barrier=lowest_barrier,
                     applied_action=applied / steps)
         return obs, total_reward, terminated, truncated, info
 
@@ -154,6 +157,7 @@ class TrainingCurve:
     violations: int = 0
     control_steps: int = 0
     interventions: int = 0
+    infeasible: int = 0  # control steps the filter reported infeasible (it applied the least-violating action)
 
     @property
     def intervention_rate(self) -> float:
@@ -193,6 +197,7 @@ class SafetyStatsCallback(BaseCallback):
             self.curve.violations += int(round(info.get("cost", 0.0)))
             self.curve.control_steps += int(info.get("control_steps", 1))
             self.curve.interventions += int(info.get("interventions", 0))
+            self.curve.infeasible += int(info.get("infeasible", 0))
             if dones[i]:
                 self.curve.timesteps.append(int(self.num_timesteps))
                 self.curve.returns.append(float(self._episode_returns[i]))
@@ -220,6 +225,7 @@ class SafetyStatsCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         self.logger.record("safety/violations", self.curve.violations)
         self.logger.record("safety/intervention_rate", self.curve.intervention_rate)
+        self.logger.record("safety/infeasible_steps", self.curve.infeasible)
 
 
 def train_ppo(

@@ -19,7 +19,7 @@ from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
 KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max_breach", "intervention_rate",
-        "wall_s"}
+        "wall_s", "infeasible_train", "infeasible_eval"}
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,8 @@ def test_report_invariants(report):
     assert methods["ppo+ecbf"]["violations_train"] == 0
     assert methods["clf_qp"]["violations_eval"] > 0  # the CLF-QP overshoots (Fig. 3); at 6 s it already has
     assert methods["clf_qp"]["intervention_rate"] == 0.0 and methods["clf_qp+ecbf"]["intervention_rate"] > 0
+    for name in ("clf_qp", "ppo"):  # no filter, no infeasible ECBF step
+        assert methods[name]["infeasible_eval"] == 0 and methods[name]["infeasible_train"] == 0
 
 
 def test_cli_rejects_bad_arguments():
