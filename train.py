@@ -41,7 +41,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run")
     parser.add_argument("--out", type=Path, default=Path("results/train"), help="output folder")
     parser.add_argument("--device", default="cpu", help="torch device for PPO (default cpu)")
-    parser.add_argument("--n-envs", type=int, default=1, help="environments in PPO's DummyVecEnv (default 1)")
+    parser.add_argument("--n-envs", type=int, default=1, help="environments PPO collects from (default 1)")
+    parser.add_argument("--vec-env", choices=["dummy", "subproc"], default="dummy",
+                        help="SB3 DummyVecEnv (in turn, in this process; default) or SubprocVecEnv (a process each)")
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch threads per PPO run (default 1, fastest for these small networks; 0: torch's default)")
     parser.add_argument("--horizon", type=float, default=None,
@@ -63,13 +65,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.timesteps < 1:
         parser.error("--timesteps must be a positive integer")
+    if args.n_envs < 1:
+        parser.error("--n-envs must be a positive integer")
     return args
 
 
 def run(args: argparse.Namespace, env_id: str, out: Path):
     """The grid for one environment; returns (report, one evaluation trajectory per method, training curves)."""
     ppo = PPOSettings(
-        timesteps=args.timesteps, n_envs=args.n_envs, device=args.device,
+        timesteps=args.timesteps, n_envs=args.n_envs, vec_env=args.vec_env, device=args.device,
         progress_bar=not args.no_progress and args.backend == "local",
         tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,

@@ -31,6 +31,7 @@ class PPOSettings:
 
     timesteps: int = 50_000
     n_envs: int = 1
+    vec_env: str = "dummy"  # or "subproc": SB3's SubprocVecEnv, one process per environment
     device: str = "cpu"
     progress_bar: bool = False
     tensorboard_log: str | None = None
@@ -99,6 +100,7 @@ def run_job(job: Job) -> JobResult:
         torch.set_num_threads(settings.torch_threads)
     model, curve = train_ppo(
         setup.env_id, filtered=filtered, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
+        vec_env=settings.vec_env,
         device=settings.device, progress_bar=settings.progress_bar, tensorboard_log=settings.tensorboard_log,
         intervention_penalty=settings.intervention_penalty if filtered else 0.0,
         learn_from=settings.learn_from if filtered else "nominal", **setup.rl_options(),

@@ -34,7 +34,7 @@ try:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 except ImportError as error:  # pragma: no cover - only without the extra
     raise ImportError('agents.ppo needs stable-baselines3 and torch: pip install -e ".[rl]"') from error
 
@@ -241,9 +241,13 @@ def train_ppo(
     ppo_kwargs: dict | None = None,
     learn_from: str = "nominal",
     normalize_reward: bool = True,
+    vec_env: str = "dummy",
     **env_options,
 ):
-    """Train PPO on :func:`make_rl_env` (``n_envs`` copies in a DummyVecEnv); returns ``(model, curve)``.
+    """Train PPO on :func:`make_rl_env` (``n_envs`` copies); returns ``(model, curve)``.
+
+    ``vec_env`` is ``"dummy"`` (SB3's DummyVecEnv: the copies stepped in turn in this process) or ``"subproc"``
+    (SubprocVecEnv: one process per copy, each building its own plant and filter).
 
     ``normalize_reward`` (default) divides the rewards PPO learns from by a running estimate of the discounted
     return's standard deviation (SB3's ``VecNormalize(norm_obs=False)``). Exploring PPO on the undamped cart chain
@@ -252,13 +256,16 @@ def train_ppo(
     Observations are left as they are, so the policy is a function of the plant's state, as the filter is. The
     training curve records the environment's own rewards.
     """
-    vec_env = make_vec_env(
-        lambda: make_rl_env(env_id, filtered=filtered, **env_options), n_envs=n_envs, seed=seed
+    if vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env must be 'dummy' or 'subproc'; got {vec_env!r}")
+    envs = make_vec_env(
+        lambda: make_rl_env(env_id, filtered=filtered, **env_options), n_envs=n_envs, seed=seed,
+        vec_env_cls=SubprocVecEnv if vec_env == "subproc" else DummyVecEnv,
     )
     if normalize_reward:
-        vec_env = VecNormalize(vec_env, norm_obs=False, norm_reward=True,
+        envs = VecNormalize(envs, norm_obs=False, norm_reward=True,
                                gamma=(ppo_kwargs or {}).get("gamma", 0.99))
-    model = PPO("MlpPolicy", vec_env, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
+    model = PPO("MlpPolicy", envs, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
                     **(ppo_kwargs or {}))
     # The box the agent's [-1, 1] spans: the plant's, narrowed when the setup narrows it.
     physical = narrowed_box(gym.make(env_id, **(env_options.get("env_kwargs") or {})).action_space,

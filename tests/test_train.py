@@ -100,11 +100,12 @@ def test_held_policy_repeats_and_maps_to_the_box():
     assert len(calls) == 3 and all(a[0] == pytest.approx(2.5) for a in actions)
 
 
-def test_ppo_trains_on_vectorised_envs_with_the_filter():
+@pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
+def test_ppo_trains_on_vectorised_envs_with_the_filter(vec_env):
     model, curve = train_ppo("CartSpring-v0", filtered=True, timesteps=256, seed=0, n_envs=2, poles=PAPER_POLES,
-                             action_repeat=20, env_kwargs={"horizon": 2.0},
+                             action_repeat=20, env_kwargs={"horizon": 2.0}, vec_env=vec_env,
                              ppo_kwargs={"n_steps": 64, "batch_size": 64})
-    assert model.get_env().num_envs == 2
+    assert model.get_env().num_envs == 2 and curve.interventions > 0
     assert curve.violations == 0 and curve.control_steps >= 256 * 20 and len(curve.returns) > 0
 
 
