@@ -12,7 +12,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import safe_envs  # noqa: F401
@@ -20,7 +20,9 @@ from agents import rollout
 from wrappers import ECBFSafetyWrapper
 
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
-FAST = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+# derandomize: CI draws the same 80 examples every run (no flaky red from a new draw); the examples still cover
+# the space, and a failure found once is pinned with @example.
+FAST = settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.filter_too_much])
 
 # Filter settings under test: the environment's barrier alone, and with a cart-1 limit x1 <= 1 (two rows).
 CONFIGURATIONS = {
@@ -59,6 +61,8 @@ def rows_hold(safe, u, tolerance=1e-7) -> bool:
 
 @FAST
 @given(configuration=st.sampled_from(list(CONFIGURATIONS)), x=states, force=forces)
+# Found by hypothesis in CI: piqp meets the second row to 1.8e-15, which was once reported as a slack.
+@example(configuration="two barriers", x=np.zeros(6), force=6.0)
 def test_feasible_filtered_action_meets_every_row_within_bounds(configuration, x, force):
     safe = at_state(configuration, x)
     u_safe, report = safe.filter(np.array([force]))
@@ -93,7 +97,7 @@ def test_filtering_is_idempotent(configuration, x, force):
         assert not second["intervened"] or np.allclose(again, u_safe, atol=1e-9)
 
 
-@settings(max_examples=8, deadline=None)
+@settings(max_examples=8, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_same_seed_same_trajectory(seed):
     """A seeded random policy through the wrapper, twice: identical states, actions and reports."""

@@ -287,11 +287,12 @@ class SafetyQP:
             feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
             status = "solved" if feasible else "relaxed"
             u = np.array(u_list)
+        feasible = feasible and not (inert and b_raw > 0)
         return QPResult(
             u=u,
             soft_slack=np.zeros(0),
-            hard_slack=np.array([max(b_raw - _dot(a_raw, u_list), 0.0)]),
-            feasible=feasible and not (inert and b_raw > 0),
+            hard_slack=np.array([0.0 if feasible else max(b_raw - _dot(a_raw, u_list), 0.0)]),
+            feasible=feasible,
             status=status,
             iterations=0,
         )
@@ -325,11 +326,13 @@ class SafetyQP:
     def _result(self, u, soft_slack, feasible, status, iterations) -> QPResult:
         """Package a solution, with the hard rows' violations in their own (unscaled) units."""
         hard_a, hard_b, inert_violated = self._hard_rows
+        feasible = bool(feasible and not inert_violated)
         return QPResult(
             u=u,
             soft_slack=np.asarray(soft_slack, dtype=float) * self._soft_norms,
-            hard_slack=self._violation(hard_a, hard_b, u),
-            feasible=bool(feasible and not inert_violated),
+            # Feasible means every row met to the solver's tolerance: a rounding-level residue is not a violation.
+            hard_slack=np.zeros(self.n_hard) if feasible else self._violation(hard_a, hard_b, u),
+            feasible=feasible,
             status=status,
             iterations=iterations,
         )
@@ -481,7 +484,7 @@ def project_onto_halfspace_box(reference, a, b, u_min, u_max, relaxation_penalty
     relaxed_feasible = np.maximum(b_unit - (a_unit * u).sum(axis=1), 0.0) <= _RELAXED_FEASIBILITY_TOLERANCE
     feasible = np.where(infeasible, relaxed_feasible, True) & ~(inert & (b_raw > 0))
     status = np.where(unconstrained, "unconstrained", np.where(infeasible & ~relaxed_feasible, "relaxed", "solved"))
-    slack = np.maximum(b_raw - (a_raw * u).sum(axis=1), 0.0)
+    slack = np.where(feasible, 0.0, np.maximum(b_raw - (a_raw * u).sum(axis=1), 0.0))  # 0 when feasible
     return BatchProjection(u=u, feasible=feasible, status=status.astype(object), slack=slack)
 
 
