@@ -34,6 +34,10 @@ _ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it hol
 _RELAXED_FEASIBILITY_TOLERANCE = 1e-9  # a least-violating input this close to the normalised row is feasible
 
 
+_NO_SLACK = np.zeros(0)
+_NO_SLACK.flags.writeable = False  # shared by every closed-form result: no soft rows
+
+
 def _vector(value, size: int, name: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.size != size:
@@ -263,20 +267,33 @@ class SafetyQP:
         reference, a_raw, b_raw = target.ravel().tolist(), a_array.ravel().tolist(), float(b_array.ravel()[0])
         if not all(map(math.isfinite, reference + a_raw + [b_raw])):
             return None
+        return self.project_one_row(reference, a_raw, b_raw, u_free.tolist(), u_free)
 
-        norm = math.sqrt(sum(entry * entry for entry in a_raw))
+    def project_one_row(self, reference: list, a: list, b: float, free: list | None = None,
+                        minimiser: np.ndarray | None = None) -> QPResult:
+        """The closed form of ``min ||u - reference||^2`` s.t. ``a . u >= b`` and the bounds, on Python floats.
+
+        What :meth:`solve` does for one hard row in the identity metric after checking its arguments; a caller
+        that has checked them (m finite entries each, ``b`` finite) calls it directly, as the wrapper does every
+        step. ``free`` is the cost's minimiser as a list (default ``reference``), and ``minimiser`` the array
+        returned, unchanged, when it already meets the row (default: a new array of ``free``).
+        """
+        free = reference if free is None else free
+        norm = math.sqrt(sum(entry * entry for entry in a))
         inert = norm < _ROW_SCALE_FLOOR
-        a_unit = [0.0] * m if inert else [entry / norm for entry in a_raw]
-        b_unit = -1.0 if inert else b_raw / norm
-        reach_low = sum(entry * (low if entry > 0 else high) for entry, (low, high) in zip(a_unit, self._bounds)
-                        if entry != 0)
-        reach_high = sum(entry * (high if entry > 0 else low) for entry, (low, high) in zip(a_unit, self._bounds)
-                         if entry != 0)
+        a_unit = [0.0] * len(a) if inert else [entry / norm for entry in a]
+        b_unit = -1.0 if inert else b / norm
+        reach_low = reach_high = 0.0
+        for entry, (low, high) in zip(a_unit, self._bounds):
+            if entry > 0:
+                reach_low, reach_high = reach_low + entry * low, reach_high + entry * high
+            elif entry < 0:
+                reach_low, reach_high = reach_low + entry * high, reach_high + entry * low
         b_unit = min(max(b_unit, reach_low - 1.0), reach_high + 1.0)
 
-        free = u_free.tolist()
         if all(low <= entry <= high for entry, (low, high) in zip(free, self._bounds)) and _dot(a_unit, free) >= b_unit:
-            u, u_list, feasible, status = u_free, free, True, "unconstrained"
+            u = np.array(free) if minimiser is None else minimiser
+            u_list, feasible, status = free, True, "unconstrained"
         else:
             u_list = [min(max(entry, low), high) for entry, (low, high) in zip(reference, self._bounds)]
             infeasible = reach_high < b_unit
@@ -287,11 +304,11 @@ class SafetyQP:
             feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
             status = "solved" if feasible else "relaxed"
             u = np.array(u_list)
-        feasible = feasible and not (inert and b_raw > 0)
+        feasible = feasible and not (inert and b > 0)
         return QPResult(
             u=u,
-            soft_slack=np.zeros(0),
-            hard_slack=np.array([0.0 if feasible else max(b_raw - _dot(a_raw, u_list), 0.0)]),
+            soft_slack=_NO_SLACK,
+            hard_slack=np.array([0.0 if feasible else max(b - _dot(a, u_list), 0.0)]),
             feasible=feasible,
             status=status,
             iterations=0,

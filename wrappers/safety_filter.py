@@ -8,6 +8,7 @@ applies the input closest to the nominal one that satisfies every row and the ac
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -218,6 +219,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
+        self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
         self._base = base
         self._warned_invalid = False
 
@@ -260,6 +262,16 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         x = np.asarray(self._base.state, dtype=float)
         rows = [certificate.row(x) for certificate in self.certificates]
+        if self._one_row_in_input_metric and self._qp.closed_form:
+            # The common case (one barrier, the input metric): straight to the QP's closed form on floats, the
+            # checks solve() would make done here already or below (a non-finite row goes the general way).
+            row = rows[0]
+            a, b = row.a.tolist(), float(row.b)
+            if math.isfinite(b) and all(map(math.isfinite, a)):
+                reference_list = reference.tolist()
+                return self._report(
+                    u_nominal, self._qp.project_one_row(reference_list, a, b, reference_list, reference),
+                    nominal_invalid, rows)
         if self._output_chains is None:
             metric = self._identity
         else:
@@ -269,8 +281,13 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             hard_a, hard_b = np.array([row.a for row in rows]), np.array([row.b for row in rows])
         result = self._qp.solve(metric, metric @ reference, hard_a=hard_a, hard_b=hard_b, cost_minimiser=reference)
+        return self._report(u_nominal, result, nominal_invalid, rows)
+
+    @staticmethod
+    def _report(u_nominal, result, nominal_invalid, rows):
+        """``(u_safe, info["safety_filter"])`` from the QP's result."""
         u_safe = result.u
-        report = {
+        return u_safe, {
             "u_nominal": u_nominal.copy(),
             "u_safe": u_safe.copy(),
             # Same shapes (the QP's u has the action's): elementwise, as np.array_equal would, without its checks.
@@ -281,7 +298,6 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "barrier_slack": result.hard_slack,
             "barriers": np.array([row.eta[0] for row in rows]),
         }
-        return u_safe, report
 
     def step(self, action):
         u_safe, report = self.filter(action)
