@@ -176,6 +176,8 @@ def test_training_curve_keeps_the_environments_rewards_under_reward_normalisatio
     class Recording(SafetyStatsCallback):
         def _on_step(self):
             self.monitored += [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
+            self.learnt.append(self.locals["rewards"].copy())  # what PPO stores: the normalised rewards
+            self.original.append(self.training_env.get_original_reward().copy())
             return super()._on_step()
 
     env = VecNormalize(make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=False, action_repeat=20,
@@ -183,12 +185,12 @@ def test_training_curve_keeps_the_environments_rewards_under_reward_normalisatio
                        norm_obs=False)
     model = PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0)
     callback = Recording()
-    callback.monitored = []
+    callback.monitored, callback.learnt, callback.original = [], [], []
     model.learn(total_timesteps=128, callback=callback)
     assert len(curve_returns := callback.curve.returns) == 6  # 2 envs x 64 agent steps, 20 per episode
     np.testing.assert_allclose(curve_returns, callback.monitored, rtol=1e-5)  # Monitor rounds to 6 digits
-    stored = model.rollout_buffer.rewards  # what PPO learnt from: scaled by the running return estimate
-    assert not np.allclose(np.sort(stored.ravel())[:5], np.sort(np.ravel(curve_returns))[:5])
+    # The rewards PPO learnt from were rescaled, so matching Monitor is the callback's doing, not a coincidence.
+    assert not np.allclose(np.concatenate(callback.learnt), np.concatenate(callback.original), rtol=0.1)
 
 
 def test_train_ppo_normalises_rewards_unless_told_not_to():
