@@ -23,11 +23,10 @@ FILTERED_STEP_PARTS = {
     "agent step (ActionRepeat.step)": ("agents/ppo.py", "step"),
     "ECBFSafetyWrapper.step": ("wrappers/safety_filter.py", "step"),
     "ECBFSafetyWrapper.filter": ("wrappers/safety_filter.py", "filter"),
-    "ExponentialCBF.row (Lie derivatives + row)": ("wrappers/ecbf.py", "row"),
-    "LieDerivatives.__call__ (compiled chain)": ("wrappers/lie_derivatives.py", "__call__"),
+    "ExponentialCBF.row_values (Lie derivatives + row)": ("wrappers/ecbf.py", "row_values"),
+    "LieDerivatives.values (compiled chain)": ("wrappers/lie_derivatives.py", "values"),
+    "SafetyQP.project_one_row (closed form)": ("wrappers/qp.py", "project_one_row"),
     "SafetyQP.solve (scaling, checks, piqp)": ("wrappers/qp.py", "solve"),
-    "SafetyQP._run (piqp update + solve)": ("wrappers/qp.py", "_run"),
-    "_polished (KKT refinement)": ("wrappers/qp.py", "_polished"),
     "SafetyQP._relaxed (second QP)": ("wrappers/qp.py", "_relaxed"),
     "PlantEnv.step (the plant)": ("safe_envs/base.py", "step"),
 }
@@ -40,8 +39,12 @@ def _setup():
 
 
 def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = None, torch_threads: int | None = 1,
-             env_agent_steps: int = 500) -> dict:
+             env_agent_steps: int = 500, repeats: int = 2) -> dict:
     """Wall time [s] of PPO training unfiltered and filtered on ``timesteps`` agent steps, and their ratio.
+
+    Each is trained ``repeats`` times, in the order unfiltered, filtered, filtered, unfiltered, ... (so a slow drift
+    of the machine's speed falls on both alike); the ratio is of their mean wall times, and each run's time is
+    reported too.
 
     ``ppo_kwargs`` (default none: train.py's PPO, which collects 2048 agent steps per update) is for tiny test
     runs only. ``torch_threads`` (default 1) is set with ``torch.set_num_threads`` for the whole section: on a
@@ -60,20 +63,25 @@ def ppo_cost(timesteps: int = 20000, seed: int = 0, ppo_kwargs: dict | None = No
     # One tiny untimed run first: torch's and SB3's one-time set-up would otherwise land on the first timed run.
     train_ppo(setup.env_id, filtered=False, timesteps=32, seed=seed,
               ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, **setup.rl_options())
-    walls = {}
-    for filtered in (False, True):
+    if int(repeats) != repeats or repeats < 1:
+        raise ValueError(f"repeats must be a positive integer; got {repeats!r}")
+    walls = {False: [], True: []}
+    order = [(False, True) if index % 2 == 0 else (True, False) for index in range(int(repeats))]
+    for filtered in (flag for pair in order for flag in pair):
         start = time.perf_counter()
         _, curve = train_ppo(setup.env_id, filtered=filtered, timesteps=timesteps, seed=seed, ppo_kwargs=ppo_kwargs,
                              **setup.rl_options())
-        walls[filtered] = time.perf_counter() - start
+        walls[filtered].append(time.perf_counter() - start)
         if filtered:
-            intervention_rate = curve.intervention_rate
+            intervention_rate = curve.intervention_rate  # the same every repeat: same seed, same run
     env_step = _agent_step_cost(env_agent_steps, seed)
+    unfiltered, filtered = float(np.mean(walls[False])), float(np.mean(walls[True]))
     return {
         "env": ENV_ID, "timesteps": timesteps, "control_steps": timesteps * setup.action_repeat,
-        "torch_threads": torch.get_num_threads(), **env_step,
-        "unfiltered_s": walls[False], "filtered_s": walls[True], "ratio": walls[True] / walls[False],
-        "target": TARGET_RATIO, "meets_target": bool(walls[True] / walls[False] <= TARGET_RATIO),
+        "torch_threads": torch.get_num_threads(), "repeats": int(repeats), **env_step,
+        "unfiltered_s": unfiltered, "filtered_s": filtered, "ratio": filtered / unfiltered,
+        "unfiltered_runs_s": walls[False], "filtered_runs_s": walls[True],
+        "target": TARGET_RATIO, "meets_target": bool(filtered / unfiltered <= TARGET_RATIO),
         "intervention_rate": float(intervention_rate),
     }
 

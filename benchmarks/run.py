@@ -48,11 +48,13 @@ class Sizes:
     ppo_profile_agent_steps: int
     stability_steps: int
     ppo_kwargs: dict | None = None
+    ppo_repeats: int = 2  # training runs per arm, in the order U F F U (benchmarks.ppo_cost)
 
 
 FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
              5, 20000, 500, 1_000_000)
-QUICK = Sizes(100, 1000, 5000, (1, 2, 4, 8), 600, (1, 3, 5, 8), 1000, (1, 16, 256, 1024), 2048, 3, 4096, 100, 20000)
+QUICK = Sizes(100, 1000, 5000, (1, 2, 4, 8), 600, (1, 3, 5, 8), 1000, (1, 16, 256, 1024), 2048, 3, 4096, 100, 20000,
+              ppo_repeats=1)
 SECTIONS = ("filter", "env", "growth", "ppo", "stability")
 
 
@@ -103,7 +105,7 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         from benchmarks.ppo_cost import ppo_cost, profile_filtered_step
 
         results["ppo"] = ppo_cost(sizes.ppo_timesteps, ppo_kwargs=sizes.ppo_kwargs,
-                                  env_agent_steps=sizes.ppo_profile_agent_steps)
+                                  env_agent_steps=sizes.ppo_profile_agent_steps, repeats=sizes.ppo_repeats)
         results["ppo"]["profile"] = profile_filtered_step(sizes.ppo_profile_agent_steps)
     if "stability" in sections:
         _progress("stability", started)
@@ -177,10 +179,13 @@ def tables(results: dict) -> str:
                    + format_table(rows, columns))
     if "ppo" in results:
         ppo = results["ppo"]
-        ppo_row = {**ppo, "agent_ratio": _pair(ppo["agent_step_ratio"])}
+        ppo_row = {**ppo, "agent_ratio": _pair(ppo["agent_step_ratio"]),
+                   "runs": " ".join(f"{t:.1f}" for t in ppo["unfiltered_runs_s"]) + " / "
+                   + " ".join(f"{t:.1f}" for t in ppo["filtered_runs_s"])}
         out.append("PPO training wall time (CartSpring-v0, train.py settings)\n" + format_table([ppo_row], [
             ("timesteps", "agent steps", "d"), ("unfiltered_s", "unfiltered [s]", ".1f"),
-            ("filtered_s", "filtered [s]", ".1f"), ("ratio", "ratio", ".2f"), ("target", "target", ".2f"),
+            ("filtered_s", "filtered [s]", ".1f"), ("runs", "runs U / F [s]", "s"), ("ratio", "ratio", ".2f"),
+            ("target", "target", ".2f"),
             ("intervention_rate", "interventions", ".3f"), ("torch_threads", "torch threads", "d"),
             ("agent_step_unfiltered_us", "env/agent step [us]", ".0f"),
             ("agent_step_filtered_us", "filtered env/agent step [us]", ".0f"), ("agent_ratio", "env ratio", "s"),

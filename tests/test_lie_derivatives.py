@@ -1,5 +1,7 @@
 """Lie derivatives and relative degree, checked against the paper's matrices (eq. 46) and finite differences."""
 
+import sys
+
 import numpy as np
 import pytest
 import sympy
@@ -340,3 +342,74 @@ def test_non_scalar_expression_is_rejected():
         lie_derivatives(plant, sympy.Matrix([plant.barrier, plant.barrier]))
     # A 1x1 matrix is a scalar.
     assert lie_derivatives(plant, sympy.Matrix([plant.barrier])).relative_degree == 6
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The chain on Python floats (math) and with numpy: one expression, two compilations.
+
+
+@pytest.mark.parametrize("case", NONLINEAR, ids=[case[0] for case in NONLINEAR])
+def test_float_chain_matches_numpy_chain(case):
+    _, factory, build, _, _ = case
+    plant, symbols = factory()
+    lie = lie_derivatives(plant, build(symbols))
+    assert lie._evaluate_floats is not None  # these plants use only functions the math module has
+    rng = np.random.default_rng(SEED)
+    for x in rng.uniform(-3.0, 3.0, (20, plant.n_states)):
+        floats = lie.values(x.tolist())
+        assert all(type(value) is float for value in floats)
+        reference = np.asarray(lie._evaluate(*x), dtype=float).reshape(-1)
+        np.testing.assert_allclose(floats, reference, rtol=1e-12, atol=1e-12)
+        # The batch (numpy over columns) agrees with one state at a time.
+        eta, lie_f_r, lie_g = lie(x)
+        np.testing.assert_allclose(np.concatenate([eta, [lie_f_r], lie_g]), reference, rtol=1e-12, atol=1e-12)
+
+
+def test_float_chain_domain_errors_give_non_finite_values_not_exceptions():
+    """log(theta) at theta < 0 (math raises ValueError) and 1/theta at 0 (ZeroDivisionError): the chain answers as
+    numpy does, with nan and inf, for the caller (the filter) to find non-finite."""
+    plant, (theta, _) = pendulum()
+    log_chain = lie_derivatives(plant, sympy.log(theta) + 3)
+    values = log_chain.values([-1.5, 0.1])
+    assert np.isnan(values[0]) and np.isfinite(values[1:]).all()
+    inverse_chain = lie_derivatives(plant, 1 / theta + 2)
+    values = inverse_chain.values([0.0, 0.0])
+    assert np.isinf(values[0]) and not np.isfinite(values).all()
+    eta, _, _ = inverse_chain(np.array([0.0, 0.0]))
+    assert np.isinf(eta[0])
+
+
+def test_untrusted_float_translation_falls_back_to_numpy(monkeypatch):
+    """A math translation that cannot run (a function the math module lacks: NameError) is not used at all."""
+    module = sys.modules["wrappers.lie_derivatives"]  # the package exports a function of the same name
+    real_lambdify = sympy.lambdify
+
+    def lambdify(args, expressions, modules=None, **kwargs):
+        if modules == "math":
+            return lambda *x: undefined_function(*x)  # noqa: F821 - the NameError a missing name gives
+        return real_lambdify(args, expressions, modules=modules, **kwargs)
+
+    monkeypatch.setattr(module.sympy, "lambdify", lambdify)
+    plant, (theta, omega) = pendulum()
+    lie = lie_derivatives(plant, sympy.cos(theta) + 0.25 * omega)
+    assert lie._evaluate_floats is None
+    x = [0.3, -0.7]
+    np.testing.assert_allclose(lie.values(x), np.asarray(lie._evaluate(*x), dtype=float), rtol=0, atol=0)
+
+
+def test_float_chain_returns_floats_where_python_would_not():
+    """A cube root of a negative float is complex in Python and nan in numpy; a constant entry would print as an
+    int: the chain still answers in floats, nan where numpy gives nan, and keeps constants to the last bit."""
+    plant, (theta, omega) = pendulum()
+    cube_root = lie_derivatives(plant, (theta + 2) ** sympy.Rational(1, 3) + 1 + 0 * omega)
+    assert not cube_root._floats_are_real
+    inside, outside = cube_root.values([-0.5, 0.2]), cube_root.values([-3.0, 0.2])
+    assert all(type(value) is float for value in inside + outside)
+    np.testing.assert_allclose(inside, np.asarray(cube_root._evaluate(-0.5, 0.2), dtype=float), rtol=1e-12)
+    assert np.isnan(outside).all()
+    # The cart chain's L_g L_f^5 B is the constant -k1 k2 / (m1 m2 m3): a float, the exact double.
+    chain_plant = cart_spring_plant(CartSpringParams(masses=(1.0, 3.0, 1.0), stiffness=(1.0, 1.0)))
+    cart_chain = lie_derivatives(chain_plant, chain_plant.barrier)
+    assert cart_chain._floats_are_real
+    values = cart_chain.values([0.1] * 6)
+    assert all(type(value) is float for value in values) and values[-1] == -1.0 / 3.0

@@ -528,3 +528,50 @@ def test_closed_form_used_only_for_its_case(monkeypatch):
         qp.solve(np.eye(2), [0.0, 0.0], [[np.nan, 1.0]], [0.0])
     with pytest.raises(ValueError, match=r"hard rows must be an array of shape \(1, 2\)"):
         qp.solve(np.eye(2), [0.0, 0.0], [[1.0, 1.0, 1.0]], [0.0])
+
+
+def test_singular_active_set_is_polished_by_least_squares():
+    """Two copies of one row, both active with the bound of the other input: the KKT matrix of that active set is
+    singular, LU refuses it and the least-squares polish must still land exactly on the answer, u = (1, 2)."""
+    qp = SafetyQP(2, 2, u_min=[-10.0, -10.0], u_max=[10.0, 2.0])  # two rows: piqp, then the polish
+    result = qp.solve(np.eye(2), [5.0, 5.0], hard_a=[[-1.0, 0.0], [-2.0, 0.0]], hard_b=[-1.0, -2.0])
+    assert result.feasible and result.status == "solved"
+    np.testing.assert_allclose(result.u, [1.0, 2.0], rtol=0, atol=1e-12)
+
+
+def test_clf_row_square_cost_uses_its_exact_minimiser():
+    """A square invertible cost matrix (the CLF-QP's decoupling matrix): the unconstrained answer is M^-1 v, found
+    by LU, to rounding; a singular one falls back to least squares, the minimum-norm minimiser."""
+    qp = SafetyQP(2, 1, 1, u_min=[-100.0, -100.0], u_max=[100.0, 100.0], soft_weights=[10.0])
+    cost_matrix, target = np.array([[2.0, 1.0], [0.5, 3.0]]), np.array([1.0, -2.0])
+    result = qp.solve(cost_matrix, target, hard_a=[[1.0, 0.0]], hard_b=[-50.0], soft_a=[[0.0, 1.0]], soft_b=[-50.0])
+    assert result.status == "unconstrained"
+    np.testing.assert_allclose(result.u, np.linalg.solve(cost_matrix, target), rtol=1e-14)
+    singular = np.array([[1.0, 1.0], [1.0, 1.0]])
+    result = qp.solve(singular, [2.0, 2.0], hard_a=[[1.0, 0.0]], hard_b=[-50.0], soft_a=[[0.0, 1.0]], soft_b=[-50.0])
+    assert result.status == "unconstrained"
+    np.testing.assert_allclose(result.u, [1.0, 1.0], rtol=1e-12)
+
+
+def test_one_row_walk_matches_the_batch_projection():
+    """The float closed form (a walk along the multiplier) against the numpy batch closed form (a search over all
+    kinks at once), two implementations of the same KKT solution: 3000 random problems with m up to 5, zero and
+    tiny row entries, infinite bounds and infeasible rows."""
+    from wrappers import project_onto_halfspace_box
+
+    rng = np.random.default_rng(SEED)
+    for _ in range(3000):
+        m = int(rng.integers(1, 6))
+        u_min = rng.uniform(-3.0, 0.0, m)
+        u_max = u_min + rng.uniform(0.0, 4.0, m)
+        u_min[rng.random(m) < 0.15] = -np.inf
+        u_max[rng.random(m) < 0.15] = np.inf
+        reference, a, b = rng.uniform(-5.0, 5.0, m), rng.normal(size=m), 5.0 * rng.normal()
+        a[rng.random(m) < 0.2] = 0.0
+        a *= 1e-6 if rng.random() < 0.1 else 1.0
+        single = SafetyQP(m, 1, u_min=u_min, u_max=u_max).project_one_row(reference.tolist(), a.tolist(), float(b))
+        batch = project_onto_halfspace_box(reference[None], a[None], np.array([b]), u_min, u_max)
+        assert single.status == batch.status[0] and single.feasible == bool(batch.feasible[0])
+        np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-12)
+        if single.feasible and np.linalg.norm(a) > 0:
+            assert a @ single.u >= b - 1e-12 * np.linalg.norm(a) * (1.0 + np.abs(single.u).max())

@@ -125,6 +125,8 @@ class ExponentialCBF:
         exact = np.poly(self.poles)[1:][::-1].real
         if not np.allclose(self.gains, exact, rtol=1e-9, atol=0.0):
             self.gains = exact
+        self.gains.flags.writeable = False  # row_values works from this copy on floats: the two must not part
+        self._gains_list = self.gains.tolist()
         # The coefficients of the outputs y_i in eta_b: y_0 = B = e_1 . eta_b; y_i = shift(y_{i-1}) + p_i y_{i-1}
         # (eq. 41), since d/dt L_f^k B = L_f^{k+1} B for k < r_b - 1.
         coefficients = np.zeros((self.relative_degree, self.relative_degree))
@@ -146,10 +148,22 @@ class ExponentialCBF:
 
     def row(self, x: np.ndarray) -> BarrierRow:
         """The ECBF condition at state ``x`` as ``a @ u >= b`` (eq. 38 with eq. 32)."""
-        eta, lie_f_r, lie_g_lie_f = self.lie(x)
-        # Without a margin eta is its own tightening (eta[0] - 0.0 is eta[0], bit for bit): no copy per step.
-        tightened = eta if self.margin == 0.0 else self._tightened(eta)
-        return BarrierRow(a=lie_g_lie_f, b=-lie_f_r - float(self.gains @ tightened), eta=eta)
+        a, b, values = self.row_values(x.tolist() if isinstance(x, np.ndarray) else x)
+        return BarrierRow(a=np.array(a), b=b, eta=np.array(values[: self.relative_degree]))
+
+    def row_values(self, x: list) -> tuple[list, float, list]:
+        """:meth:`row` on Python floats, for callers on the hot path: ``(a, b, chain)``.
+
+        ``x`` is the state as a list of n floats; ``a`` is a list of m floats, ``b`` a float and ``chain`` the
+        whole Lie-derivative chain of :meth:`LieDerivatives.values` (``chain[0]`` is B(x), untightened).
+        """
+        values = self.lie.values(x)
+        r = self.relative_degree
+        # -K_b eta_b of the tightened barrier: eta_b's first entry is B - margin, the others are unchanged.
+        feedback = self._gains_list[0] * (values[0] - self.margin)
+        for gain, value in zip(self._gains_list[1:], values[1:r]):
+            feedback += gain * value
+        return values[r + 1 :], -values[r] - feedback, values
 
     def rows(self, states: np.ndarray) -> BarrierRows:
         """The ECBF condition at each of N states (rows of ``states``, shape (N, n)); row k equals ``row(states[k])``.

@@ -6,7 +6,9 @@ relative degree r is the first k with L_g L_f^{k-1} h not identically zero, and 
     h^{(r)} = L_f^r h(x) + L_g L_f^{r-1} h(x) u.
 
 :func:`lie_derivatives` returns a :class:`LieDerivatives` holding the symbolic chain and one compiled function that
-evaluates the whole chain at a state in a single call (``sympy.lambdify`` with common-subexpression elimination).
+evaluates the whole chain at a state in a single call (``sympy.lambdify`` with common-subexpression elimination):
+one compiled for Python floats (the ``math`` module, for one state at a time) and one for numpy (batches, and the
+fallback where the float one cannot answer).
 """
 
 from __future__ import annotations
@@ -49,6 +51,26 @@ class LieDerivatives:
     lie_g_lie_f: tuple
     _evaluate: Callable = field(repr=False, compare=False)
     _n_inputs: int = field(repr=False, compare=False)
+    _evaluate_floats: Callable | None = field(default=None, repr=False, compare=False)
+    _floats_are_real: bool = field(default=False, repr=False, compare=False)  # no conversion needed (see below)
+
+    def values(self, x) -> list[float]:
+        """The whole chain at one state as a flat list of floats: ``[h, L_f h, ..., L_f^{r-1} h, L_f^r h]`` followed
+        by the m entries of ``L_g L_f^{r-1} h``.
+
+        ``x`` is a sequence of n floats (a list is fastest). The chain is evaluated on Python floats (the ``math``
+        module: about 20 times cheaper per operation than numpy on scalars). Where that cannot answer (a domain
+        error such as sqrt of a negative number, a division by zero, an overflow, a complex power), it is evaluated
+        with numpy instead, which returns nan or inf there as the batch does; the caller checks finiteness.
+        """
+        if self._evaluate_floats is not None:
+            try:
+                values = self._evaluate_floats(*x)
+                return values if self._floats_are_real else list(map(float, values))
+            except (ArithmeticError, ValueError, TypeError):
+                pass
+        with np.errstate(all="ignore"):
+            return np.asarray(self._evaluate(*np.asarray(x, dtype=float)), dtype=float).reshape(-1).tolist()
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         """Evaluate the chain at the state ``x``.
@@ -62,10 +84,9 @@ class LieDerivatives:
         lie_g_lie_f_r1 : ndarray, shape (m,)
             L_g L_f^{r-1} h.
         """
-        values = self._evaluate(*x)
+        values = self.values(x.tolist() if isinstance(x, np.ndarray) else x)
         r = self.relative_degree
-        eta = np.array(values[:r], dtype=float)
-        return eta, float(values[r]), np.array(values[r + 1 :], dtype=float).reshape(self._n_inputs)
+        return np.array(values[:r]), values[r], np.array(values[r + 1 :])
 
     def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Evaluate the chain at N states in one call of the compiled function.
@@ -89,7 +110,7 @@ class LieDerivatives:
         The function lambdify compiled is fed whole columns: numpy broadcasts it over the batch, except that
         entries constant in x come back as scalars (they are broadcast here). An expression whose numpy translation
         does not broadcast (an entry of the wrong shape, or an error) is evaluated state by state instead, with the
-        same numbers as :meth:`__call__`. So are batches of fewer than 16 states: each array operation costs about
+        numbers as numpy gives one state at a time (equal to :meth:`__call__` to rounding). So are batches of fewer than 16 states: each array operation costs about
         a microsecond whatever its length, against tens of nanoseconds on scalars, and the elastic arm's chain has
         hundreds of them.
         """
@@ -176,6 +197,10 @@ def lie_derivatives(plant: ControlAffinePlant, expression, name: str = "h") -> L
 def _compile(plant, expression, lie_f, lie_g_row, relative_degree) -> LieDerivatives:
     outputs = [*lie_f, *lie_g_row]
     evaluate = sympy.lambdify(plant.state_symbols, outputs, modules="numpy", cse=True)
+    # For the float version, constant entries as 17-digit Floats (printed as float literals that round-trip the
+    # double): lambdify would print Integer -1 as the int -1.
+    float_outputs = [_as_float_literal(entry) for entry in outputs]
+    evaluate_floats = _compile_for_floats(plant, float_outputs, evaluate)
     return LieDerivatives(
         expression=expression,
         relative_degree=relative_degree,
@@ -183,7 +208,78 @@ def _compile(plant, expression, lie_f, lie_g_row, relative_degree) -> LieDerivat
         lie_g_lie_f=lie_g_row,
         _evaluate=evaluate,
         _n_inputs=plant.n_inputs,
+        _evaluate_floats=evaluate_floats,
+        _floats_are_real=evaluate_floats is not None and all(map(_real_on_floats, float_outputs)),
     )
+
+
+def _as_float_literal(entry):
+    """A constant entry (1, 1/3, 1.2 pi) as a 17-digit Float; anything else as it is."""
+    if entry.is_number:
+        value = entry.evalf(17)
+        if value.is_Float:
+            return value
+    return entry
+
+
+# Functions the math module computes as floats from floats (or raises: a domain error, an overflow).
+_REAL_FUNCTIONS = (sympy.sin, sympy.cos, sympy.tan, sympy.exp, sympy.log, sympy.asin, sympy.acos, sympy.atan,
+                   sympy.atan2, sympy.sinh, sympy.cosh, sympy.tanh, sympy.Abs)
+
+
+def _real_on_floats(expression) -> bool:
+    """Whether the math translation of ``expression`` returns a Python float whenever its arguments are floats.
+
+    True for sums and products of the states and float constants, integer powers, square roots and the functions
+    above. Anything else may return an int (Max(x, 0) at x < 0 gives 0) or a complex number (a negative float to
+    a power 1/3), and the chain's values are then converted to float one by one.
+    """
+    if expression.has(sympy.I):
+        return False
+    for node in sympy.preorder_traversal(expression):
+        # A number inside a sum or product (printed 2 or 1/3) meets a float there: the result is a float. (A whole
+        # entry that is a number was made a Float before compiling.)
+        if node.is_Symbol or node.is_Number or node.is_NumberSymbol or node.is_Add or node.is_Mul:
+            continue
+        if node.is_Pow:
+            if node.exp.is_Integer or node.exp in (sympy.S.Half, -sympy.S.Half):
+                continue
+            return False
+        if isinstance(node, _REAL_FUNCTIONS):
+            continue
+        return False
+    return True
+
+
+def _compile_for_floats(plant, outputs, evaluate_numpy, n_probes: int = 4) -> Callable | None:
+    """The chain compiled for Python floats (``math``), or None where that translation cannot be trusted.
+
+    lambdify's ``math`` printer has no translation for some functions numpy has, and may print them unresolved; so
+    the float version is used only if it agrees with the numpy one (to 1e-9, relative) at every probe state where
+    both answer, and answers at one at least.
+    """
+    try:
+        evaluate_floats = sympy.lambdify(plant.state_symbols, outputs, modules="math", cse=True)
+    except Exception:  # noqa: BLE001 - any failure to translate means: use numpy
+        return None
+    rng = np.random.default_rng(1)
+    answered = 0
+    for _ in range(n_probes):
+        state = rng.uniform(-2.0, 2.0, plant.n_states)
+        try:
+            floats = np.array([float(value) for value in evaluate_floats(*state.tolist())])
+        except (ArithmeticError, ValueError, TypeError):
+            continue
+        except Exception:  # noqa: BLE001 - a name the math module lacks (NameError), or worse
+            return None
+        with np.errstate(all="ignore"):
+            reference = np.asarray(evaluate_numpy(*state), dtype=float).reshape(-1)
+        finite = np.isfinite(reference)
+        if not np.array_equal(finite, np.isfinite(floats)) or not np.allclose(
+                floats[finite], reference[finite], rtol=1e-9, atol=1e-12):
+            return None
+        answered += 1
+    return evaluate_floats if answered else None
 
 
 def _identically_zero(row: sympy.Matrix, plant: ControlAffinePlant, n_samples: int = 4) -> bool:

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import piqp
@@ -46,9 +48,9 @@ def _vector(value, size: int, name: str) -> np.ndarray:
     return array.reshape(size)
 
 
-@dataclass(frozen=True)
-class QPResult:
-    """What one solve produced.
+class QPResult(NamedTuple):
+    """What one solve produced (immutable; a named tuple, as it is made every control period and a frozen dataclass
+    costs three times as much to create).
 
     Attributes
     ----------
@@ -172,7 +174,7 @@ class SafetyQP:
                 f"cost_matrix must have shape (k, {m}) and cost_target shape (k,); got {cost_matrix.shape} "
                 f"and {cost_target.shape}"
             )
-        if not (np.all(np.isfinite(cost_matrix)) and np.all(np.isfinite(cost_target))):
+        if not (np.isfinite(cost_matrix).all() and np.isfinite(cost_target).all()):
             raise ValueError(f"cost_matrix and cost_target must be finite; got {cost_matrix} and {cost_target}")
         hard_a_raw, hard_b_raw = self._rows(hard_a, hard_b, self.n_hard, "hard")
         soft_a, soft_b = self._rows(soft_a, soft_b, self.n_soft, "soft")
@@ -191,7 +193,7 @@ class SafetyQP:
         hard_b = np.where(inert, -1.0, hard_b_raw / safe_norms)
         reach_low, reach_high = self._reach(hard_a)
         hard_b = np.clip(hard_b, reach_low - 1.0, reach_high + 1.0)
-        self._hard_rows = hard_a_raw, hard_b_raw, bool(np.any(inert & (hard_b_raw > 0)))
+        self._hard_rows = hard_a_raw, hard_b_raw, bool((inert & (hard_b_raw > 0)).any())
         soft_norms = np.maximum(np.linalg.norm(soft_a, axis=1), _ROW_SCALE_FLOOR)
         soft_a, soft_b = soft_a / soft_norms[:, None], soft_b / soft_norms
         self._soft_norms = soft_norms
@@ -199,14 +201,17 @@ class SafetyQP:
         # The cost's own minimiser, if it already satisfies every row with zero slack, is the answer: returning it
         # exactly keeps the filter minimally invasive (a safe nominal action passes bit for bit).
         if cost_minimiser is None:
-            u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
+            # M square and invertible (the CLF-QP's decoupling matrix, usually): one LU solve; else least squares.
+            u_free = _lu_solve(cost_matrix, cost_target) if cost_matrix.shape[0] == m else None
+            if u_free is None:
+                u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
         else:
             u_free = np.asarray(cost_minimiser, dtype=float).reshape(m)
         if (
-            np.all(u_free >= self.u_min)
-            and np.all(u_free <= self.u_max)
-            and np.all(hard_a @ u_free >= hard_b)
-            and np.all(soft_a @ u_free >= soft_b)
+            (u_free >= self.u_min).all()
+            and (u_free <= self.u_max).all()
+            and (hard_a @ u_free >= hard_b).all()
+            and (soft_a @ u_free >= soft_b).all()
         ):
             return self._result(u_free, np.zeros(self.n_soft), True, "unconstrained", 0)
 
@@ -234,7 +239,7 @@ class SafetyQP:
         x_u = np.concatenate([self.u_max, np.full(self.n_soft, np.inf)])
 
         status, z, iterations = self._run(self._solver, "_is_set_up", p, c, g, h_u, x_l, x_u)
-        if status == piqp.PIQP_SOLVED and np.all(np.isfinite(z)):
+        if status == piqp.PIQP_SOLVED and np.isfinite(z).all():
             z = _polished(z, p, c, g, h_u, x_l, x_u)
             u = np.clip(z[:m], self.u_min, self.u_max)
             return self._result(u, z[m:], True, "solved", iterations)
@@ -279,28 +284,35 @@ class SafetyQP:
         returned, unchanged, when it already meets the row (default: a new array of ``free``).
         """
         free = reference if free is None else free
-        norm = math.sqrt(sum(entry * entry for entry in a))
+        bounds = self._bounds
+        norm = math.hypot(*a)
         inert = norm < _ROW_SCALE_FLOOR
         a_unit = [0.0] * len(a) if inert else [entry / norm for entry in a]
         b_unit = -1.0 if inert else b / norm
-        reach_low = reach_high = 0.0
-        for entry, (low, high) in zip(a_unit, self._bounds):
-            if entry > 0:
-                reach_low, reach_high = reach_low + entry * low, reach_high + entry * high
-            elif entry < 0:
-                reach_low, reach_high = reach_low + entry * high, reach_high + entry * low
-        b_unit = min(max(b_unit, reach_low - 1.0), reach_high + 1.0)
-
-        if all(low <= entry <= high for entry, (low, high) in zip(free, self._bounds)) and _dot(a_unit, free) >= b_unit:
+        inside = True
+        for entry, (low, high) in zip(free, bounds):
+            if not low <= entry <= high:
+                inside = False
+                break
+        # Inside the box a . u lies in its reach over the box, so clipping b_unit to just outside that reach (below)
+        # would not change this test: it is made on the raw bound, and the reach computed only when needed.
+        if inside and _dot(a_unit, free) >= b_unit:
             u = np.array(free) if minimiser is None else minimiser
             u_list, feasible, status = free, True, "unconstrained"
         else:
-            u_list = [min(max(entry, low), high) for entry, (low, high) in zip(reference, self._bounds)]
+            reach_low = reach_high = 0.0
+            for entry, (low, high) in zip(a_unit, bounds):
+                if entry > 0:
+                    reach_low, reach_high = reach_low + entry * low, reach_high + entry * high
+                elif entry < 0:
+                    reach_low, reach_high = reach_low + entry * high, reach_high + entry * low
+            b_unit = min(max(b_unit, reach_low - 1.0), reach_high + 1.0)
+            u_list = [min(max(entry, low), high) for entry, (low, high) in zip(reference, bounds)]
             infeasible = reach_high < b_unit
             if _dot(a_unit, u_list) < b_unit:
                 # A hard row where the box can meet it, the relaxed problem's exact penalty where it cannot.
                 penalty = self.relaxation_penalty * max(1.0, max(map(abs, reference))) if infeasible else math.inf
-                u_list = _projection_onto_row(reference, a_unit, b_unit, self._bounds, penalty)
+                u_list = _projection_onto_row(reference, a_unit, b_unit, bounds, penalty)
             feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
             status = "solved" if feasible else "relaxed"
             u = np.array(u_list)
@@ -308,7 +320,8 @@ class SafetyQP:
         return QPResult(
             u=u,
             soft_slack=_NO_SLACK,
-            hard_slack=np.array([0.0 if feasible else max(b - _dot(a, u_list), 0.0)]),
+            # A new array each time, never a shared one: users keep what ends up in info (Gymnasium's checker).
+            hard_slack=np.zeros(1) if feasible else np.array([max(b - _dot(a, u_list), 0.0)]),
             feasible=feasible,
             status=status,
             iterations=0,
@@ -379,7 +392,7 @@ class SafetyQP:
                 f"{kind} rows must be an array of shape ({count}, {m}) and a vector of shape ({count},); got "
                 f"{None if a is None else a.shape} and {None if b is None else b.shape}"
             )
-        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        if not (np.isfinite(a).all() and np.isfinite(b).all()):
             raise FloatingPointError(f"{kind} rows are not finite at this state: a = {a}, b = {b}")
         return a, b
 
@@ -543,43 +556,67 @@ def _on_row(reference, a, b, u_min, u_max, penalty) -> np.ndarray:
 
 
 def _dot(a, u) -> float:
-    return sum(a_i * u_i for a_i, u_i in zip(a, u))
+    return sum(map(operator.mul, a, u))
 
 
 def _projection_onto_row(reference, a, b, bounds, penalty) -> list:
     """:func:`_on_row` for one problem, in Python floats (lists ``reference``, ``a``; ``bounds`` of (low, high)):
-    clip(reference + lam a) at the lam > 0 where a . u(lam) + max(0, (lam - penalty) / 2) = b."""
-    kinks = {penalty} if math.isfinite(penalty) else set()
+    clip(reference + lam a) at the lam > 0 where a . u(lam) + max(0, (lam - penalty) / 2) = b.
+
+    One walk along lam: the left side is piecewise linear with slope sum(a_i^2) over the entries inside their
+    bounds (plus 1/2 past the penalty), so it is followed kink by kink, from its value at lam = 0, to the segment
+    where it reaches b; there lam is one division.
+    """
+    value, slope, events = 0.0, 0.0, []  # events: (lam, change of slope)
+    for r, a_i, (low, high) in zip(reference, a, bounds):
+        if a_i == 0:
+            continue
+        weight = a_i * a_i
+        # The entry moves from its start toward `toward` (the bound a_i points to) and stops there.
+        start, toward = (low, high) if a_i > 0 else (high, low)
+        if (r - start) * a_i < 0:  # below the box on a_i's side: enters it at lam = (start - r) / a_i
+            value += a_i * start
+            events.append(((start - r) / a_i, weight))
+        elif (r - toward) * a_i < 0:  # inside the box: moves from lam = 0
+            value += a_i * r
+            slope += weight
+        else:  # already at (or past) the far bound: stays there
+            value += a_i * toward
+            continue
+        leave = (toward - r) / a_i
+        if math.isfinite(leave):
+            events.append((leave, -weight))
+    if math.isfinite(penalty):
+        events.append((penalty, 0.5))
+    events.sort()
+    lam, end = 0.0, math.inf
+    for kink, change in events:
+        if kink > lam:
+            reached = value + slope * (kink - lam)
+            if reached >= b:
+                end = kink
+                break
+            value, lam = reached, kink
+        slope += change
+    # The segment [lam, end] crosses b. The walk's running sums carry rounding from every kink before it, so the
+    # line on the segment is recomputed from the entries: which move with lam there (and the slack, past its
+    # kink), and what the others contribute.
+    probe = 0.5 * (lam + end) if end < math.inf else lam + 1.0
+    fixed_part, gain = 0.0, 0.0
     for r, a_i, (low, high) in zip(reference, a, bounds):
         if a_i != 0:
-            kinks.update(k for k in ((low - r) / a_i, (high - r) / a_i) if math.isfinite(k) and k > 0)
-
-    def row_at(lam):
-        return (sum(a_i * min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)
-                    if a_i != 0) + max(0.0, 0.5 * (lam - penalty)))
-
-    start = 0.0
-    for end in sorted(kinks) + [math.inf]:
-        if end < math.inf and row_at(end) < b:
-            start = end
-            continue
-        # The segment [start, end] crosses b; on it the free entries (and the slack, past its kink) move with lam
-        # and the others stay put, so a . u(lam) + s(lam) = b is linear in lam.
-        probe = 0.5 * (start + end) if end < math.inf else start + 1.0
-        fixed_part, gain = 0.0, 0.0
-        for r, a_i, (low, high) in zip(reference, a, bounds):
             moved = r + probe * a_i
-            if a_i != 0 and low < moved < high:
+            if low < moved < high:
                 fixed_part += a_i * r
                 gain += a_i * a_i
-            elif a_i != 0:
+            else:
                 fixed_part += a_i * min(max(moved, low), high)
-        if probe > penalty:
-            fixed_part -= 0.5 * penalty
-            gain += 0.5
-        # No gain is left only past every kink of a row the box meets exactly at its best vertex: that vertex.
-        lam = (b - fixed_part) / gain if gain > 0 else start
-        return [min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)]
+    if probe > penalty:
+        fixed_part -= 0.5 * penalty
+        gain += 0.5
+    # No gain is left only past every kink of a row the box meets exactly at its best vertex: that vertex.
+    lam = (b - fixed_part) / gain if gain > 0 else lam
+    return [min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)]
 
 
 _ACTIVE_TOLERANCE = 1e-5  # a row or bound this close to tight at piqp's answer is taken as active
@@ -597,39 +634,67 @@ def _polished(z, p, c, g, h_u, x_l, x_u):
     """
     residual = h_u - g @ z
     candidates = [residual <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(h_u)), np.zeros(len(h_u), dtype=bool)]
-    for active_rows in candidates:
-        at_upper = np.isfinite(x_u) & (x_u - z <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_u)))
-        at_lower = np.isfinite(x_l) & (z - x_l <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_l))) & ~at_upper
-        for _ in range(2):  # a second pass frees bounds whose multiplier came out with the wrong sign
-            fixed = at_upper | at_lower
-            free = ~fixed
-            z_fixed = np.where(at_upper, x_u, np.where(at_lower, x_l, 0.0))
-            g_active = g[active_rows]
-            k_free, k_rows = int(free.sum()), int(active_rows.sum())
-            kkt = np.zeros((k_free + k_rows, k_free + k_rows))
-            kkt[:k_free, :k_free] = p[np.ix_(free, free)]
-            kkt[:k_free, k_free:] = g_active[:, free].T
-            kkt[k_free:, :k_free] = g_active[:, free]
-            rhs = np.concatenate([-c[free] - p[np.ix_(free, fixed)] @ z_fixed[fixed],
-                                  h_u[active_rows] - g_active[:, fixed] @ z_fixed[fixed]])
-            solution = np.linalg.lstsq(kkt, rhs, rcond=None)[0]
-            candidate = z_fixed.copy()
-            candidate[free] = solution[:k_free]
-            multipliers = solution[k_free:]
-            gradient = p @ candidate + c + g_active.T @ multipliers  # = -(bound multipliers) on fixed entries
-            wrong_upper = at_upper & (gradient > 1e-9)
-            wrong_lower = at_lower & (gradient < -1e-9)
-            if not (wrong_upper.any() or wrong_lower.any()):
-                break
-            at_upper &= ~wrong_upper
-            at_lower &= ~wrong_lower
-        else:
-            continue
-        feasible = (
-            np.all(g @ candidate <= h_u + _FEASIBILITY_TOLERANCE)
-            and np.all(candidate <= x_u + _FEASIBILITY_TOLERANCE)
-            and np.all(candidate >= x_l - _FEASIBILITY_TOLERANCE)
-        )
-        if feasible and np.all(multipliers >= -1e-9) and np.all(np.isfinite(candidate)):
-            return candidate
+    # An LU solve first (a quarter of least squares' cost); least squares, the minimum-norm solution, only if no
+    # active set gave a valid point that way (a singular system, as with more active rows than free inputs).
+    for linear_solve in (_lu_solve, _least_squares_solve):
+        for active_rows in candidates:
+            candidate = _kkt_point(z, p, c, g, h_u, x_l, x_u, active_rows, linear_solve)
+            if candidate is not None:
+                return candidate
     return z
+
+
+def _kkt_point(z, p, c, g, h_u, x_l, x_u, active_rows, linear_solve):
+    """The KKT point of the active set ``active_rows`` (and the bounds active at ``z``), or None if it is not a
+    valid one (infeasible, a multiplier of the wrong sign, or the linear solve failed)."""
+    at_upper = np.isfinite(x_u) & (x_u - z <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_u)))
+    at_lower = np.isfinite(x_l) & (z - x_l <= _ACTIVE_TOLERANCE * np.maximum(1.0, np.abs(x_l))) & ~at_upper
+    g_active = g[active_rows]
+    for _ in range(2):  # a second pass frees bounds whose multiplier came out with the wrong sign
+        fixed = at_upper | at_lower
+        free = ~fixed
+        z_fixed = np.where(at_upper, x_u, np.where(at_lower, x_l, 0.0))
+        k_free, k_rows = int(free.sum()), int(active_rows.sum())
+        kkt = np.zeros((k_free + k_rows, k_free + k_rows))
+        p_free = p[free]
+        kkt[:k_free, :k_free] = p_free[:, free]
+        kkt[:k_free, k_free:] = g_active[:, free].T
+        kkt[k_free:, :k_free] = g_active[:, free]
+        rhs = np.concatenate([-c[free] - p_free[:, fixed] @ z_fixed[fixed],
+                              h_u[active_rows] - g_active[:, fixed] @ z_fixed[fixed]])
+        solution = linear_solve(kkt, rhs)
+        if solution is None:
+            return None
+        candidate = z_fixed.copy()
+        candidate[free] = solution[:k_free]
+        multipliers = solution[k_free:]
+        gradient = p @ candidate + c + g_active.T @ multipliers  # = -(bound multipliers) on fixed entries
+        wrong_upper = at_upper & (gradient > 1e-9)
+        wrong_lower = at_lower & (gradient < -1e-9)
+        if not (wrong_upper.any() or wrong_lower.any()):
+            break
+        at_upper &= ~wrong_upper
+        at_lower &= ~wrong_lower
+    else:
+        return None
+    feasible = (
+        (g @ candidate <= h_u + _FEASIBILITY_TOLERANCE).all()
+        and (candidate <= x_u + _FEASIBILITY_TOLERANCE).all()
+        and (candidate >= x_l - _FEASIBILITY_TOLERANCE).all()
+    )
+    if feasible and (multipliers >= -1e-9).all() and np.isfinite(candidate).all():
+        return candidate
+    return None
+
+
+def _lu_solve(kkt, rhs):
+    """np.linalg.solve, or None where the matrix is singular or the solution is not finite."""
+    try:
+        solution = np.linalg.solve(kkt, rhs)
+    except np.linalg.LinAlgError:
+        return None
+    return solution if np.isfinite(solution).all() else None
+
+
+def _least_squares_solve(kkt, rhs):
+    return np.linalg.lstsq(kkt, rhs, rcond=None)[0]

@@ -219,6 +219,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
+        self._action_shape, self._action_dtype = env.action_space.shape, env.action_space.dtype
         self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
         self._base = base
         self._warned_invalid = False
@@ -238,16 +239,20 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
         """The safe action for the environment's current state, and the diagnostics put in ``info``."""
-        shape = self.action_space.shape
-        try:
-            u_nominal = np.asarray(action, dtype=float)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"action must be a real array of shape {shape}; got {action!r}") from error
-        if u_nominal.shape == () and shape == (1,):
-            u_nominal = u_nominal.reshape(1)
-        if u_nominal.shape != shape:
-            raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
-        nominal_invalid = not np.isfinite(u_nominal).all()
+        shape = self._action_shape
+        if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
+            u_nominal = action  # what a policy in physical units passes every step: nothing to convert or check
+        else:
+            try:
+                u_nominal = np.asarray(action, dtype=float)
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"action must be a real array of shape {shape}; got {action!r}") from error
+            if u_nominal.shape == () and shape == (1,):
+                u_nominal = u_nominal.reshape(1)
+            if u_nominal.shape != shape:
+                raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
+        reference_list = u_nominal.tolist()
+        nominal_invalid = not all(map(math.isfinite, reference_list))
         reference = u_nominal
         if nominal_invalid:
             if not self._warned_invalid:
@@ -259,49 +264,56 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 )
                 self._warned_invalid = True
             reference = np.zeros(shape)
+            reference_list = reference.tolist()
 
-        x = np.asarray(self._base.state, dtype=float)
-        rows = [certificate.row(x) for certificate in self.certificates]
+        state = self._base.state
+        x_list = state.tolist() if isinstance(state, np.ndarray) else np.asarray(state, dtype=float).tolist()
         if self._one_row_in_input_metric and self._qp.closed_form:
             # The common case (one barrier, the input metric): straight to the QP's closed form on floats, the
             # checks solve() would make done here already or below (a non-finite row goes the general way).
-            row = rows[0]
-            a, b = row.a.tolist(), float(row.b)
+            a, b, chain = row = self.certificates[0].row_values(x_list)
             if math.isfinite(b) and all(map(math.isfinite, a)):
-                reference_list = reference.tolist()
                 return self._report(
                     u_nominal, self._qp.project_one_row(reference_list, a, b, reference_list, reference),
-                    nominal_invalid, rows)
+                    nominal_invalid, [chain[0]], reference_list)
+            rows = [row]
+        else:
+            rows = [certificate.row_values(x_list) for certificate in self.certificates]  # (a, b, chain), floats
+        barriers = [row[2][0] for row in rows]
         if self._output_chains is None:
             metric = self._identity
         else:
+            x = np.array(x_list)
             metric = np.array([chain(x)[2] for chain in self._output_chains])  # A(x), row j: L_g L_f^{r_j-1} y_j
-        if len(rows) == 1:  # the common case, without building arrays from lists (SafetyQP takes (m,) and a float)
-            hard_a, hard_b = rows[0].a, rows[0].b
+        if len(rows) == 1:  # the common case, without building a matrix (SafetyQP takes (m,) and a float)
+            hard_a, hard_b = np.array(rows[0][0]), rows[0][1]
         else:
-            hard_a, hard_b = np.array([row.a for row in rows]), np.array([row.b for row in rows])
+            hard_a, hard_b = np.array([row[0] for row in rows]), np.array([row[1] for row in rows])
         result = self._qp.solve(metric, metric @ reference, hard_a=hard_a, hard_b=hard_b, cost_minimiser=reference)
-        return self._report(u_nominal, result, nominal_invalid, rows)
+        return self._report(u_nominal, result, nominal_invalid, barriers, reference_list)
 
     @staticmethod
-    def _report(u_nominal, result, nominal_invalid, rows):
-        """``(u_safe, info["safety_filter"])`` from the QP's result."""
+    def _report(u_nominal, result, nominal_invalid, barriers, nominal_list):
+        """``(u_safe, info["safety_filter"])`` from the QP's result; ``nominal_list`` is ``u_nominal.tolist()``."""
         u_safe = result.u
         return u_safe, {
             "u_nominal": u_nominal.copy(),
             "u_safe": u_safe.copy(),
-            # Same shapes (the QP's u has the action's): elementwise, as np.array_equal would, without its checks.
-            "intervened": bool(nominal_invalid or (u_safe != u_nominal).any()),
+            # Entry by entry, as np.array_equal would (the QP's u has the action's shape), on floats: cheaper; and
+            # not at all when the QP handed the nominal itself back.
+            "intervened": nominal_invalid or (u_safe is not u_nominal and u_safe.tolist() != nominal_list),
             "feasible": result.feasible,
             "status": result.status,
             "nominal_invalid": nominal_invalid,
             "barrier_slack": result.hard_slack,
-            "barriers": np.array([row.eta[0] for row in rows]),
+            "barriers": np.array(barriers),
         }
 
     def step(self, action):
         u_safe, report = self.filter(action)
-        obs, reward, terminated, truncated, info = self.env.step(u_safe.astype(self.action_space.dtype))
+        # The report holds its own copy of u_safe: the plant may take this one as it is.
+        obs, reward, terminated, truncated, info = self.env.step(
+            u_safe if u_safe.dtype == self._action_dtype else u_safe.astype(self._action_dtype))
         info = dict(info)
         info["safety_filter"] = report
         return obs, reward, terminated, truncated, info
