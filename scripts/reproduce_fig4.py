@@ -3,6 +3,11 @@
     python scripts/reproduce_fig4.py                        # limits -1.0 -0.8 -0.65 -0.5, writes results/fig4/
     python scripts/reproduce_fig4.py --limits -1 -0.9 -0.8 -0.75 -0.7 -0.65 -0.6 -0.55 -0.5    # the sweep
     python scripts/reproduce_fig4.py --limits -0.9 --horizon 5
+    python scripts/reproduce_fig4.py --perturbed-starts 10   # also 9 starts moved by about 1e-9 per limit
+
+The closed loop is chaotic: a start moved by 1e-9 (or any change of rounding) can change which runs reach theta_d.
+``--perturbed-starts N`` measures how often each outcome occurs over N starts per limit (the default start and
+N - 1 moved by ``--perturbation`` times a standard normal in every state; seeded).
 
 The arm swings from theta = [-pi, 0] to theta_d = [pi, 0] through the bottom; the ECBF keeps the end effector
 above p2y_min. Prints a table (lowest p2y, peak torques, final angle error per run), writes ``fig4.json`` and saves
@@ -59,6 +64,34 @@ def run(limits, poles, margin=0.0, slack_weight=None, **env_kwargs):
     return rows, runs
 
 
+def perturbed_starts(limits, poles, n_starts: int, perturbation: float, margin=0.0, slack_weight=None, seed=0,
+                     reached=0.25, **env_kwargs) -> list[dict]:
+    """The ECBF-CLF-QP from ``n_starts`` starts per limit (the default one first): one summary row per limit.
+
+    A run *reaches* theta_d when it ends within ``reached`` rad of it, is *safe* when no step is below the limit
+    and every QP was feasible.
+    """
+    rng = np.random.default_rng(seed)
+    table = []
+    for p2y_min in limits:
+        outcomes = []
+        for index in range(n_starts):
+            env = gym.make("ElasticTwoLink-v0", **{**env_kwargs, "p2y_min": p2y_min})
+            start = env.unwrapped.initial_state + (perturbation * rng.standard_normal(8) if index else 0.0)
+            trajectory = rollout(env, ECBFCLFQP(env, poles=poles, margin=margin, slack_weight=slack_weight),
+                                 options={"state": start})
+            outcomes.append(summarise("ECBF-CLF-QP", p2y_min, env, trajectory))
+        safe = [row["violation_steps"] == 0 and row["infeasible_steps"] == 0 for row in outcomes]
+        table.append({
+            "p2y_min": p2y_min, "starts": n_starts, "safe": sum(safe),
+            "safe_and_reached": sum(ok and row["final_angle_error"] < reached for ok, row in zip(safe, outcomes)),
+            "median_room": float(np.median([row["lowest_p2y"] - p2y_min for row in outcomes])),
+            "final_errors": [round(row["final_angle_error"], 3) for row in outcomes],
+            "runs": outcomes,
+        })
+    return table
+
+
 def plot(runs, path: Path) -> None:
     import matplotlib
 
@@ -111,6 +144,11 @@ def main(argv=None) -> list[dict]:
                              "0 is the paper's bare condition, which rides the limit with breaches of about 1 mm)")
     parser.add_argument("--slack-weight", type=float, default=None,
                         help="CLF slack weight p (default: the environment's setting in agents.PAPER_CLF_SETTINGS)")
+    parser.add_argument("--perturbed-starts", type=int, default=0,
+                        help="also run the ECBF-CLF-QP from this many starts per limit (the default one and "
+                             "N - 1 moved by --perturbation) and tabulate how often each outcome occurs")
+    parser.add_argument("--perturbation", type=float, default=1e-9,
+                        help="scale of the moved starts' offset, in every state's units (default 1e-9)")
     parser.add_argument("--out", type=Path, default=Path("results/fig4"), help="output folder")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
     args = parser.parse_args(argv)
@@ -123,10 +161,21 @@ def main(argv=None) -> list[dict]:
         ("final_theta2", "final th2", ".3f"), ("final_angle_error", "|th - th_d| [rad]", ".3f"),
         ("violation_steps", "steps below", "d"), ("infeasible_steps", "infeasible", "d"),
     ]))
+    report = {"poles": args.poles, "margin": args.margin, "slack_weight": args.slack_weight, "runs": rows}
+    if args.perturbed_starts:
+        if args.perturbed_starts < 1:
+            parser.error("--perturbed-starts must be a positive integer")
+        table = perturbed_starts(args.limits, args.poles, args.perturbed_starts, args.perturbation, args.margin,
+                                 args.slack_weight, horizon=args.horizon, dt=args.dt)
+        print(f"\nECBF-CLF-QP from {args.perturbed_starts} starts per limit (moved by {args.perturbation:g}):")
+        print(format_table([{**row, "errors": " ".join(map(str, row["final_errors"]))} for row in table], [
+            ("p2y_min", "p2y_min [m]", ".2f"), ("starts", "starts", "d"), ("safe", "safe", "d"),
+            ("safe_and_reached", "safe, within 0.25 rad of th_d", "d"),
+            ("median_room", "median lowest p2y - p2y_min [m]", ".4f"), ("errors", "|th - th_d| at the end [rad]", "s"),
+        ]))
+        report["perturbed_starts"] = {"perturbation": args.perturbation, "limits": table}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "fig4.json").write_text(
-        json.dumps({"poles": args.poles, "margin": args.margin, "slack_weight": args.slack_weight, "runs": rows}, indent=2)
-    )
+    (args.out / "fig4.json").write_text(json.dumps(report, indent=2))
     if not args.no_plot:
         plot(runs, args.out / "fig4_elastic_two_link.png")
         print(f"saved {args.out / 'fig4_elastic_two_link.png'}")

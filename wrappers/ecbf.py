@@ -12,6 +12,7 @@ y_i = (d/dt + p_i) y_{i-1}, y_0 = B, i = 1..r_b-1, is >= 0 at x0, with p_i = -po
 
 from __future__ import annotations
 
+import operator
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -127,6 +128,7 @@ class ExponentialCBF:
             self.gains = exact
         self.gains.flags.writeable = False  # row_values works from this copy on floats: the two must not part
         self._gains_list = self.gains.tolist()
+        self._other_gains = self._gains_list[1:]
         # The coefficients of the outputs y_i in eta_b: y_0 = B = e_1 . eta_b; y_i = shift(y_{i-1}) + p_i y_{i-1}
         # (eq. 41), since d/dt L_f^k B = L_f^{k+1} B for k < r_b - 1.
         coefficients = np.zeros((self.relative_degree, self.relative_degree))
@@ -160,9 +162,7 @@ class ExponentialCBF:
         values = self.lie.values(x)
         r = self.relative_degree
         # -K_b eta_b of the tightened barrier: eta_b's first entry is B - margin, the others are unchanged.
-        feedback = self._gains_list[0] * (values[0] - self.margin)
-        for gain, value in zip(self._gains_list[1:], values[1:r]):
-            feedback += gain * value
+        feedback = self._gains_list[0] * (values[0] - self.margin) + sum(map(operator.mul, self._other_gains, values[1:r]))
         return values[r + 1 :], -values[r] - feedback, values
 
     def rows(self, states: np.ndarray) -> BarrierRows:

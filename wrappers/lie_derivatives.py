@@ -128,7 +128,9 @@ class LieDerivatives:
             except (TypeError, ValueError):
                 pass
         if broadcasts:
-            table = np.stack([np.broadcast_to(column, (n_batch,)) for column in columns], axis=1)
+            table = np.empty((n_batch, len(columns)))
+            for index, column in enumerate(columns):  # a constant entry (a 0-d column) fills its whole column
+                table[:, index] = column
         else:
             table = np.array([np.asarray(self._evaluate(*x), dtype=float).reshape(-1) for x in states])
             table = table.reshape(n_batch, self.relative_degree + 1 + self._n_inputs)

@@ -314,6 +314,5 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # The report holds its own copy of u_safe: the plant may take this one as it is.
         obs, reward, terminated, truncated, info = self.env.step(
             u_safe if u_safe.dtype == self._action_dtype else u_safe.astype(self._action_dtype))
-        info = dict(info)
-        info["safety_filter"] = report
+        info["safety_filter"] = report  # in place, as Gymnasium's own wrappers add theirs
         return obs, reward, terminated, truncated, info

@@ -171,9 +171,9 @@ class BatchSafetyFilter:
                              f"{states.shape}")
         n_batch = states.shape[0]
         u_nominal = self._validated_actions(actions, n_batch)
-        nominal_invalid = ~np.all(np.isfinite(u_nominal), axis=1)
+        nominal_invalid = ~np.isfinite(u_nominal).all(axis=1)
         reference = u_nominal
-        if np.any(nominal_invalid):
+        if nominal_invalid.any():
             if not self._warned_invalid:
                 warnings.warn(
                     f"the nominal actions of environments {np.flatnonzero(nominal_invalid).tolist()} are not finite; "
@@ -188,8 +188,8 @@ class BatchSafetyFilter:
         rows = [certificate.rows(states) for certificate in self.certificates]
         a = np.stack([row.a for row in rows], axis=1)  # (N, n_barriers, m)
         b = np.stack([row.b for row in rows], axis=1)  # (N, n_barriers)
-        broken = ~(np.all(np.isfinite(a), axis=(1, 2)) & np.all(np.isfinite(b), axis=1))
-        if np.any(broken):
+        broken = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
+        if broken.any():
             raise FloatingPointError(
                 f"the ECBF rows are not finite at the states of environments {np.flatnonzero(broken).tolist()}"
             )
@@ -202,7 +202,7 @@ class BatchSafetyFilter:
         return u_safe, BatchFilterReport(
             u_nominal=u_nominal.copy(),
             u_safe=u_safe.copy(),
-            intervened=nominal_invalid | np.any(u_safe != u_nominal, axis=1),
+            intervened=nominal_invalid | (u_safe != u_nominal).any(axis=1),
             feasible=np.asarray(feasible, dtype=bool),
             status=np.asarray(status, dtype=object),
             nominal_invalid=nominal_invalid,
