@@ -511,7 +511,14 @@ def project_onto_halfspace_box(reference, a, b, u_min, u_max, relaxation_penalty
     needs_multiplier = ~unconstrained & ((a_unit * u).sum(axis=1) < b_unit)
     if needs_multiplier.any():
         rows = np.flatnonzero(needs_multiplier)
-        u[rows] = _on_row(reference[rows], a_unit[rows], b_unit[rows], u_min, u_max, penalty[rows])
+        if reference.shape[1] == 1:
+            # One input: the normalised row is a = +-1, and where the box can meet it the answer is the row's
+            # boundary u = b / a = a b (inside the box then); the search below is for the relaxed rows only.
+            met = rows[~infeasible[rows]]
+            u[met] = np.minimum(np.maximum(a_unit[met] * b_unit[met, None], u_min), u_max)
+            rows = rows[infeasible[rows]]
+        if rows.size:
+            u[rows] = _on_row(reference[rows], a_unit[rows], b_unit[rows], u_min, u_max, penalty[rows])
     u[unconstrained] = reference[unconstrained]  # bit for bit, as SafetyQP returns a safe nominal action
 
     feasible = ~(inert & (b_raw > 0))
