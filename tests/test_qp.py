@@ -575,3 +575,21 @@ def test_one_row_walk_matches_the_batch_projection():
         np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-12)
         if single.feasible and np.linalg.norm(a) > 0:
             assert a @ single.u >= b - 1e-12 * np.linalg.norm(a) * (1.0 + np.abs(single.u).max())
+
+
+def test_relaxed_row_whose_penalty_kink_comes_before_the_bounds():
+    """A box so wide (1e9) that the relaxed problem's slack takes over (its kink at lam = rho' = 1e6 max(1, |r|))
+    before the entries reach their bounds: no vertex shortcut, the walk stops inside the box; it agrees with the
+    batch closed form and is not a vertex."""
+    from wrappers import project_onto_halfspace_box
+
+    rng = np.random.default_rng(SEED + 1)
+    for m in (1, 2, 3):
+        u_min, u_max = np.full(m, -1e9), np.full(m, 1e9)
+        reference, a = rng.uniform(-1.0, 1.0, m), rng.normal(size=m)
+        b = 2.0 * np.abs(a).sum() * 1e9  # beyond the row's reach over the box
+        single = SafetyQP(m, 1, u_min=u_min, u_max=u_max).project_one_row(reference.tolist(), a.tolist(), float(b))
+        batch = project_onto_halfspace_box(reference[None], a[None], np.array([b]), u_min, u_max)
+        assert single.status == batch.status[0] == "relaxed"
+        np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-3)
+        assert np.all(np.abs(single.u) < 1e9)  # stopped short of the vertex, as the exact penalty says

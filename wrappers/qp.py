@@ -312,7 +312,8 @@ class SafetyQP:
             if _dot(a_unit, u_list) < b_unit:
                 # A hard row where the box can meet it, the relaxed problem's exact penalty where it cannot.
                 penalty = self.relaxation_penalty * max(1.0, max(map(abs, reference))) if infeasible else math.inf
-                u_list = _projection_onto_row(reference, a_unit, b_unit, bounds, penalty)
+                vertex = _best_vertex_within(reference, a_unit, bounds, penalty) if infeasible else None
+                u_list = vertex or _projection_onto_row(reference, a_unit, b_unit, bounds, penalty)
             feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
             status = "solved" if feasible else "relaxed"
             u = np.array(u_list)
@@ -577,6 +578,23 @@ def _dot(a, u) -> float:
     return sum(map(operator.mul, a, u))
 
 
+def _best_vertex_within(reference, a, bounds, penalty) -> list | None:
+    """The relaxed problem's usual answer, or None: where every entry the row uses reaches the bound it points to at
+    a multiplier lam below the penalty's kink, :func:`_projection_onto_row`'s walk ends past all of them, at the box
+    vertex that maximises a . u (entries the row ignores keep the clipped reference). The same answer, to the bit,
+    without the walk."""
+    vertex = []
+    for r, a_i, (low, high) in zip(reference, a, bounds):
+        if a_i == 0:
+            vertex.append(min(max(r, low), high))
+            continue
+        toward = high if a_i > 0 else low
+        if not (r - toward) / a_i >= -penalty:  # reached only past the penalty's kink (or an unbounded side)
+            return None
+        vertex.append(toward)
+    return vertex
+
+
 def _projection_onto_row(reference, a, b, bounds, penalty) -> list:
     """:func:`_on_row` for one problem, in Python floats (lists ``reference``, ``a``; ``bounds`` of (low, high)):
     clip(reference + lam a) at the lam > 0 where a . u(lam) + max(0, (lam - penalty) / 2) = b.
@@ -585,6 +603,14 @@ def _projection_onto_row(reference, a, b, bounds, penalty) -> list:
     bounds (plus 1/2 past the penalty), so it is followed kink by kink, from its value at lam = 0, to the segment
     where it reaches b; there lam is one division.
     """
+    # The usual case first: the projection onto the row's hyperplane, lam = (b - a . reference) / |a|^2, already
+    # inside the box. Then it is the answer (the walk would end on the segment where every entry is free, with
+    # this same division), and no bound is touched.
+    lam = (b - _dot(a, reference)) / _dot(a, a)
+    if lam > 0:
+        u = [r + lam * a_i for r, a_i in zip(reference, a)]
+        if all(low <= entry <= high for entry, (low, high) in zip(u, bounds)):
+            return u
     value, slope, events = 0.0, 0.0, []  # events: (lam, change of slope)
     for r, a_i, (low, high) in zip(reference, a, bounds):
         if a_i == 0:
