@@ -318,15 +318,10 @@ class SafetyQP:
             status = "solved" if feasible else "relaxed"
             u = np.array(u_list)
         feasible = feasible and not (inert and b > 0)
-        return QPResult(
-            u=u,
-            soft_slack=_NO_SLACK,
-            # A new array each time, never a shared one: users keep what ends up in info (Gymnasium's checker).
-            hard_slack=np.zeros(1) if feasible else np.array([max(b - _dot(a, u_list), 0.0)]),
-            feasible=feasible,
-            status=status,
-            iterations=0,
-        )
+        # hard_slack: a new array each time, never a shared one: users keep what ends up in info (Gymnasium's
+        # checker). Positional: a named tuple is made faster so, and this runs every control period.
+        hard_slack = np.zeros(1) if feasible else np.array([max(b - _dot(a, u_list), 0.0)])
+        return QPResult(u, _NO_SLACK, hard_slack, feasible, status, 0)
 
     def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, first_status) -> QPResult:
         """Least-violating input: each hard row gets a slack s >= 0 with cost rho s + s^2 (an exact penalty)."""
