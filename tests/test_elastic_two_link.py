@@ -266,8 +266,8 @@ def fig4_runs(p2y_min, n_starts, seed=0):
         trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES, margin=0.005), options={"state": x0})
         assert np.all(np.isfinite(trajectory.actions)) and np.all(np.isfinite(trajectory.states))
         safe = trajectory.violations == 0 and bool(trajectory.feasible.all())
-        runs.append((end_effector_heights(env, trajectory).min(), np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]),
-                     safe))
+        final_error = np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0])
+        runs.append((end_effector_heights(env, trajectory).min(), final_error, safe))
     return runs
 
 

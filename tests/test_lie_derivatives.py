@@ -360,7 +360,7 @@ def test_float_chain_matches_numpy_chain(case):
         assert all(type(value) is float for value in floats)
         reference = np.asarray(lie._evaluate(*x), dtype=float).reshape(-1)
         np.testing.assert_allclose(floats, reference, rtol=1e-12, atol=1e-12)
-        # The batch (numpy over columns) agrees with one state at a time.
+        # __call__ packs the same values into eta, L_f^r h and L_g L_f^{r-1} h.
         eta, lie_f_r, lie_g = lie(x)
         np.testing.assert_allclose(np.concatenate([eta, [lie_f_r], lie_g]), reference, rtol=1e-12, atol=1e-12)
 

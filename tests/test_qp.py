@@ -539,9 +539,9 @@ def test_singular_active_set_is_polished_by_least_squares():
     np.testing.assert_allclose(result.u, [1.0, 2.0], rtol=0, atol=1e-12)
 
 
-def test_clf_row_square_cost_uses_its_exact_minimiser():
-    """A square invertible cost matrix (the CLF-QP's decoupling matrix): the unconstrained answer is M^-1 v, found
-    by LU, to rounding; a singular one falls back to least squares, the minimum-norm minimiser."""
+def test_square_and_singular_cost_matrices_give_their_exact_minimisers():
+    """A square invertible cost matrix (the CLF-QP's decoupling matrix): the unconstrained answer is M^-1 v to
+    rounding; a singular one (where the LU solve refuses) gives least squares' minimum-norm minimiser."""
     qp = SafetyQP(2, 1, 1, u_min=[-100.0, -100.0], u_max=[100.0, 100.0], soft_weights=[10.0])
     cost_matrix, target = np.array([[2.0, 1.0], [0.5, 3.0]]), np.array([1.0, -2.0])
     result = qp.solve(cost_matrix, target, hard_a=[[1.0, 0.0]], hard_b=[-50.0], soft_a=[[0.0, 1.0]], soft_b=[-50.0])

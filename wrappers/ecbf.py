@@ -127,8 +127,7 @@ class ExponentialCBF:
         if not np.allclose(self.gains, exact, rtol=1e-9, atol=0.0):
             self.gains = exact
         self.gains.flags.writeable = False  # row_values works from this copy on floats: the two must not part
-        self._gains_list = self.gains.tolist()
-        self._other_gains = self._gains_list[1:]
+        self._first_gain, *self._other_gains = self.gains.tolist()
         # The coefficients of the outputs y_i in eta_b: y_0 = B = e_1 . eta_b; y_i = shift(y_{i-1}) + p_i y_{i-1}
         # (eq. 41), since d/dt L_f^k B = L_f^{k+1} B for k < r_b - 1.
         coefficients = np.zeros((self.relative_degree, self.relative_degree))
@@ -162,7 +161,7 @@ class ExponentialCBF:
         values = self.lie.values(x)
         r = self.relative_degree
         # -K_b eta_b of the tightened barrier: eta_b's first entry is B - margin, the others are unchanged.
-        feedback = self._gains_list[0] * (values[0] - self.margin) + sum(map(operator.mul, self._other_gains, values[1:r]))
+        feedback = self._first_gain * (values[0] - self.margin) + sum(map(operator.mul, self._other_gains, values[1:r]))
         return values[r + 1 :], -values[r] - feedback, values
 
     def rows(self, states: np.ndarray) -> BarrierRows:

@@ -110,9 +110,9 @@ class LieDerivatives:
         The function lambdify compiled is fed whole columns: numpy broadcasts it over the batch, except that
         entries constant in x come back as scalars (they are broadcast here). An expression whose numpy translation
         does not broadcast (an entry of the wrong shape, or an error) is evaluated state by state instead, with the
-        numbers as numpy gives one state at a time (equal to :meth:`__call__` to rounding). So are batches of fewer than 16 states: each array operation costs about
-        a microsecond whatever its length, against tens of nanoseconds on scalars, and the elastic arm's chain has
-        hundreds of them.
+        numbers numpy gives one state at a time (equal to :meth:`__call__`'s to rounding). So are batches of fewer
+        than 16 states: each array operation costs about a microsecond whatever its length, against tens of
+        nanoseconds on scalars, and the elastic arm's chain has hundreds of them.
         """
         states = np.asarray(states, dtype=float)
         if states.ndim != 2:
