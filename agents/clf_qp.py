@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 
 import gymnasium as gym
@@ -10,8 +11,9 @@ import numpy as np
 from safe_envs.validation import validated_vector
 from wrappers.clf import RESCLF
 from wrappers.ecbf import ExponentialCBF
+from wrappers.certificate import BackupDecision, BackupWarning
 from wrappers.qp import QPResult, SafetyQP
-from wrappers.safety_filter import build_barriers
+from wrappers.safety_filter import build_barriers, build_certificate
 
 __all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
 
@@ -89,16 +91,20 @@ class CLFQP:
         self._dtype = space.dtype
         self.last_result: QPResult | None = None
         self.last_value: float | None = None
+        self.backup_certificate = None  # ECBFCLFQP certifies its answers
+        self.last_decision: BackupDecision | None = None
 
     def reset(self) -> None:
         """Forget the previous episode (the next call is treated as an initial state)."""
         self.last_result = None
         self.last_value = None
+        self.last_decision = None
 
     def __call__(self, obs) -> np.ndarray:
         """The control input for the full-state observation ``obs``."""
         x = validated_vector(obs, self.plant.n_states, "obs")
-        if self.last_result is None:
+        first_call = self.last_result is None
+        if first_call:
             for certificate in self.certificates:
                 certificate.check_initial_state(x, on_failure=self.on_corollary2_failure)
         clf_row = self.clf.row(x)
@@ -113,7 +119,14 @@ class CLFQP:
         )
         self.last_result = result
         self.last_value = clf_row.value
-        return result.u.astype(self._dtype)
+        u = result.u
+        if self.backup_certificate is not None:
+            if first_call and not self.backup_certificate.reset(x):
+                warnings.warn(f"the initial state {x} has no certified backup trajectory: the controller cannot "
+                              "guarantee safety from it", BackupWarning, stacklevel=2)
+            self.last_decision = self.backup_certificate.decide(x, u)
+            u = self.last_decision.u
+        return u.astype(self._dtype)
 
 
 
@@ -132,6 +145,11 @@ class ECBFCLFQP(CLFQP):
         Tighten each barrier to B - margin (default 0, the paper's condition).
     on_corollary2_failure : {"warn", "raise", "ignore"}
         Checked at the first call after construction or :meth:`reset`.
+    backup, backup_horizon, certificate_margin
+        The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`: the QP's answer is applied
+        only when the trajectory after it is certified, else the backup action (``last_decision`` says which).
+        Default: the environment's own backup; ``backup=None`` is the paper's bare ECBF-CLF-QP. The certificate
+        predicts from the observation, which must be the full state.
     **clf_settings
         Passed to :class:`CLFQP`.
     """
@@ -143,6 +161,9 @@ class ECBFCLFQP(CLFQP):
         barrier: Callable | Sequence[Callable | None] | None = None,
         margin: float | Sequence[float] = 0.0,
         on_corollary2_failure: str = "warn",
+        backup="auto",
+        backup_horizon: float | None = None,
+        certificate_margin: float | Sequence[float] = 1e-4,
         **clf_settings,
     ):
         base = env.unwrapped
@@ -151,3 +172,5 @@ class ECBFCLFQP(CLFQP):
         initial_state = np.asarray(base.state, dtype=float) if hasattr(base, "state") else None
         certificates = build_barriers(base.plant, barrier, poles, margin, x0=initial_state)
         super().__init__(env, certificates=certificates, on_corollary2_failure=on_corollary2_failure, **clf_settings)
+        self.backup_certificate = build_certificate(base, self.plant, self.certificates, self._qp.u_min,
+                                                    self._qp.u_max, backup, backup_horizon, certificate_margin)

@@ -2,12 +2,33 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import gymnasium as gym
 import numpy as np
 
 from safe_envs.validation import validated_vector
 
-__all__ = ["PlantEnv"]
+__all__ = ["PlantEnv", "SampledModel"]
+
+
+@dataclass(frozen=True)
+class SampledModel:
+    """How an environment steps its plant over one control period, for a certificate that must predict it.
+
+    Attributes
+    ----------
+    kind : {"zoh-linear", "rk4"}
+        Exact zero-order hold through the matrix exponential (linear plants), or classical RK4 with the input held.
+    dt : float
+        Control period [s].
+    substeps : int
+        RK4 steps per control period (1 for ``"zoh-linear"``).
+    """
+
+    kind: str
+    dt: float
+    substeps: int = 1
 
 
 class PlantEnv(gym.Env):
@@ -15,12 +36,30 @@ class PlantEnv(gym.Env):
 
     Subclasses set ``plant``, ``dt`` [s], ``horizon`` [s], ``terminate_on_violation``, ``render_mode`` and
     ``_render_every`` in ``__init__``, and define :meth:`_default_state`, :meth:`_validated_action` (clipped to the
-    action box), :meth:`_reward` and :meth:`_advance` (the state one control period later).
+    action box), :meth:`_reward`, :meth:`_advance_from` (the state one control period later), ``sampled_model``
+    (how :meth:`_advance_from` integrates) and ``backup`` (a :class:`safe_envs.backup.BackupController`).
 
     ``info`` carries ``barrier`` (B(x) after the step; >= 0 is safe), ``cost`` (1.0 when B < 0, the
     Safety-Gymnasium convention) and ``time`` [s], plus :meth:`_extra_info`. The episode is truncated at
     ``horizon``; leaving the safe set terminates it only with ``terminate_on_violation``.
     """
+
+    def transition(self, state, action) -> np.ndarray:
+        """The state one control period after ``state`` with ``action`` held, by the environment's own integrator.
+
+        Changes nothing: this is the model a certificate predicts with. ``action`` is clipped to the action box as
+        :meth:`step` clips it.
+        """
+        return self._advance_from(validated_vector(state, self.plant.n_states, "state"), self._validated_action(action))
+
+    def _advance(self, u: np.ndarray) -> np.ndarray:
+        return self._advance_from(self.state, u)
+
+    @staticmethod
+    def _validated_timing(dt: float, horizon: float) -> None:
+        """A horizon shorter than one control period would truncate every episode at its first step."""
+        if horizon < dt:
+            raise ValueError(f"horizon must be at least one control period dt = {dt} s; got {horizon!r}")
 
     @property
     def n_steps(self) -> int:

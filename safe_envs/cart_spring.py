@@ -5,13 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 import sympy
 from gymnasium import spaces
 
 from safe_envs import rendering
-from safe_envs.base import PlantEnv
-from safe_envs.plant import ControlAffinePlant
+from safe_envs.backup import CartSpringBackup
+from safe_envs.base import PlantEnv, SampledModel
+from safe_envs.plant import ControlAffinePlant, zoh_matrices
 from safe_envs.validation import clipped_symmetric, validated_vector
 
 __all__ = ["CartSpringParams", "CartSpringEnv", "cart_spring_plant"]
@@ -48,6 +48,9 @@ class CartSpringParams:
             )
         if any(not np.isfinite(k) or k <= 0 for k in self.stiffness):
             raise ValueError(f"stiffness must be positive and finite; got {self.stiffness}")
+        for name in ("x3_max", "x3_target"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite position [m]; got {getattr(self, name)!r}")
 
     @property
     def n_carts(self) -> int:
@@ -183,6 +186,7 @@ class CartSpringEnv(PlantEnv):
         for name, value in (("dt", dt), ("horizon", horizon), ("max_force", max_force)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+        self._validated_timing(dt, horizon)
         self.render_mode = rendering.validated_render_mode(render_mode, self.metadata["render_modes"])
         self.dt = float(dt)
         self.horizon = float(horizon)
@@ -201,16 +205,14 @@ class CartSpringEnv(PlantEnv):
         a, b = self.plant.linear_matrices()
         # Exact zero-order-hold discretisation: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]].
         n, m = b.shape
-        block = np.zeros((n + m, n + m))
-        block[:n, :n], block[:n, n:] = a, b
-        phi = scipy.linalg.expm(block * self.dt)
-        self._a_discrete, self._b_discrete = phi[:n, :n], phi[:n, n:]
+        self._a_discrete, self._b_discrete = zoh_matrices(a, b, self.dt)  # exact zero-order hold
 
         self.action_space = spaces.Box(-self.max_force, self.max_force, shape=(m,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.state = np.zeros(n)
         self.last_action = np.zeros(m)
         self.time = 0.0
+        self._backup = None
 
     def _default_state(self) -> np.ndarray:
         return np.zeros(self.plant.n_states)
@@ -226,8 +228,21 @@ class CartSpringEnv(PlantEnv):
         x3_error = self.state[self.params.n_carts - 1] - self.params.x3_target
         return -self.dt * (x3_error**2 + self.action_cost * float(u @ u))
 
-    def _advance(self, u: np.ndarray) -> np.ndarray:
-        return self._a_discrete @ self.state + self._b_discrete @ u  # exact zero-order hold
+    def _advance_from(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._a_discrete @ state + self._b_discrete @ u  # exact zero-order hold
+
+    @property
+    def sampled_model(self) -> SampledModel:
+        """Exact zero-order hold over ``dt``."""
+        return SampledModel("zoh-linear", self.dt)
+
+    @property
+    def backup(self) -> CartSpringBackup:
+        """The backup a certificate falls back on: a discrete LQR that brings the chain to rest
+        (:class:`safe_envs.backup.CartSpringBackup`, built on first use)."""
+        if self._backup is None:
+            self._backup = CartSpringBackup(self.plant, self.dt, self.max_force)
+        return self._backup
 
     def _on_step(self, u: np.ndarray) -> None:
         self.last_action = u.copy()

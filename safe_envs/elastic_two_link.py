@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,7 +10,8 @@ import sympy
 from gymnasium import spaces
 
 from safe_envs import rendering
-from safe_envs.base import PlantEnv
+from safe_envs.backup import ElasticTwoLinkBackup
+from safe_envs.base import PlantEnv, SampledModel
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import clipped_symmetric, validated_vector
 
@@ -76,6 +78,15 @@ class ElasticTwoLinkParams:
                 raise ValueError(f"{name} must be None or non-negative and finite; got {value!r}")
         if len(self.theta_target) != 2 or not np.all(np.isfinite(self.theta_target)):
             raise ValueError(f"theta_target must be two finite angles [rad]; got {self.theta_target!r}")
+        reach = self.link_length_1 + self.link_length_2
+        if not np.isfinite(self.p2y_min):
+            raise ValueError(f"p2y_min must be a finite height [m]; got {self.p2y_min!r}")
+        if self.p2y_min >= reach:
+            raise ValueError(f"p2y_min must be below the arm's reach l1 + l2 = {reach} m, or no pose is safe; got "
+                             f"{self.p2y_min!r}")
+        if self.p2y_min <= -reach:
+            warnings.warn(f"p2y_min = {self.p2y_min} m is below the arm's reach (-{reach} m): every pose is safe and "
+                          "the height limit constrains nothing", UserWarning, stacklevel=4)
 
     @property
     def com_1(self) -> float:
@@ -241,6 +252,7 @@ class ElasticTwoLinkEnv(PlantEnv):
                 raise ValueError(f"{name} must be a positive finite number; got {value!r}")
         if int(substeps) != substeps or substeps < 1:
             raise ValueError(f"substeps must be a positive integer; got {substeps!r}")
+        self._validated_timing(dt, horizon)
         self.render_mode = rendering.validated_render_mode(render_mode, self.metadata["render_modes"])
         self.theta_initial = validated_vector(theta_initial, 2, "theta_initial")
         self.dt, self.substeps, self.horizon = float(dt), int(substeps), float(horizon)
@@ -259,6 +271,7 @@ class ElasticTwoLinkEnv(PlantEnv):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64)
         self.state = self.initial_state
         self.time = 0.0
+        self._backup = None
 
     @property
     def initial_state(self) -> np.ndarray:
@@ -281,8 +294,21 @@ class ElasticTwoLinkEnv(PlantEnv):
         error = self.state[:2] - np.asarray(self.params.theta_target)
         return -self.dt * (float(error @ error) + self.action_cost * float(tau @ tau))
 
-    def _advance(self, tau: np.ndarray) -> np.ndarray:
-        return self.plant.rk4_step(self.state, tau, self.dt, self.substeps)
+    def _advance_from(self, state: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        return self.plant.rk4_step(state, tau, self.dt, self.substeps)
+
+    @property
+    def sampled_model(self) -> SampledModel:
+        """Classical RK4, ``substeps`` steps per control period, the torques held."""
+        return SampledModel("rk4", self.dt, self.substeps)
+
+    @property
+    def backup(self) -> ElasticTwoLinkBackup:
+        """The backup a certificate falls back on: brake the links and hold a pose, PD on the motors with gravity
+        compensation through the springs (:class:`safe_envs.backup.ElasticTwoLinkBackup`, built on first use)."""
+        if self._backup is None:
+            self._backup = ElasticTwoLinkBackup(self.plant, self.params, self.max_torque)
+        return self._backup
 
     def render(self):
         """The current state as an (H, W, 3) uint8 image ("rgb_array"), or drawn in a window ("human", None).

@@ -10,9 +10,20 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import scipy.linalg
 import sympy
 
-__all__ = ["ControlAffinePlant"]
+__all__ = ["ControlAffinePlant", "zoh_matrices"]
+
+
+def zoh_matrices(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold matrices (Ad, Bd) of x' = A x + B u over ``dt`` [s]:
+    expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]."""
+    n, m = b.shape
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = a, b
+    phi = scipy.linalg.expm(block * dt)
+    return phi[:n, :n], phi[:n, n:]
 
 
 class ControlAffinePlant:

@@ -17,12 +17,13 @@ import numpy as np
 import sympy
 
 from safe_envs.plant import ControlAffinePlant
+from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.ecbf import ExponentialCBF
 from wrappers.lie_derivatives import lie_derivatives
 from wrappers.pole_choice import FeasibilityReport, choose_poles, feasibility_report, pole_shape
 from wrappers.qp import SafetyQP
 
-__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers"]
+__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers", "build_certificate"]
 
 
 class DefaultPolesWarning(UserWarning):
@@ -127,6 +128,33 @@ def _output_chains(plant, metric: str):
     return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
 
 
+def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", horizon=None,
+                      margin=1e-4) -> BackupCertificate | None:
+    """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
+
+    ``backup="auto"`` takes the environment's own (``base.backup``); an environment without one gets the bare
+    ECBF and a :class:`wrappers.BackupWarning` saying so. ``backup=None`` is the paper's bare ECBF. Every barrier
+    of ``certificates`` is checked along the backup trajectories. Shared by the wrappers and the controllers.
+    """
+    if backup is None:
+        return None
+    if isinstance(backup, str):
+        if backup != "auto":
+            raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
+        backup = getattr(base, "backup", None)
+        if backup is None:
+            warnings.warn(f"{type(base).__name__} reveals no backup controller: the filter is the bare ECBF, with no "
+                          "guarantee under bounded inputs (give backup= a safe_envs.backup.BackupController)",
+                          BackupWarning, stacklevel=3)
+            return None
+    sampled_model = getattr(base, "sampled_model", None)
+    if sampled_model is None:
+        raise TypeError(f"a backup certificate predicts with the environment's integrator: {type(base).__name__} "
+                        "has no 'sampled_model' (a safe_envs.SampledModel); give backup=None for the bare ECBF")
+    return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
+                             horizon=horizon, margin=margin)
+
+
 class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action through the exponential CBF quadratic program (in closed form for one barrier in the
     input metric, with piqp otherwise; see :class:`wrappers.SafetyQP`).
@@ -159,13 +187,30 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     initial_box : (lows, highs), optional
         With no poles given: choose them to satisfy Corollary 2 over this box of initial states [state units]
         rather than at the current state only.
+    backup : "auto", None or safe_envs.backup.BackupController
+        The certificate behind the QP (:class:`wrappers.BackupCertificate`): the QP's answer is applied only when
+        the trajectory after it, followed by the backup law, stays in every barrier's safe set and reaches the
+        backup's invariant set; otherwise the backup action of the plan certified the step before is applied.
+        ``"auto"`` (default): the environment's own backup (``env.unwrapped.backup``). ``None``: the paper's bare
+        ECBF, with no guarantee once the inputs are bounded or the plant is sampled.
+    backup_horizon : float, optional
+        Longest backup rollout [s]; default the backup's own (12 s on CartSpring-v0, 2 s on ElasticTwoLink-v0).
+    certificate_margin : float or list of float
+        What every barrier must keep at each sample of a certified trajectory [barrier units], default 1e-4; it
+        covers the motion between samples (see :class:`wrappers.BackupCertificate`).
 
     Notes
     -----
     The filter works in the action space's physical units. ``info["safety_filter"]`` holds ``u_nominal``,
-    ``u_safe``, ``intervened`` (the applied action differs from the nominal), ``feasible`` (every ECBF row held),
-    ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by zero before filtering),
-    ``barrier_slack`` (violation of each row, 0 when feasible) and ``barriers`` (B_i at the state filtered).
+    ``u_safe`` (the action applied), ``intervened`` (the applied action differs from the nominal), ``feasible``
+    (every ECBF row held), ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by
+    zero before filtering), ``barrier_slack`` (violation of each row, 0 when feasible), ``barriers`` (B_i at the
+    state filtered), ``backup`` (the backup action replaced the QP's answer), ``certified`` (a certified backup
+    trajectory stands behind the applied action) and ``backup_invalid`` (the backup action was not finite).
+
+    Guarantee: with a backup, if :meth:`certified` holds after ``reset``, every state at a control instant keeps
+    every barrier >= ``certificate_margin``, whatever the nominal actions, on the model (``plant``) within the
+    action bounds. Model error is not covered.
 
     Examples
     --------
@@ -193,10 +238,14 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         on_corollary2_failure: str = "warn",
         plant: ControlAffinePlant | None = None,
         initial_box=None,
+        backup="auto",
+        backup_horizon: float | None = None,
+        certificate_margin: float | Sequence[float] = 1e-4,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
-            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box,
+            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
+            backup_horizon=backup_horizon, certificate_margin=certificate_margin,
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -223,13 +272,29 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
         self._base = base
         self._warned_invalid = False
+        self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high, backup,
+                                                    backup_horizon, certificate_margin)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         x0 = np.asarray(self.env.unwrapped.state, dtype=float)
         for certificate in self.certificates:
             certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
+        if self.backup_certificate is not None and not self.backup_certificate.reset(x0):
+            warnings.warn(f"the initial state {x0} has no certified backup trajectory: the filter cannot guarantee "
+                          "safety from it (the backup brakes, and the proposal is applied once it is certified)",
+                          BackupWarning, stacklevel=2)
         return obs, info
+
+    def certified(self, state=None) -> bool:
+        """Whether ``state`` (default the environment's current state) has a certified backup trajectory.
+
+        Always False outside a barrier's safe set (or within ``certificate_margin`` of its edge); with
+        ``backup=None``, whether the state is inside every barrier's safe set."""
+        x = np.asarray(self._base.state if state is None else state, dtype=float)
+        if self.backup_certificate is None:
+            return all(float(c.lie.values(x.tolist())[0]) >= 0 for c in self.certificates)
+        return self.backup_certificate.certified(x)
 
     def feasibility_report(self, lows, highs, n_samples: int = 1000, seed: int = 0) -> FeasibilityReport:
         """Before a run: over sampled states of the box [lows, highs] inside the ECBF's safe set, how often this
@@ -239,6 +304,19 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
         """The safe action for the environment's current state, and the diagnostics put in ``info``."""
+        u_proposal, report = self.propose(action)
+        if self.backup_certificate is None:
+            return u_proposal, report
+        decision = self.backup_certificate.decide(self._base.state, u_proposal)
+        if decision.backup:
+            report["u_safe"] = decision.u.copy()
+            report["intervened"] = True
+        report["backup"], report["certified"] = decision.backup, decision.certified
+        report["backup_invalid"] = decision.backup_invalid
+        return decision.u, report
+
+    def propose(self, action) -> tuple[np.ndarray, dict]:
+        """The ECBF QP's answer for the environment's current state (the paper's filter, before the certificate)."""
         shape = self._action_shape
         if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
             u_nominal = action  # what a policy in physical units passes every step: nothing to convert or check

@@ -1,0 +1,476 @@
+"""Backup controllers and their invariant sets, revealed next to the plant (``env.unwrapped.backup``).
+
+A backup is what a safety certificate falls back on when it cannot vouch for a policy's action: a feedback law
+u = pi(x, a) within the action bounds and a family of sets S(a, c) = {x : V(x, a) <= c} that the law keeps
+invariant and that lie inside the safe set. Outside S(a, c(a)) a backup may apply another law, its braking law,
+which needs no proof: the certificate's rollouts check where it goes. The parameter a, the *anchor*, is chosen when a backup plan starts: the
+rest position of the cart chain, the pose the arm is to hold. Everything a compiler needs is symbolic (sympy), so
+that :class:`wrappers.BackupCertificate` can roll the closed loop out in compiled code every control period.
+
+Every law here is applied through :func:`soft_saturation`: the identity on the inner ``linear_fraction`` of the
+action box, smooth and strictly inside the box beyond it. The level c(a) of each set is chosen so that on S(a, c)
+the unsaturated law stays in the linear part, so that the invariance arguments for the linear law hold as they are.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import sympy
+
+from safe_envs.plant import ControlAffinePlant, zoh_matrices
+
+__all__ = ["BackupController", "CartSpringBackup", "ElasticTwoLinkBackup", "UnsupportedBarrierError",
+           "soft_saturation"]
+
+
+class UnsupportedBarrierError(ValueError):
+    """A backup cannot show its sets lie inside a barrier's safe set (for example a non-affine user barrier)."""
+
+
+def soft_saturation(z, low, high, linear_fraction: float = 0.5):
+    """Smooth saturation into the open box (low, high), the identity on its inner ``linear_fraction``.
+
+    With centre c = (low + high) / 2, half-width w = (high - low) / 2 and knee k = linear_fraction * w, an entry
+    z = c + e maps to c + e where |e| <= k, and to c + sign(e) (k + (w - k) tanh((|e| - k) / (w - k))) beyond, which
+    is continuously differentiable and never reaches the bound. Infinite bounds leave the entry as it is.
+    The certificate's compiled code applies the same formula (tested against this one).
+    """
+    z, low, high = (np.asarray(v, dtype=float) for v in (z, low, high))
+    centre, half = (low + high) / 2, (high - low) / 2
+    knee = linear_fraction * half
+    e = z - centre
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        outer = np.sign(e) * (knee + (half - knee) * np.tanh((np.abs(e) - knee) / (half - knee)))
+        saturated = np.where(np.abs(e) <= knee, e, outer) + centre
+    return np.where(np.isfinite(half), saturated, z)
+
+
+def _affine_parts(expression, symbols) -> tuple[np.ndarray, float] | None:
+    """(gradient, offset) of an expression affine in ``symbols``, or None when it is not affine."""
+    expression = sympy.sympify(expression)
+    if not expression.free_symbols <= set(symbols):
+        return None
+    gradient = [sympy.diff(expression, s) for s in symbols]
+    if any(entry.free_symbols for entry in gradient):
+        return None
+    offset = expression.subs({s: 0 for s in symbols})
+    try:
+        return np.array([float(entry) for entry in gradient]), float(offset)
+    except TypeError:
+        return None
+
+
+class BackupController:
+    """A backup law u = pi(x, a) and the sets S(a, c) = {x : V(x, a) <= c} it keeps invariant (the interface).
+
+    Subclasses define, symbolically in the plant's state symbols ``x`` and the anchor symbols ``a``:
+    :meth:`law` (before :func:`soft_saturation`), :meth:`lyapunov` V, :meth:`equilibrium` x*(a) (where V = 0),
+    :meth:`anchors` (the candidate anchors of a plan started at state x) and :meth:`level` (the largest c for
+    which the law is unsaturated on S(a, c) and every barrier is at least ``margin`` on it).
+
+    Attributes
+    ----------
+    plant : ControlAffinePlant
+        The model the law is designed for.
+    anchor_symbols : tuple of sympy.Symbol
+        The anchor's entries.
+    u_min, u_max : ndarray, shape (m,)
+        The action bounds the law is saturated into.
+    linear_fraction : float
+        The share of the action box on which the saturation is the identity (see :func:`soft_saturation`).
+    horizon : float
+        The default rollout horizon [s] of a certificate using this backup.
+    """
+
+    plant: ControlAffinePlant
+    anchor_symbols: tuple
+    u_min: np.ndarray
+    u_max: np.ndarray
+    linear_fraction: float = 0.5
+    horizon: float = 1.0
+
+    def law(self) -> sympy.Matrix:
+        """The unsaturated law pi(x, a) on the backup sets, an (m, 1) matrix: the law their invariance is proven
+        for."""
+        raise NotImplementedError
+
+    def braking_law(self) -> sympy.Matrix:
+        """The law outside the backup set S(a, c(a)) (default :meth:`law`): any law that brings the state into it
+        quickly; its trajectories are checked by the certificate's rollout, not proven."""
+        return self.law()
+
+    def lyapunov(self) -> sympy.Expr:
+        """V(x, a) >= 0, non-increasing along the closed loop while the law is unsaturated."""
+        raise NotImplementedError
+
+    def equilibrium(self) -> sympy.Matrix:
+        """x*(a), an (n, 1) matrix: the rest state the law holds, where V = 0."""
+        raise NotImplementedError
+
+    def anchors(self, barriers: Sequence, margin: Sequence[float]) -> list[sympy.Matrix]:
+        """Candidate anchors, (n_a, 1) matrices in the state symbols, for a plan that starts at state x; a
+        certificate tries them in order and keeps the first whose rollout is certified."""
+        raise NotImplementedError
+
+    def level(self, barriers: Sequence, margin: Sequence[float]) -> sympy.Expr:
+        """c(a): on S(a, c(a)) the law is unsaturated and every barrier is >= its margin.
+
+        Raises
+        ------
+        UnsupportedBarrierError
+            If the backup cannot bound a barrier over its sets.
+        """
+        raise NotImplementedError
+
+    def _bounds_check(self):
+        if not 0 < self.linear_fraction < 1:
+            raise ValueError(f"linear_fraction must be in (0, 1); got {self.linear_fraction!r}")
+        if not (np.isfinite(self.horizon) and self.horizon > 0):
+            raise ValueError(f"horizon must be a positive finite time [s]; got {self.horizon!r}")
+
+
+class CartSpringBackup(BackupController):
+    """Bring the cart chain to rest: a discrete LQR to the rest state with every cart at position p.
+
+    The law is u = -K (x - p r) with r = [1, ..., 1, 0, ..., 0] (all carts at p, at rest: an equilibrium, since
+    the springs have zero rest length) and K the discrete LQR gain of the exactly sampled chain (python-control
+    ``dlqr`` on the zero-order-hold matrices, control period ``dt``). The anchor p is the rest position closest to
+    the state in the metric P, ``p = r' P x / r' P r``, clipped so that the rest state keeps its clearance from
+    every barrier.
+
+    Invariance. P solves the discrete Riccati equation, so V(x, p) = (x - p r)' P (x - p r) obeys
+    V(x+) - V(x) = -(x - p r)' (Q + K' R K) (x - p r) < 0 for the sampled loop x+ = Ad x + Bd u while the law is
+    unsaturated (exact: the plant is linear and is stepped exactly). On S(p, c) the input is at most
+    sqrt(c K P^-1 K') [N], so with c <= (linear_fraction * max_force)^2 / (K P^-1 K') the saturation is the
+    identity and S(p, c) is invariant. Between samples the state is x* + (Phi(tau) - Gamma(tau) K) e with
+    e in the ellipsoid at the sample; an affine barrier g' x + beta is therefore at least
+    g' r p + beta - sqrt(c) s(g) on and between the samples, with s(g) = max over tau in [0, dt] of
+    |P^(-1/2) (Phi(tau) - Gamma(tau) K)' g| (evaluated on a grid of tau, inflated by 1 %). This is how
+    :meth:`level` keeps every affine barrier >= its margin; non-affine barriers raise UnsupportedBarrierError.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+        A linear chain (:func:`safe_envs.cart_spring_plant`).
+    dt : float
+        Control period [s]; the law is designed for the exactly sampled plant.
+    max_force : float
+        Force bound [N].
+    state_weight, input_weight : float
+        LQR weights Q = state_weight I, R = input_weight.
+    horizon : float
+        Default rollout horizon [s] for a certificate.
+    linear_fraction : float
+        See :func:`soft_saturation`.
+    """
+
+    def __init__(self, plant: ControlAffinePlant, dt: float, max_force: float, state_weight: float = 1.0,
+                 input_weight: float = 10.0, horizon: float = 12.0, linear_fraction: float = 0.5):
+        import control  # placed gains only: python-control is a heavy import
+
+        for name, value in (("dt", dt), ("max_force", max_force), ("state_weight", state_weight),
+                            ("input_weight", input_weight)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+        self.plant, self.dt, self.horizon, self.linear_fraction = plant, float(dt), float(horizon), float(linear_fraction)
+        self._bounds_check()
+        a, b = plant.linear_matrices()
+        n, m = b.shape
+        self.u_max = np.full(m, float(max_force))
+        self.u_min = -self.u_max
+        n_carts = n // 2
+        self.rest_direction = np.concatenate([np.ones(n_carts), np.zeros(n - n_carts)])
+        if not np.allclose(a @ self.rest_direction, 0.0):
+            raise ValueError("CartSpringBackup needs rest states with all carts at one position (zero-rest-length "
+                             "springs): A r must be 0")
+        self.a_discrete, self.b_discrete = zoh_matrices(a, b, self.dt)
+        gain, riccati, _ = control.dlqr(self.a_discrete, self.b_discrete, state_weight * np.eye(n),
+                                        input_weight * np.eye(m))
+        self.gain, self.riccati = np.asarray(gain, float), np.asarray(riccati, float)
+        self._riccati_inverse = np.linalg.inv(self.riccati)
+        # The intersample maps M(tau) = Phi(tau) - Gamma(tau) K on a grid of tau in [0, dt].
+        self._intersample = [phi - gamma @ self.gain
+                             for phi, gamma in (zoh_matrices(a, b, tau) for tau in np.linspace(0.0, self.dt, 33))]
+        input_spread = float(np.max(np.sum((self.gain @ self._riccati_inverse) * self.gain, axis=1)))
+        self.torque_level = (self.linear_fraction * float(max_force)) ** 2 / input_spread
+        self.anchor_symbols = (sympy.Symbol("p_rest", real=True),)
+
+    def support(self, gradient: np.ndarray) -> float:
+        """s(g): the largest g' (x - x*) over S(a, 1), on and between the samples (1 % inflated for the grid)."""
+        g = np.asarray(gradient, dtype=float)
+        return 1.01 * max(math.sqrt(float(g @ mat @ self._riccati_inverse @ mat.T @ g)) for mat in self._intersample)
+
+    def law(self) -> sympy.Matrix:
+        x = self.plant.state_vector
+        error = x - self.anchor_symbols[0] * sympy.Matrix(self.rest_direction)
+        return -_as_matrix(self.gain) * error
+
+    def lyapunov(self) -> sympy.Expr:
+        error = self.plant.state_vector - self.anchor_symbols[0] * sympy.Matrix(self.rest_direction)
+        return (error.T * _as_matrix(self.riccati) * error)[0, 0]
+
+    def equilibrium(self) -> sympy.Matrix:
+        return self.anchor_symbols[0] * sympy.Matrix(self.rest_direction)
+
+    def _affine_barriers(self, barriers):
+        parts = []
+        for index, expression in enumerate(barriers):
+            affine = _affine_parts(expression, self.plant.state_symbols)
+            if affine is None:
+                raise UnsupportedBarrierError(
+                    f"CartSpringBackup bounds affine barriers only; barrier {index} ({expression}) is not affine in "
+                    "the state: give backup= a backup of your own for it, or backup=None for the bare ECBF")
+            parts.append(affine)
+        return parts
+
+    def anchors(self, barriers, margin) -> list[sympy.Matrix]:
+        r = self.rest_direction
+        weights = r @ self.riccati
+        free = sum(float(w) * s for w, s in zip(weights, self.plant.state_symbols)) / float(weights @ r)
+        low, high = -sympy.oo, sympy.oo
+        radius = math.sqrt(self.torque_level)
+        for (gradient, offset), m in zip(self._affine_barriers(barriers), margin):
+            slope = float(gradient @ r)  # d/dp of the barrier at the rest state p r
+            if abs(slope) < 1e-12:
+                continue
+            bound = (m + self.support(gradient) * radius - offset) / slope
+            low, high = (sympy.Max(low, bound), high) if slope > 0 else (low, sympy.Min(high, bound))
+        return [sympy.Matrix([sympy.Min(high, sympy.Max(low, free))])]
+
+    def level(self, barriers, margin) -> sympy.Expr:
+        p = self.anchor_symbols[0]
+        levels = [sympy.Float(self.torque_level)]
+        for (gradient, offset), m in zip(self._affine_barriers(barriers), margin):
+            clearance = float(gradient @ self.rest_direction) * p + offset - m
+            levels.append(sympy.Max(0, clearance) ** 2 / self.support(gradient) ** 2)
+        return sympy.Min(*levels)
+
+
+class ElasticTwoLinkBackup(BackupController):
+    """Brake the links and hold a pose: PD on the motors with gravity compensation through the springs.
+
+    For the held link pose q (the anchor) the motors rest at theta_m* = q + G(q) / k, where the springs carry the
+    links' weight, and the law is
+
+        tau = G(q) - K_p (theta_m - theta_m*) - K_d dtheta_m        [N m]
+
+    (constant gravity compensation, Tomei 1991). The candidate anchors are the pose the arm is in and the poses its
+    present link speeds reach after each ``lookahead`` time, each moved by at most ``max_anchor_shift`` [rad]
+    towards ``preferred_clearance`` [m] above the height limit when it is closer.
+
+    Invariance. With the potential P(theta, theta_m) = U_g(theta) + k/2 |theta - theta_m|^2
+    + K_p/2 |theta_m - theta_m*|^2 - G(q)' theta_m, the energy V = 1/2 dtheta' D(theta) dtheta
+    + J_m/2 |dtheta_m|^2 + P - P(x*) obeys dV/dt = -xi |dtheta|^2 - K_d |dtheta_m|^2 <= 0 along the unsaturated
+    closed loop (eqs. 47-48). The Hessian of P is at least [[(k - gamma) I, -k I], [-k I, (k + K_p) I]] with
+    gamma = (m1 c1 + m2 l1 + 2 m2 c2) g >= the norm of the gravity torque's gradient, which is positive definite
+    with smallest eigenvalue mu > 0 whenever k K_p / (k + K_p) > gamma (k = 100 N m/rad, K_p = 200 and gamma about
+    24.5 N m/rad by default); so P is strongly convex, x* its only minimum and V >= mu/2 |(theta, theta_m) - (q,
+    theta_m*)|^2 + J_m/2 |dtheta_m|^2 + d_min/2 |dtheta|^2, d_min the least eigenvalue of D over all poses. On
+    S(q, c) each angle is within sqrt(2 c / mu) of the anchor, each motor speed within sqrt(2 c / J_m), each link
+    speed within sqrt(2 c / d_min). :meth:`level` takes c small enough that |tau| <= linear_fraction * max_torque
+    there (so the saturation is the identity and dV/dt <= 0 holds: S is invariant in continuous time), that the end
+    effector is at least ``margin`` above the limit (|grad p2y| <= sqrt((l1 + l2)^2 + l2^2)), and that affine
+    barriers keep their margin over that box. The sampled, RK4-integrated loop departs from the continuous one by
+    O(dt^3) per step in V; the tests check the sets' invariance for the sampled loop.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+        :func:`safe_envs.elastic_two_link_plant` of ``params``.
+    params : ElasticTwoLinkParams
+        The arm's parameters (masses, lengths, k, J_m, xi, g, p2y_min).
+    max_torque : float
+        Torque bound [N m].
+    stiffness_gain, damping_gain : float
+        K_p [N m/rad] and K_d [N m s/rad] on the motors.
+    horizon : float
+        Default rollout horizon [s] for a certificate.
+    preferred_clearance : float
+        [m] above ``p2y_min`` that a new anchor pose is moved towards.
+    max_anchor_shift : float
+        [rad], the largest such move.
+    lookahead : sequence of float
+        [s]: the candidate anchors are the poses reached at the present link speeds after each of these times.
+    link_bandwidth, motor_bandwidth, motor_damping_ratio : float
+        The gains of :meth:`braking_law` [rad/s, rad/s, 1].
+    linear_fraction : float
+        See :func:`soft_saturation`.
+    """
+
+    def __init__(self, plant: ControlAffinePlant, params, max_torque: float, stiffness_gain: float = 200.0,
+                 damping_gain: float = 30.0, horizon: float = 3.0, preferred_clearance: float = 0.25,
+                 max_anchor_shift: float = 0.3, lookahead: Sequence[float] = (0.0, 0.1, 0.2, 0.35),
+                 link_bandwidth: float = 8.0, motor_bandwidth: float = 140.0, motor_damping_ratio: float = 0.7,
+                 linear_fraction: float = 0.5):
+        self.link_bandwidth, self.motor_bandwidth = float(link_bandwidth), float(motor_bandwidth)
+        self.motor_damping_ratio = float(motor_damping_ratio)
+        self.lookahead = tuple(float(t) for t in lookahead)
+        if not self.lookahead or not all(np.isfinite(t) and t >= 0 for t in self.lookahead):
+            raise ValueError(f"lookahead must be non-negative times [s], at least one; got {lookahead!r}")
+        for name, value in (("max_torque", max_torque), ("stiffness_gain", stiffness_gain),
+                            ("damping_gain", damping_gain)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number; got {value!r}")
+        for name, value in (("preferred_clearance", preferred_clearance), ("max_anchor_shift", max_anchor_shift)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a non-negative finite number; got {value!r}")
+        self.plant, self.params = plant, params
+        self.horizon, self.linear_fraction = float(horizon), float(linear_fraction)
+        self._bounds_check()
+        self.u_max = np.full(2, float(max_torque))
+        self.u_min = -self.u_max
+        self.stiffness_gain, self.damping_gain = float(stiffness_gain), float(damping_gain)
+        self.preferred_clearance, self.max_anchor_shift = float(preferred_clearance), float(max_anchor_shift)
+        p = params
+        k = p.stiffness
+        self.gravity_gradient_bound = (p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1
+                                       + 2 * p.link_mass_2 * p.com_2) * p.gravity
+        hessian = np.array([[k - self.gravity_gradient_bound, -k], [-k, k + self.stiffness_gain]])
+        self.convexity = float(np.linalg.eigvalsh(hessian)[0])  # mu
+        if self.convexity <= 0:
+            raise ValueError(
+                f"stiffness_gain {stiffness_gain} is too low for this arm: k K_p / (k + K_p) must exceed the gravity "
+                f"gradient bound {self.gravity_gradient_bound:.4g} N m/rad for the backup's potential to be convex")
+        # d_min: D depends on cos(theta2) only; its least eigenvalue over a fine grid, less 1 % for the grid.
+        d_min = min(float(np.linalg.eigvalsh(_inertia_matrix(p, c))[0]) for c in np.linspace(-1.0, 1.0, 2001))
+        self.inertia_floor = 0.99 * d_min
+        self.anchor_symbols = tuple(sympy.symbols("q_hold1 q_hold2", real=True))
+        s = math.sqrt(2.0)
+        angle, link_speed, motor_speed = (s / math.sqrt(self.convexity), s / math.sqrt(self.inertia_floor),
+                                          s / math.sqrt(p.motor_inertia))
+        # Half-widths per sqrt(c) of the box around x*(a) that S(a, c) lies in (state order of the plant).
+        self.box_halfwidths = np.array([angle] * 4 + [link_speed] * 2 + [motor_speed] * 2)
+        self.height_lipschitz = math.hypot(p.link_length_1 + p.link_length_2, p.link_length_2)
+
+    # The arm's terms, symbolic in the state and anchor symbols.
+    def _gravity(self, th1, th2):
+        p = self.params
+        return sympy.Matrix([
+            (p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1) * p.gravity * sympy.sin(th1)
+            + p.link_mass_2 * p.com_2 * p.gravity * sympy.sin(th1 + th2),
+            p.link_mass_2 * p.com_2 * p.gravity * sympy.sin(th1 + th2),
+        ])
+
+    def _height(self, th1, th2):
+        p = self.params
+        return -p.link_length_1 * sympy.cos(th1) - p.link_length_2 * sympy.cos(th1 + th2)
+
+    def _motor_rest(self):
+        q = sympy.Matrix(self.anchor_symbols)
+        return q + self._gravity(*self.anchor_symbols) / self.params.stiffness
+
+    def law(self) -> sympy.Matrix:
+        x = self.plant.state_symbols
+        motors, motor_speeds = sympy.Matrix(x[2:4]), sympy.Matrix(x[6:8])
+        return (self._gravity(*self.anchor_symbols) - self.stiffness_gain * (motors - self._motor_rest())
+                - self.damping_gain * motor_speeds)
+
+    def braking_law(self) -> sympy.Matrix:
+        """Outside the backup set: stop the links at the anchor pose q through the springs.
+
+        The link torque wanted is a computed-torque PD, tau_l = D(theta) (-w^2 (theta - q) - 2 w dtheta) + G(theta),
+        critically damped at ``link_bandwidth`` w [rad/s] (Coriolis terms left out); the springs deliver it when
+        the motors sit at theta_m_ref = theta + tau_l / k, and tau = k (theta_m - theta) - K_b (theta_m -
+        theta_m_ref) - D_b dtheta_m makes each motor a damped oscillator about that reference,
+        J_m dtheta_m' = -K_b (theta_m - theta_m_ref) - D_b dtheta_m, with K_b = J_m (``motor_bandwidth``)^2 and
+        D_b = 2 ``motor_damping_ratio`` J_m ``motor_bandwidth``. The motor loop is made much faster than the link
+        loop. This stops a swinging arm far sooner than the motor PD of :meth:`law`, which holds the motors and
+        lets the links swing on the springs.
+        """
+        x = self.plant.state_symbols
+        theta, motors = sympy.Matrix(x[0:2]), sympy.Matrix(x[2:4])
+        speeds, motor_speeds = sympy.Matrix(x[4:6]), sympy.Matrix(x[6:8])
+        k, jm = self.params.stiffness, self.params.motor_inertia
+        w, wm = self.link_bandwidth, self.motor_bandwidth
+        inertia = sympy.Matrix(_inertia_matrix(self.params, sympy.cos(x[1]), symbolic=True))
+        link_torque = (inertia * (-w**2 * (theta - sympy.Matrix(self.anchor_symbols)) - 2 * w * speeds)
+                       + self._gravity(x[0], x[1]))
+        reference = theta + link_torque / k
+        return (k * (motors - theta) - jm * wm**2 * (motors - reference)
+                - 2 * self.motor_damping_ratio * jm * wm * motor_speeds)
+
+    def _potential(self, theta, motors):
+        p = self.params
+        th1, th2 = theta
+        gravity_potential = (-(p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1) * p.gravity * sympy.cos(th1)
+                             - p.link_mass_2 * p.com_2 * p.gravity * sympy.cos(th1 + th2))
+        theta, motors = sympy.Matrix(theta), sympy.Matrix(motors)
+        spring, hold = theta - motors, motors - self._motor_rest()
+        compensation = self._gravity(*self.anchor_symbols)
+        return (gravity_potential + p.stiffness / 2 * (spring.T * spring)[0, 0]
+                + self.stiffness_gain / 2 * (hold.T * hold)[0, 0] - (compensation.T * motors)[0, 0])
+
+    def lyapunov(self) -> sympy.Expr:
+        x = self.plant.state_symbols
+        speeds, motor_speeds = sympy.Matrix(x[4:6]), sympy.Matrix(x[6:8])
+        inertia = sympy.Matrix(_inertia_matrix(self.params, sympy.cos(x[1]), symbolic=True))
+        kinetic = (speeds.T * inertia * speeds)[0, 0] / 2 + self.params.motor_inertia / 2 * (
+            motor_speeds.T * motor_speeds)[0, 0]
+        rest = self._potential(self.anchor_symbols, list(self._motor_rest()))
+        return kinetic + self._potential(x[0:2], x[2:4]) - rest
+
+    def equilibrium(self) -> sympy.Matrix:
+        return sympy.Matrix([*self.anchor_symbols, *self._motor_rest(), 0, 0, 0, 0])
+
+    def _barrier_levels(self, barriers, margin):
+        """sqrt(c) bounds, one per barrier, as expressions in the anchor."""
+        th1, th2 = self.anchor_symbols
+        own = self.plant.barrier
+        bounds = []
+        for index, (expression, m) in enumerate(zip(barriers, margin)):
+            shift = sympy.simplify(sympy.sympify(expression) - own)
+            if not shift.free_symbols:  # the height limit, possibly moved: p2y - p2y_min + shift
+                clearance = self._height(th1, th2) - (self.params.p2y_min - float(shift)) - m
+                bounds.append(sympy.Max(0, clearance) / (self.height_lipschitz * self.box_halfwidths[0]))
+                continue
+            affine = _affine_parts(expression, self.plant.state_symbols)
+            if affine is None:
+                raise UnsupportedBarrierError(
+                    f"ElasticTwoLinkBackup bounds the height limit and affine barriers only; barrier {index} "
+                    f"({expression}) is neither: give backup= a backup of your own, or backup=None for the bare ECBF")
+            gradient, offset = affine
+            centre = (sympy.Matrix(gradient).T * self.equilibrium())[0, 0] + offset
+            bounds.append(sympy.Max(0, centre - m) / float(np.abs(gradient) @ self.box_halfwidths))
+        return bounds
+
+    def level(self, barriers, margin) -> sympy.Expr:
+        compensation = self._gravity(*self.anchor_symbols)
+        headroom = self.linear_fraction * float(self.u_max[0]) - sympy.Max(*[sympy.Abs(t) for t in compensation])
+        spread = self.stiffness_gain * self.box_halfwidths[0] + self.damping_gain * self.box_halfwidths[6]
+        radii = [sympy.Max(0, headroom) / spread, *self._barrier_levels(barriers, margin)]
+        return sympy.Min(*radii) ** 2
+
+    def anchors(self, barriers, margin) -> list[sympy.Matrix]:
+        """The pose the arm would reach in ``lookahead`` seconds at its present speed, for each lookahead (the
+        present pose first), moved towards the preferred clearance: braking from a swing overshoots the present
+        pose, so a pose further along is often the one the backup can reach safely."""
+        x = self.plant.state_symbols
+        return [self._cleared(x[0] + t * x[4], x[1] + t * x[5]) for t in self.lookahead]
+
+    def _cleared(self, th1, th2) -> sympy.Matrix:
+        """The pose (th1, th2) moved by a Newton step towards ``preferred_clearance`` above the limit when it is
+        closer, by at most ``max_anchor_shift``."""
+        clearance = self._height(th1, th2) - self.params.p2y_min
+        q1, q2 = sympy.symbols("_q1 _q2", real=True)
+        gradient = sympy.Matrix([sympy.diff(self._height(q1, q2), q) for q in (q1, q2)]).subs({q1: th1, q2: th2})
+        norm_squared = (gradient.T * gradient)[0, 0] + sympy.Float(1e-9)
+        length = sympy.Min(sympy.Max(0, self.preferred_clearance - clearance) / norm_squared,
+                           self.max_anchor_shift / sympy.sqrt(norm_squared))
+        return sympy.Matrix([th1, th2]) + length * gradient
+
+
+def _inertia_matrix(p, cos2, symbolic: bool = False):
+    """D(theta) of the arm at cos(theta2) = ``cos2`` (numeric array, or nested lists of sympy expressions)."""
+    d11 = p.link_mass_1 * p.com_1**2 + p.inertia_1 + p.link_mass_2 * (
+        p.link_length_1**2 + p.com_2**2 + 2 * p.link_length_1 * p.com_2 * cos2) + p.inertia_2
+    d12 = p.link_mass_2 * (p.com_2**2 + p.link_length_1 * p.com_2 * cos2) + p.inertia_2
+    d22 = p.link_mass_2 * p.com_2**2 + p.inertia_2
+    rows = [[d11, d12], [d12, d22]]
+    return rows if symbolic else np.array(rows, dtype=float)
+
+
+def _as_matrix(array: np.ndarray) -> sympy.Matrix:
+    return sympy.Matrix(np.atleast_2d(array).tolist())

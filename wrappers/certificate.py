@@ -1,0 +1,493 @@
+"""The backup certificate: the ECBF QP proposes, a verified backup trajectory decides (gatekeeper / model predictive
+shielding: Agrawal, Chen and Panagou 2022; backup CBFs: Gurriet et al. 2018-2020, Chen et al. 2021).
+
+At state x_k the QP's answer u_k is applied only if the trajectory that follows it is certified: the next state
+x_{k+1} = Phi(x_k, u_k) by the environment's own integrator (exact zero-order hold on CartSpring-v0, its RK4 on
+ElasticTwoLink-v0), then the backup law u = pi(x, a) applied every control period, for at most ``horizon``
+seconds, keeps every barrier >= ``margin`` at every sample and enters the backup set S(a) = {V(x, a) <= c(a)},
+which is invariant under the backup and lies inside every barrier's safe set (:mod:`safe_envs.backup`). If it is
+not certified, the backup action of the plan certified at the step before, pi(x_k, a_{k-1}), is applied instead: on
+the model that plan's trajectory continues from x_k, so it stays certified by induction and no new rollout is
+needed. From a certified start, whatever the nominal actions, every sample stays in the safe set with ``margin``
+to spare (on the model); ``margin`` also covers the motion between samples (see :class:`BackupCertificate`).
+
+The rollout is the hot path (up to horizon / dt closed-loop steps per control period), so it is compiled: the
+plant's dynamics, the backup law, V, c(a), the anchor and the barriers are printed from sympy into one Python
+module of numba functions, written to a cache directory keyed by the hash of its source, so that numba's own cache
+makes later processes skip the compilation (``ECBF_CACHE_DIR`` sets the directory; default
+``~/.cache/ecbf-safe-control``). The rollout stops as soon as it enters the backup set.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import os
+import sys
+import tempfile
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import sympy
+from sympy.printing.pycode import PythonCodePrinter
+
+from safe_envs.backup import BackupController
+from safe_envs.base import SampledModel
+from safe_envs.plant import ControlAffinePlant, zoh_matrices
+
+__all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "CERTIFIED", "BREACHED", "HORIZON_EXCEEDED"]
+
+CERTIFIED, HORIZON_EXCEEDED, BREACHED = 1, 0, -1  # rollout outcomes of the compiled kernel
+
+
+class BackupWarning(UserWarning):
+    """A state has no certified backup trajectory, or the backup misbehaved: safety is no longer guaranteed."""
+
+
+@dataclass(frozen=True)
+class BackupDecision:
+    """What the certificate decided at one control period.
+
+    Attributes
+    ----------
+    u : ndarray, shape (m,)
+        The action to apply: the proposal when certified, else the backup action (always finite).
+    backup : bool
+        The backup action replaced the proposal.
+    certified : bool
+        The applied action has a certified backup trajectory behind it (False only from uncertified states).
+    backup_invalid : bool
+        The backup action was not finite; the proposal was applied instead.
+    rollout_steps : int
+        Closed-loop steps the rollout took (0: the next state was already in the backup set).
+    """
+
+    u: np.ndarray
+    backup: bool
+    certified: bool
+    backup_invalid: bool
+    rollout_steps: int
+
+
+class _Printer(PythonCodePrinter):
+    """Scalar code for numba: math functions, builtin min/max."""
+
+    def _print_Max(self, expr):
+        return self._nested("max", expr.args)
+
+    def _print_Min(self, expr):
+        return self._nested("min", expr.args)
+
+    def _nested(self, name, args):
+        printed = [self._print(a) for a in args]
+        out = printed[0]
+        for other in printed[1:]:
+            out = f"{name}({out}, {other})"
+        return out
+
+    def _print_Infinity(self, expr):
+        return "math.inf"
+
+    def _print_NegativeInfinity(self, expr):
+        return "-math.inf"
+
+
+def _function(name: str, arguments: Sequence[tuple[str, Sequence[sympy.Symbol]]], outputs: Sequence, scalar: bool):
+    """The source of numba functions of array arguments: ``name`` returning a float when ``scalar``; else
+    ``name_into(..., out)`` writing the outputs into ``out`` and ``name(...)`` returning a new array."""
+    printer = _Printer({"fully_qualified_modules": True, "inline": True})
+    lines = ["@njit(cache=True, nogil=True)", f"def {name}({', '.join(a for a, _ in arguments)}):"]
+    renames = {}
+    for array, symbols in arguments:
+        for index, symbol in enumerate(symbols):
+            local = f"{array}_{index}"
+            renames[symbol] = sympy.Symbol(local, real=True)
+            lines.append(f"    {local} = {array}[{index}]")
+    expressions = [sympy.sympify(e).xreplace(renames) for e in outputs]
+    replacements, reduced = sympy.cse(expressions, symbols=sympy.numbered_symbols("t_"))
+    for symbol, value in replacements:
+        lines.append(f"    {symbol} = {printer.doprint(value)}")
+    if scalar:
+        lines.append(f"    return float({printer.doprint(reduced[0])})")
+    else:
+        for index, value in enumerate(reduced):
+            lines.append(f"    out[{index}] = {printer.doprint(value)}")
+    source = "\n".join(lines)
+    if scalar:
+        return source
+    # f_into(..., out) writes its result in place (no allocation in the rollout loop); f(...) allocates.
+    header = f"def {name}({', '.join(a for a, _ in arguments)}):"
+    into = source.replace(header, f"def {name}_into({', '.join(a for a, _ in arguments)}, out):")
+    wrapper = "\n".join([
+        "@njit(cache=True, nogil=True)", header, f"    out = np.empty({len(reduced)})",
+        f"    {name}_into({', '.join(a for a, _ in arguments)}, out)", "    return out"])
+    return into + "\n\n" + wrapper
+
+
+_KERNEL = '''
+
+@njit(cache=True, nogil=True)
+def saturate_into(z, centre, half, fraction):
+    """safe_envs.backup.soft_saturation, in place."""
+    for i in range(z.shape[0]):
+        if math.isfinite(half[i]):
+            e = z[i] - centre[i]
+            knee = fraction * half[i]
+            if abs(e) > knee:
+                outer = knee + (half[i] - knee) * math.tanh((abs(e) - knee) / (half[i] - knee))
+                e = outer if e > 0 else -outer
+            z[i] = centre[i] + e
+
+
+@njit(cache=True, nogil=True)
+def backup_law_into(x, a, c, out):
+    """The backup's law on its set S(a, c) = {V <= c}, its braking law outside."""
+    if lyapunov(x, a) <= c:
+        law_into(x, a, out)
+    else:
+        brake_into(x, a, out)
+
+
+@njit(cache=True, nogil=True)
+def saturated_law(x, a, centre, half, fraction):
+    """The backup action at x for anchor a, through safe_envs.backup.soft_saturation."""
+    z = np.empty(centre.shape[0])
+    backup_law_into(x, a, level(a), z)
+    saturate_into(z, centre, half, fraction)
+    return z
+
+
+@njit(cache=True, nogil=True)
+def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
+    """(outcome, steps) of the backup from x0 for anchor a: CERTIFIED (1) once V <= c with every barrier >= its
+    margin at every sample so far, BREACHED (-1) at the first sample below a margin (nan counts), else
+    HORIZON_EXCEEDED (0)."""
+    n = x0.shape[0]
+    x = x0.copy()
+    nxt = np.empty(n)
+    work = np.empty((5, n))
+    u = np.empty(centre.shape[0])
+    b = np.empty(margins.shape[0])
+    for j in range(max_steps + 1):
+        barriers_into(x, b)
+        for i in range(b.shape[0]):
+            if not (b[i] >= margins[i]):
+                return -1, j
+        if lyapunov(x, a) <= c:
+            return 1, j
+        if j == max_steps:
+            break
+        brake_into(x, a, u)  # V > c here: the braking law
+        saturate_into(u, centre, half, fraction)
+        step_into(x, u, nxt, work)
+        x, nxt = nxt, x
+    return 0, max_steps
+
+
+@njit(cache=True, nogil=True)
+def certify_state(x, margins, max_steps, centre, half, fraction):
+    """(outcome, steps, anchor) of a plan that starts at x itself: the first candidate anchor whose rollout is
+    certified (steps summed over the candidates tried), else the first candidate with the last outcome."""
+    candidates = anchors(x)
+    total = 0
+    outcome = 0
+    for k in range(N_CANDIDATES):
+        a = candidates[k * N_ANCHOR:(k + 1) * N_ANCHOR].copy()
+        outcome, steps = rollout(x, a, level(a), margins, max_steps, centre, half, fraction)
+        total += steps
+        if outcome == 1:
+            return outcome, total, a
+    return outcome, total, candidates[:N_ANCHOR].copy()
+
+
+@njit(cache=True, nogil=True)
+def certify_action(x, u, margins, max_steps, centre, half, fraction):
+    """(outcome, steps, anchor) of the plan that applies u at x, then the backup from the next state."""
+    return certify_state(step(x, u), margins, max_steps, centre, half, fraction)
+
+
+@njit(cache=True, nogil=True)
+def certify_actions(states, actions, margins, max_steps, centre, half, fraction):
+    """certify_action for each row of states and actions."""
+    n = states.shape[0]
+    outcomes = np.empty(n, dtype=np.int64)
+    steps = np.empty(n, dtype=np.int64)
+    anchors = np.empty((n, N_ANCHOR))
+    for k in range(n):
+        outcome, count, a = certify_action(states[k], actions[k], margins, max_steps, centre, half, fraction)
+        outcomes[k], steps[k] = outcome, count
+        anchors[k] = a
+    return outcomes, steps, anchors
+
+
+@njit(cache=True, nogil=True)
+def backup_actions(states, anchors, centre, half, fraction):
+    """The saturated backup action for each row of states and anchors."""
+    out = np.empty((states.shape[0], centre.shape[0]))
+    for k in range(states.shape[0]):
+        out[k] = saturated_law(states[k], anchors[k], centre, half, fraction)
+    return out
+'''
+
+
+def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
+    """``step_into(x, u, out, work)``: the environment's integrator over one control period, in numba (``work`` a
+    (5, n) scratch array), and ``step(x, u)`` returning a new array."""
+    n, m = plant.n_states, plant.n_inputs
+    allocating = "\n".join([
+        "@njit(cache=True, nogil=True)",
+        "def step(x, u):",
+        f"    out = np.empty({n})",
+        f"    step_into(x, u, out, np.empty((5, {n})))",
+        "    return out",
+    ])
+    if sampled.kind == "zoh-linear":
+        a, b = zoh_matrices(*plant.linear_matrices(), sampled.dt)
+        return "\n".join([
+            f"_AD = np.array({np.asarray(a).tolist()!r})",
+            f"_BD = np.array({np.asarray(b).tolist()!r})",
+            "",
+            "@njit(cache=True, nogil=True)",
+            "def step_into(x, u, out, work):",
+            f"    for i in range({n}):",
+            "        acc = 0.0",
+            f"        for j in range({n}):",
+            "            acc += _AD[i, j] * x[j]",
+            f"        for j in range({m}):",
+            "            acc += _BD[i, j] * u[j]",
+            "        out[i] = acc",
+            "", allocating,
+        ])
+    if sampled.kind == "rk4":
+        inputs = sympy.symbols(f"_u0:{m}", real=True)
+        closed = plant.drift + plant.input_matrix * sympy.Matrix(inputs)
+        h = float(sampled.dt) / int(sampled.substeps)
+        dynamics = _function("dynamics", [("x", plant.state_symbols), ("u", inputs)], list(closed), scalar=False)
+        # The same arithmetic, entry by entry, as ControlAffinePlant.rk4_step.
+        return dynamics + "\n\n" + "\n".join([
+            "@njit(cache=True, nogil=True)",
+            "def step_into(x, u, out, work):",
+            f"    h = {h!r}",
+            "    k1, k2, k3, k4, y = work[0], work[1], work[2], work[3], work[4]",
+            f"    for i in range({n}):",
+            "        out[i] = x[i]",
+            f"    for _ in range({int(sampled.substeps)}):",
+            "        dynamics_into(out, u, k1)",
+            f"        for i in range({n}):",
+            "            y[i] = out[i] + 0.5 * h * k1[i]",
+            "        dynamics_into(y, u, k2)",
+            f"        for i in range({n}):",
+            "            y[i] = out[i] + 0.5 * h * k2[i]",
+            "        dynamics_into(y, u, k3)",
+            f"        for i in range({n}):",
+            "            y[i] = out[i] + h * k3[i]",
+            "        dynamics_into(y, u, k4)",
+            f"        for i in range({n}):",
+            "            out[i] = out[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])",
+            "", allocating,
+        ])
+    raise ValueError(f"sampled_model.kind must be 'zoh-linear' or 'rk4'; got {sampled.kind!r}")
+
+
+def _cache_directory() -> str:
+    """Where the generated modules (and numba's cache beside them) live; a temporary directory if unwritable."""
+    directory = os.environ.get("ECBF_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache",
+                                                                  "ecbf-safe-control")
+    try:
+        os.makedirs(directory, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=directory, delete=True)
+        probe.close()
+        return directory
+    except OSError:
+        return tempfile.mkdtemp(prefix="ecbf-safe-control-")
+
+
+_MODULES: dict[str, object] = {}  # per process: generated source hash -> compiled module
+
+
+def _compiled_module(source: str):
+    """Import (compiling on first use, or loading numba's cache) the generated module of ``source``."""
+    key = hashlib.sha256(source.encode()).hexdigest()[:20]
+    if key in _MODULES:
+        return _MODULES[key]
+    path = os.path.join(_cache_directory(), f"certificate_{key}.py")
+    if not os.path.exists(path):
+        temporary = f"{path}.{os.getpid()}.tmp"
+        with open(temporary, "w") as handle:
+            handle.write(source)
+        os.replace(temporary, path)  # atomic: concurrent processes never import a half-written file
+    name = f"_ecbf_certificate_{key}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    _MODULES[key] = module
+    return module
+
+
+class BackupCertificate:
+    """Decide each control period whether a proposed action may be applied: the gatekeeper of the safety filter.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+        The model the certificate predicts with (the filter's model).
+    sampled_model : safe_envs.SampledModel
+        How the environment steps it (``env.unwrapped.sampled_model``).
+    backup : safe_envs.backup.BackupController
+        The backup law and its invariant sets (``env.unwrapped.backup`` by default in the wrapper).
+    barriers : sequence of sympy.Expr
+        Every barrier B_i(x) the trajectory must keep >= ``margin``.
+    u_min, u_max : array_like, shape (m,)
+        The action bounds; the backup law is saturated into them.
+    horizon : float, optional
+        Longest backup rollout [s] (default ``backup.horizon``). A proposal whose rollout has not entered the backup
+        set by then is not certified.
+    margin : float or sequence of float
+        Each barrier must be at least this at every sample of a certified trajectory [barrier units], default
+        1e-4. Between samples a barrier of relative degree >= 2 dips below the chord between two samples by at
+        most |B''| dt^2 / 8, so the margin covers the motion between samples when |B''| <= 8 margin / dt^2 on the
+        trajectory (CartSpring-v0: |x3''| <= 32 m/s^2; ElasticTwoLink-v0: |p2y''| <= 3200 m/s^2).
+
+    Notes
+    -----
+    Guarantee (on the model, with the bounds as given): if the state after ``reset`` is certified, every state at
+    a control instant keeps every B_i >= margin, whatever the proposals. It does not cover model error (the
+    environment differing from ``plant``): that needs a robust rollout (reachable tubes, or a margin grown with
+    the horizon by the error's Lipschitz bound).
+    """
+
+    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, backup: BackupController, barriers,
+                 u_min, u_max, horizon: float | None = None, margin: float | Sequence[float] = 1e-4):
+        if not isinstance(backup, BackupController):
+            raise TypeError(f"backup must be a safe_envs.backup.BackupController (a law and its invariant sets) or "
+                            f"None; got {type(backup).__name__}")
+        self.plant, self.sampled_model, self.backup = plant, sampled_model, backup
+        self.barriers = [sympy.sympify(b) for b in barriers]
+        margins = list(margin) if isinstance(margin, (list, tuple, np.ndarray)) else [margin] * len(self.barriers)
+        if len(margins) != len(self.barriers) or not all(np.isfinite(m) and m >= 0 for m in margins):
+            raise ValueError(f"margin must be one non-negative number or one per barrier ({len(self.barriers)}); "
+                             f"got {margin!r}")
+        self.margins = np.array(margins, dtype=float)
+        horizon = backup.horizon if horizon is None else horizon
+        if not (np.isfinite(horizon) and horizon > 0):
+            raise ValueError(f"horizon must be a positive finite time [s]; got {horizon!r}")
+        self.horizon = float(horizon)
+        self.max_steps = max(1, int(round(self.horizon / sampled_model.dt)))
+        u_min, u_max = (np.asarray(v, dtype=float).reshape(plant.n_inputs) for v in (u_min, u_max))
+        self._centre = np.where(np.isfinite(u_min + u_max), (u_min + u_max) / 2, 0.0)
+        self._half = (u_max - u_min) / 2
+        self._fraction = float(backup.linear_fraction)
+        self.u_min, self.u_max = u_min, u_max
+        self._kernel = _compiled_module(self._source())
+        self._validate_backup()
+        self._anchor: np.ndarray | None = None  # the anchor of the plan certified last; None: no plan
+        self._warned_invalid = False
+
+    def _source(self) -> str:
+        x, a = self.plant.state_symbols, self.backup.anchor_symbols
+        margins = self.margins.tolist()
+        anchors = self.backup.anchors(self.barriers, margins)
+        candidates = [entry for anchor in anchors for entry in anchor]  # flattened, candidate after candidate
+        parts = [
+            "import math", "import numpy as np", "from numba import njit", "",
+            f"N_ANCHOR = {len(a)}", f"N_CANDIDATES = {len(anchors)}", "",
+            _step_source(self.plant, self.sampled_model), "",
+            _function("law", [("x", x), ("a", a)], list(self.backup.law()), scalar=False), "",
+            _function("brake", [("x", x), ("a", a)], list(self.backup.braking_law()), scalar=False), "",
+            _function("lyapunov", [("x", x), ("a", a)], [self.backup.lyapunov()], scalar=True), "",
+            _function("level", [("a", a)], [self.backup.level(self.barriers, margins)], scalar=True), "",
+            _function("anchors", [("x", x)], candidates, scalar=False), "",
+            _function("barriers", [("x", x)], self.barriers, scalar=False),
+            _KERNEL,
+        ]
+        return "\n".join(parts)
+
+    def _validate_backup(self, n_probes: int = 8) -> None:
+        """A backup whose law or V is not finite, or has the wrong shape, at probe states near its rest states."""
+        rng = np.random.default_rng(0)
+        for _ in range(n_probes):
+            x = rng.normal(scale=0.3, size=self.plant.n_states)
+            a = self._first_anchor(x)
+            u = self._kernel.law(x, a)
+            if u.shape != (self.plant.n_inputs,) or not np.isfinite(u).all():
+                raise ValueError(f"backup law must give {self.plant.n_inputs} finite inputs at every state; at probe "
+                                 f"state {x} it gave {u}")
+            if not (np.isfinite(self._kernel.lyapunov(x, a)) and np.isfinite(self._kernel.level(a))):
+                raise ValueError(f"backup's V(x, a) and level c(a) must be finite; not at probe state {x}")
+
+    def _first_anchor(self, x) -> np.ndarray:
+        """The first candidate anchor at ``x``: the plan an uncertified state falls back on."""
+        return self._kernel.anchors(np.asarray(x, dtype=float))[: len(self.backup.anchor_symbols)].copy()
+
+    # -- the public API ---------------------------------------------------------------------------------------------
+
+    @property
+    def has_plan(self) -> bool:
+        """Whether a certified plan stands behind the current state."""
+        return self._anchor is not None
+
+    def certified(self, state) -> bool:
+        """Whether ``state`` has a certified backup trajectory of its own (changes nothing)."""
+        outcome, _, _ = self._kernel.certify_state(np.asarray(state, dtype=float), self.margins, self.max_steps,
+                                                   self._centre, self._half, self._fraction)
+        return outcome == CERTIFIED
+
+    def reset(self, state) -> bool:
+        """Start over at ``state``: its own plan becomes the stored one when certified. Returns whether it is."""
+        outcome, _, anchor = self._kernel.certify_state(np.asarray(state, dtype=float), self.margins, self.max_steps,
+                                                        self._centre, self._half, self._fraction)
+        self._anchor = anchor if outcome == CERTIFIED else None
+        return self._anchor is not None
+
+    def decide(self, state, proposal: np.ndarray) -> BackupDecision:
+        """The action to apply at ``state``: ``proposal`` if the trajectory after it is certified, else the backup
+        action of the plan certified before (or, with none, the backup from a plan started here, uncertified)."""
+        x = np.asarray(state, dtype=float)
+        outcome, steps, anchor = self._kernel.certify_action(x, proposal, self.margins, self.max_steps, self._centre,
+                                                             self._half, self._fraction)
+        if outcome == CERTIFIED:
+            self._anchor = anchor
+            return BackupDecision(proposal, False, True, False, int(steps))
+        certified = self._anchor is not None
+        anchor = self._anchor if certified else self._first_anchor(x)
+        u = self._kernel.saturated_law(x, anchor, self._centre, self._half, self._fraction)
+        if not np.isfinite(u).all():
+            if not self._warned_invalid:
+                warnings.warn(f"the backup action at state {x} is not finite; the proposal is applied instead "
+                              "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning, stacklevel=3)
+                self._warned_invalid = True
+            return BackupDecision(proposal, False, False, True, int(steps))
+        return BackupDecision(u, True, certified, False, int(steps))
+
+    def decide_batch(self, states, proposals, anchors, has_plan):
+        """:meth:`decide` for N environments, with their stored plans passed in and returned.
+
+        Returns (u, backup, certified, backup_invalid, anchors, has_plan), arrays over the environments.
+        """
+        states, proposals = np.asarray(states, dtype=float), np.asarray(proposals, dtype=float)
+        outcomes, _, new_anchors = self._kernel.certify_actions(states, proposals, self.margins, self.max_steps,
+                                                                self._centre, self._half, self._fraction)
+        accepted = outcomes == CERTIFIED
+        rejected = ~accepted
+        u = proposals.copy()
+        backup = np.zeros(len(states), dtype=bool)
+        certified = accepted | has_plan
+        invalid = np.zeros(len(states), dtype=bool)
+        if rejected.any():
+            fallback_anchors = anchors[rejected].copy()
+            fresh = ~has_plan[rejected]
+            if fresh.any():
+                fallback_anchors[fresh] = np.array([self._first_anchor(x) for x in states[rejected][fresh]])
+            fallback = self._kernel.backup_actions(states[rejected], fallback_anchors, self._centre, self._half,
+                                                   self._fraction)
+            finite = np.isfinite(fallback).all(axis=1)
+            index = np.flatnonzero(rejected)
+            u[index[finite]] = fallback[finite]
+            backup[index[finite]] = True
+            invalid[index[~finite]] = True
+            certified[index[~finite]] = False
+        anchors = np.where(accepted[:, None], new_anchors, anchors)
+        return u, backup, certified, invalid, anchors, has_plan | accepted
