@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 import scipy.linalg
 
@@ -81,6 +80,8 @@ class RESCLF:
             raise ValueError(f"state_cost must be a scalar or a ({n_eta}, {n_eta}) matrix; got shape {q.shape}")
         if not (np.isfinite(epsilon) and epsilon > 0):
             raise ValueError(f"epsilon must be positive; got {epsilon!r}")
+        import control  # here, not at the top: python-control is a heavy import (see wrappers.ecbf)
+
         riccati, _, _ = control.care(self.F, self.G, q)
         scaling = np.concatenate([epsilon ** -np.arange(r - 1, -1, -1.0) for r in degrees])
         self.P = scaling[:, None] * np.asarray(riccati) * scaling[None, :]

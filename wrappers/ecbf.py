@@ -17,7 +17,6 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
 from safe_envs.plant import ControlAffinePlant
@@ -116,6 +115,10 @@ class ExponentialCBF:
         self.margin = float(margin)
         self.lie: LieDerivatives = lie_derivatives(plant, barrier, name=name)
         self.poles = validated_poles(poles, self.relative_degree, name=name)
+        # python-control (and matplotlib behind it) costs about a second to import: only placing gains needs it,
+        # so that importing wrappers, or unpickling a filter whose gains are already placed, stays light.
+        import control
+
         f_b, g_b = chain_of_integrators(self.relative_degree)
         repeated = len(np.unique(np.round(self.poles, 12))) < len(self.poles)
         place = control.acker if repeated else control.place
