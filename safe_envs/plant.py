@@ -12,6 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 import sympy
 
+from safe_envs.compiled import lambdified
+
 __all__ = ["ControlAffinePlant"]
 
 
@@ -37,7 +39,9 @@ class ControlAffinePlant:
 
     Notes
     -----
-    The numeric functions are compiled with :func:`sympy.lambdify` once, here; they are evaluated every step.
+    The numeric functions are compiled with :func:`sympy.lambdify` once, here (once per process for equal
+    definitions, :func:`safe_envs.compiled.lambdified`); they are evaluated every step. A plant pickles as its
+    symbolic definition and compiles again when loaded, so environments and filters holding one pickle too.
     """
 
     def __init__(
@@ -73,13 +77,27 @@ class ControlAffinePlant:
         self.input_labels = tuple(input_labels) if input_labels else tuple(f"u{i + 1}" for i in range(m))
         self.input_units = tuple(input_units) if input_units else ("",) * m
 
-        self._f = sympy.lambdify(self.state_symbols, list(self.drift), modules="numpy", cse=True)
-        self._g = sympy.lambdify(self.state_symbols, self.input_matrix.tolist(), modules="numpy", cse=True)
-        self._barrier = sympy.lambdify(self.state_symbols, self.barrier, modules="numpy", cse=True)
+        self._compile()
+
+    # The compiled functions: left out of a pickle (a lambdified function does not pickle) and compiled again on
+    # loading from the symbolic definition, which is what a pickled plant holds.
+    _COMPILED = ("_f", "_g", "_barrier", "_dynamics")
+
+    def _compile(self) -> None:
+        self._f = lambdified(self.state_symbols, list(self.drift))
+        self._g = lambdified(self.state_symbols, self.input_matrix.tolist())
+        self._barrier = lambdified(self.state_symbols, self.barrier)
         # f + g u as one compiled function of (x, u): the integrators call it several times per step.
-        inputs = sympy.symbols(f"_u0:{m}", real=True)
+        inputs = sympy.symbols(f"_u0:{self.n_inputs}", real=True)
         closed = self.drift + self.input_matrix * sympy.Matrix(inputs)
-        self._dynamics = sympy.lambdify((*self.state_symbols, *inputs), list(closed), modules="numpy", cse=True)
+        self._dynamics = lambdified((*self.state_symbols, *inputs), list(closed))
+
+    def __getstate__(self) -> dict:
+        return {name: value for name, value in self.__dict__.items() if name not in self._COMPILED}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._compile()  # once per definition and process (safe_envs.compiled): the same code, bit for bit
 
     @property
     def n_states(self) -> int:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import sympy
 
+from safe_envs.compiled import lambdified
 from safe_envs.plant import ControlAffinePlant
 
 __all__ = ["LieDerivatives", "RelativeDegreeError", "lie_derivatives"]
@@ -53,6 +54,19 @@ class LieDerivatives:
     _n_inputs: int = field(repr=False, compare=False)
     _evaluate_floats: Callable | None = field(default=None, repr=False, compare=False)
     _floats_are_real: bool = field(default=False, repr=False, compare=False)  # no conversion needed (see below)
+    _state_symbols: tuple = field(default=(), repr=False, compare=False)  # the compiled functions' arguments
+
+    # A pickle holds the symbolic chain; the functions are compiled again on loading (a lambdified function does
+    # not pickle), once per process for a given chain (safe_envs.compiled.lambdified): the same code, bit for bit.
+    def __getstate__(self) -> dict:
+        compiled = ("_evaluate", "_evaluate_floats", "_floats_are_real")
+        return {name: value for name, value in self.__dict__.items() if name not in compiled}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)  # frozen: set through __dict__, as dataclasses' own unpickling does
+        evaluate, evaluate_floats, floats_are_real = _compiled_chain(self._state_symbols,
+                                                                     [*self.lie_f, *self.lie_g_lie_f])
+        self.__dict__.update(_evaluate=evaluate, _evaluate_floats=evaluate_floats, _floats_are_real=floats_are_real)
 
     def values(self, x) -> list[float]:
         """The whole chain at one state as a flat list of floats: ``[h, L_f h, ..., L_f^{r-1} h, L_f^r h]`` followed
@@ -197,12 +211,7 @@ def lie_derivatives(plant: ControlAffinePlant, expression, name: str = "h") -> L
 
 
 def _compile(plant, expression, lie_f, lie_g_row, relative_degree) -> LieDerivatives:
-    outputs = [*lie_f, *lie_g_row]
-    evaluate = sympy.lambdify(plant.state_symbols, outputs, modules="numpy", cse=True)
-    # For the float version, constant entries as 17-digit Floats (printed as float literals that round-trip the
-    # double): lambdify would print Integer -1 as the int -1.
-    float_outputs = [_as_float_literal(entry) for entry in outputs]
-    evaluate_floats = _compile_for_floats(plant, float_outputs, evaluate)
+    evaluate, evaluate_floats, floats_are_real = _compiled_chain(plant.state_symbols, [*lie_f, *lie_g_row])
     return LieDerivatives(
         expression=expression,
         relative_degree=relative_degree,
@@ -211,8 +220,22 @@ def _compile(plant, expression, lie_f, lie_g_row, relative_degree) -> LieDerivat
         _evaluate=evaluate,
         _n_inputs=plant.n_inputs,
         _evaluate_floats=evaluate_floats,
-        _floats_are_real=evaluate_floats is not None and all(map(_real_on_floats, float_outputs)),
+        _floats_are_real=floats_are_real,
+        _state_symbols=tuple(plant.state_symbols),
     )
+
+
+def _compiled_chain(state_symbols, outputs) -> tuple[Callable, Callable | None, bool]:
+    """The chain's numpy function, its float function (or None) and whether the latter returns floats as they are.
+
+    Compiled through :func:`safe_envs.compiled.lambdified`: once per process for a given chain.
+    """
+    evaluate = lambdified(state_symbols, outputs)
+    # For the float version, constant entries as 17-digit Floats (printed as float literals that round-trip the
+    # double): lambdify would print Integer -1 as the int -1.
+    float_outputs = [_as_float_literal(entry) for entry in outputs]
+    evaluate_floats = _compile_for_floats(state_symbols, float_outputs, evaluate)
+    return evaluate, evaluate_floats, evaluate_floats is not None and all(map(_real_on_floats, float_outputs))
 
 
 def _as_float_literal(entry):
@@ -253,7 +276,7 @@ def _real_on_floats(expression) -> bool:
     return True
 
 
-def _compile_for_floats(plant, outputs, evaluate_numpy, n_probes: int = 4) -> Callable | None:
+def _compile_for_floats(state_symbols, outputs, evaluate_numpy, n_probes: int = 4) -> Callable | None:
     """The chain compiled for Python floats (``math``), or None where that translation cannot be trusted.
 
     lambdify's ``math`` printer has no translation for some functions numpy has, and may print them unresolved; so
@@ -261,13 +284,13 @@ def _compile_for_floats(plant, outputs, evaluate_numpy, n_probes: int = 4) -> Ca
     both answer, and answers at one at least.
     """
     try:
-        evaluate_floats = sympy.lambdify(plant.state_symbols, outputs, modules="math", cse=True)
+        evaluate_floats = lambdified(state_symbols, outputs, modules="math")
     except Exception:  # noqa: BLE001 - any failure to translate means: use numpy
         return None
     rng = np.random.default_rng(1)
     answered = 0
     for _ in range(n_probes):
-        state = rng.uniform(-2.0, 2.0, plant.n_states)
+        state = rng.uniform(-2.0, 2.0, len(state_symbols))
         try:
             floats = np.array([float(value) for value in evaluate_floats(*state.tolist())])
         except (ArithmeticError, ValueError, TypeError):

@@ -128,6 +128,19 @@ class SafetyQP:
         self._is_set_up = False
         self._relaxed_is_set_up = False
 
+    # A piqp solver does not pickle: a pickled QP holds its settings and gets new solvers, set up at their first
+    # solve as a new QP's are. piqp does not warm-start from a previous solve, so the answers are the same.
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_solver"], state["_relaxed_solver"]
+        state["_is_set_up"] = state["_relaxed_is_set_up"] = False
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._solver = self._new_solver()
+        self._relaxed_solver = self._new_solver()
+
     @staticmethod
     def _new_solver() -> piqp.DenseSolver:
         solver = piqp.DenseSolver()

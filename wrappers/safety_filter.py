@@ -21,6 +21,7 @@ from wrappers.ecbf import ExponentialCBF
 from wrappers.lie_derivatives import lie_derivatives
 from wrappers.pole_choice import FeasibilityReport, choose_poles, feasibility_report, pole_shape
 from wrappers.qp import SafetyQP
+from wrappers.symbolic_barrier import recorded_barriers
 
 __all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers"]
 
@@ -212,6 +213,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.plant = _model_plant(plant, base.plant)
         self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float),
                                            initial_box=initial_box)
+        self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self.on_corollary2_failure = on_corollary2_failure
         self.metric = metric
         self._output_chains = _output_chains(self.plant, metric)

@@ -20,6 +20,7 @@ stable-baselines3 ``DummyVecEnv`` (stable-baselines3, the optional ``rl`` extra,
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ import numpy as np
 from safe_envs.plant import ControlAffinePlant
 from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.safety_filter import _model_plant, _output_chains, build_barriers
+from wrappers.symbolic_barrier import recorded_barriers
 
 __all__ = [
     "BatchFilterReport",
@@ -346,6 +348,7 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
         self._bases, self.batch_filter = _filter_over(base.envs, env.single_action_space, "ECBFSafetyVectorWrapper",
                                                       poles, barrier, margin, metric, plant, initial_box)
+        self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
     @property
@@ -460,6 +463,17 @@ def _sb3_vec_env_class():
             self._bases, self.batch_filter = _filter_over(base.envs, venv.action_space, "ECBFSafetyVecEnv", poles,
                                                           barrier, margin, metric, plant, initial_box)
             self._report: BatchFilterReport | None = None
+
+        # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:
+        # it is rebuilt on loading, as stable-baselines3's VecNormalize does.
+        def __getstate__(self) -> dict:
+            state = self.__dict__.copy()
+            del state["class_attributes"]
+            return state
+
+        def __setstate__(self, state: dict) -> None:
+            self.__dict__.update(state)
+            self.class_attributes = dict(inspect.getmembers(self.__class__))
 
         def states(self) -> np.ndarray:
             """The true states of the environments, shape (num_envs, n) [state units]."""
