@@ -122,7 +122,8 @@ def vector_steps(envs, u):
 
 def sb3_steps(venv, u):
     obs, rewards, dones, infos = venv.step(u)
-    return (obs, rewards, np.array([info["safety_filter"]["u_safe"] for info in infos]),
+    # as float32: DummyVecEnv keeps its rewards in a float32 buffer, SubprocVecEnv stacks the workers' floats
+    return (obs, rewards.astype(np.float32), np.array([info["safety_filter"]["u_safe"] for info in infos]),
             np.array([info["safety_filter"]["intervened"] for info in infos]))
 
 
@@ -146,3 +147,47 @@ def test_the_vector_wrappers_pickle_and_filter_bit_for_bit():
         original, copied = steps_after_round_trip(envs, loaded, rng.uniform(-8.0, 8.0, (200, n_envs, 1)), step)
         assert_same_steps(original, copied)
         assert sum(result[3].sum() for result in original) > 0
+
+
+# -- process-based vector environments: the states come back from the workers, the filter runs here -----------------
+
+
+@pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+def test_the_batched_filter_on_async_vector_envs_acts_as_on_sync_ones(env_id):
+    n_envs = 2
+    # Short episodes: the workers' automatic resets are stepped through. The arm's limit 5 cm below its upright
+    # start, so that the random torques meet it within the 0.075 s stepped.
+    kwargs = {"horizon": 0.5} if env_id == "CartSpring-v0" else {"horizon": 0.05, "p2y_min": 1.95}
+    poles = PAPER_POLES if env_id == "CartSpring-v0" else [-40.0, -44.0, -48.0, -80.0]
+    results = []
+    for mode in ("sync", "async"):
+        envs = ECBFSafetyVectorWrapper(gym.make_vec(env_id, num_envs=n_envs, vectorization_mode=mode, **kwargs),
+                                       poles=poles, on_corollary2_failure="ignore")
+        try:
+            obs, _ = envs.reset(seed=0)
+            actions = np.random.default_rng(4).uniform(-1, 1, (150, n_envs, envs.single_action_space.shape[0]))
+            results.append([vector_steps(envs, u * ACTION_SCALE[env_id]) for u in actions])
+        finally:
+            envs.close()
+    assert_same_steps(*results)
+    assert sum(result[3].sum() for result in results[0]) > 0  # the filter corrected some of the actions
+
+
+def test_the_batched_filter_on_sb3_subproc_vec_envs_acts_as_on_dummy_ones():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    n_envs, results = 2, []
+    for vec_env_cls in (DummyVecEnv, SubprocVecEnv):
+        # The id names its module: the worker processes import safe_envs to make it
+        venv = ECBFSafetyVecEnv(make_vec_env("safe_envs:CartSpring-v0", n_envs=n_envs, seed=0, env_kwargs={"horizon": 0.5},
+                                             vec_env_cls=vec_env_cls), poles=PAPER_POLES)
+        try:
+            venv.reset()
+            actions = np.random.default_rng(5).uniform(-8.0, 8.0, (150, n_envs, 1)).astype(np.float32)
+            results.append([sb3_steps(venv, u) for u in actions])
+        finally:
+            venv.close()
+    assert_same_steps(*results)
+    assert sum(result[3].sum() for result in results[0]) > 0

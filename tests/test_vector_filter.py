@@ -309,13 +309,14 @@ def test_vector_wrapper_filters_with_a_given_model():
     np.testing.assert_array_equal(safe.filter(actions)[1].u_safe, report.u_safe)
 
 
-def test_vector_wrapper_rejects_async_envs():
-    envs = gym.make_vec("CartSpring-v0", num_envs=2, vectorization_mode="async")
-    try:
-        with pytest.raises(TypeError, match="SyncVectorEnv only"):
-            ECBFSafetyVectorWrapper(envs, poles=PAPER_POLES["CartSpring-v0"])
-    finally:
-        envs.close()
+def test_vector_wrapper_rejects_vector_envs_it_cannot_read_states_from():
+    """In-process and worker-process vector envs are supported (tests/test_portability.py); others are refused."""
+
+    class OtherVectorEnv(gym.vector.VectorEnv):
+        num_envs = 2
+
+    with pytest.raises(TypeError, match="supports gymnasium.vector.SyncVectorEnv and AsyncVectorEnv"):
+        ECBFSafetyVectorWrapper(OtherVectorEnv(), poles=PAPER_POLES["CartSpring-v0"])
 
 
 # -- the stable-baselines3 wrapper ---------------------------------------------------------------------------------

@@ -13,8 +13,10 @@ closed form :class:`wrappers.SafetyQP` uses for one problem); several barriers, 
 state by state with :class:`wrappers.SafetyQP` (piqp).
 
 Two wrappers put the filter in front of a vector environment: :class:`ECBFSafetyVectorWrapper` for Gymnasium's
-``SyncVectorEnv`` (``gym.make_vec(..., vectorization_mode="sync")``) and :class:`ECBFSafetyVecEnv` for a
-stable-baselines3 ``DummyVecEnv`` (stable-baselines3, the optional ``rl`` extra, is imported on its first use).
+``SyncVectorEnv`` and ``AsyncVectorEnv`` (``gym.make_vec(..., vectorization_mode="sync" or "async")``) and
+:class:`ECBFSafetyVecEnv` for a stable-baselines3 ``DummyVecEnv`` or ``SubprocVecEnv`` (stable-baselines3, the
+optional ``rl`` extra, is imported on its first use). With worker processes the filter still runs here, on the
+states the workers send back (:mod:`wrappers.sub_envs`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import numpy as np
 from safe_envs.plant import ControlAffinePlant
 from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.safety_filter import _model_plant, _output_chains, build_barriers
+from wrappers.sub_envs import gymnasium_sub_envs, sb3_sub_envs
 from wrappers.symbolic_barrier import recorded_barriers
 
 __all__ = [
@@ -280,10 +283,6 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
     return bases, batch_filter
 
 
-def _stacked_states(bases) -> np.ndarray:
-    return np.array([base.state for base in bases], dtype=float)
-
-
 def _validated_on_failure(on_corollary2_failure: str) -> str:
     if on_corollary2_failure not in ("warn", "raise", "ignore"):
         raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
@@ -291,13 +290,15 @@ def _validated_on_failure(on_corollary2_failure: str) -> str:
 
 
 class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstructorArgs):
-    """Filter the actions of every sub-environment of a Gymnasium ``SyncVectorEnv`` through the ECBF QP.
+    """Filter the actions of every sub-environment of a Gymnasium ``SyncVectorEnv`` or ``AsyncVectorEnv`` through the
+    ECBF QP.
 
     Parameters
     ----------
     env : gymnasium.vector.VectorEnv
-        From ``gym.make_vec(id, num_envs, vectorization_mode="sync")`` (possibly wrapped), over environments whose
-        ``unwrapped`` has ``plant`` and ``state`` (those of :mod:`safe_envs`), all with the same plant.
+        From ``gym.make_vec(id, num_envs, vectorization_mode="sync")`` or ``"async"`` (possibly wrapped), over
+        environments whose ``unwrapped`` has ``plant`` and ``state`` (those of :mod:`safe_envs`), all with the same
+        plant.
     poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
         As for :class:`wrappers.ECBFSafetyWrapper`; ``plant`` (default: the sub-environments' own, which must then be
         one) is the model every sub-environment is filtered with.
@@ -311,8 +312,9 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
     With the default autoreset mode (next step) the step that resets a sub-environment ignores its action; the
     filter still reports on it, at the state before the reset.
 
-    Only ``SyncVectorEnv`` is supported: the sub-environments of an ``AsyncVectorEnv`` live in other processes and
-    their plant (compiled with ``sympy.lambdify``) cannot be pickled back.
+    On an ``AsyncVectorEnv`` the states come from the worker processes before each step (``get_attr("state")``,
+    one round trip) and the filter runs here, in one batch; see ``docs/portability.md`` for when that beats
+    filtering inside each worker.
 
     Examples
     --------
@@ -338,15 +340,10 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box,
         )
         gym.vector.VectorWrapper.__init__(self, env)
-        base = env.unwrapped
-        if not isinstance(base, gym.vector.SyncVectorEnv):
-            raise TypeError(
-                "ECBFSafetyVectorWrapper supports gymnasium.vector.SyncVectorEnv only (gym.make_vec(..., "
-                f"vectorization_mode='sync')); got {type(base).__name__}: the sub-environments of an AsyncVectorEnv "
-                "live in other processes and their plant, compiled with sympy.lambdify, cannot be pickled back"
-            )
+        self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
         self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
-        self._bases, self.batch_filter = _filter_over(base.envs, env.single_action_space, "ECBFSafetyVectorWrapper",
+        self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
+                                                      "ECBFSafetyVectorWrapper",
                                                       poles, barrier, margin, metric, plant, initial_box)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
@@ -357,8 +354,9 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         return self.batch_filter.certificates
 
     def states(self) -> np.ndarray:
-        """The true states of the sub-environments, shape (num_envs, n) [state units]."""
-        return _stacked_states(self._bases)
+        """The true states of the sub-environments, shape (num_envs, n) [state units] (from the workers, for an
+        ``AsyncVectorEnv``)."""
+        return self._sub_envs.states()
 
     def filter(self, actions) -> tuple[np.ndarray, BatchFilterReport]:
         """The safe actions for the sub-environments' current states, and the diagnostics."""
@@ -401,7 +399,7 @@ def __getattr__(name: str):
 def _sb3_vec_env_class():
     """``ECBFSafetyVecEnv``, or a placeholder that names the extra to install when stable-baselines3 is missing."""
     try:
-        from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
+        from stable_baselines3.common.vec_env import VecEnvWrapper
     except ImportError:  # stable-baselines3 is the optional "rl" extra
 
         class ECBFSafetyVecEnv:
@@ -416,13 +414,14 @@ def _sb3_vec_env_class():
         return ECBFSafetyVecEnv
 
     class ECBFSafetyVecEnv(VecEnvWrapper):
-        """Filter the actions of every environment of a stable-baselines3 ``DummyVecEnv`` through the ECBF QP.
+        """Filter the actions of every environment of a stable-baselines3 ``DummyVecEnv`` or ``SubprocVecEnv``
+        through the ECBF QP.
 
         Parameters
         ----------
         venv : stable_baselines3.common.vec_env.VecEnv
-            A ``DummyVecEnv`` (possibly wrapped, for example by ``VecMonitor``) over environments whose
-            ``unwrapped`` has ``plant`` and ``state``, all with the same plant.
+            A ``DummyVecEnv`` or ``SubprocVecEnv`` (possibly wrapped, for example by ``VecMonitor``) over
+            environments whose ``unwrapped`` has ``plant`` and ``state``, all with the same plant.
         poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
             As for :class:`wrappers.ECBFSafetyVectorWrapper`.
 
@@ -430,8 +429,8 @@ def _sb3_vec_env_class():
         -----
         Each environment's info dict gets ``"safety_filter"``, the single wrapper's dict. The actions are filtered
         in ``step_async`` (the filter must see them before the environments do) and the diagnostics added in
-        ``step_wait``. Corollary 2 is checked after ``reset`` and at each automatic reset. A ``SubprocVecEnv`` is not
-        supported: its environments' plants cannot be pickled back from the worker processes.
+        ``step_wait``. Corollary 2 is checked after ``reset`` and at each automatic reset. On a ``SubprocVecEnv``
+        the states come from the worker processes before each step (``get_attr``) and the filter runs here.
 
         Examples
         --------
@@ -452,15 +451,10 @@ def _sb3_vec_env_class():
             initial_box=None,
         ):
             super().__init__(venv)
-            base = venv.unwrapped
-            if not isinstance(base, DummyVecEnv):
-                raise TypeError(
-                    "ECBFSafetyVecEnv supports stable_baselines3 DummyVecEnv only; got "
-                    f"{type(base).__name__}: the environments of a SubprocVecEnv live in other processes and their "
-                    "plant, compiled with sympy.lambdify, cannot be pickled back"
-                )
+            self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
             self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
-            self._bases, self.batch_filter = _filter_over(base.envs, venv.action_space, "ECBFSafetyVecEnv", poles,
+            self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
+                                                          "ECBFSafetyVecEnv", poles,
                                                           barrier, margin, metric, plant, initial_box)
             self._report: BatchFilterReport | None = None
 
@@ -476,8 +470,9 @@ def _sb3_vec_env_class():
             self.class_attributes = dict(inspect.getmembers(self.__class__))
 
         def states(self) -> np.ndarray:
-            """The true states of the environments, shape (num_envs, n) [state units]."""
-            return _stacked_states(self._bases)
+            """The true states of the environments, shape (num_envs, n) [state units] (from the workers, for a
+            ``SubprocVecEnv``)."""
+            return self._sub_envs.states()
 
         def reset(self):
             obs = self.venv.reset()
@@ -492,7 +487,7 @@ def _sb3_vec_env_class():
             obs, rewards, dones, infos = self.venv.step_wait()
             for index, info in enumerate(infos):
                 info["safety_filter"] = self._report.for_env(index)
-            if np.any(dones):  # DummyVecEnv has reset these already
+            if np.any(dones):  # DummyVecEnv and SubprocVecEnv have reset these already
                 self.batch_filter.check_initial_states(self.states()[np.asarray(dones, dtype=bool)],
                                                        self.on_corollary2_failure)
             return obs, rewards, dones, infos

@@ -1,0 +1,105 @@
+"""Where a vector environment's sub-environments live, and how the batched filter reads their plants and states.
+
+The batched filter (:mod:`wrappers.vector_filter`) runs in the main process and needs, before each step, the true
+state of every sub-environment, and once, their plant. In-process vector environments (Gymnasium's
+``SyncVectorEnv``, stable-baselines3's ``DummyVecEnv``) hold the environments themselves; process-based ones
+(``AsyncVectorEnv``, ``SubprocVecEnv``) answer ``get_attr`` through a pipe to every worker: the plant comes back
+pickled (as its symbolic definition, compiled again here once, :mod:`safe_envs.compiled`), the states as arrays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = ["InProcessSubEnvs", "WorkerSubEnvs", "gymnasium_sub_envs", "sb3_sub_envs"]
+
+
+class InProcessSubEnvs:
+    """Sub-environments in this process: their plants and states are read directly.
+
+    Parameters
+    ----------
+    envs : sequence of gymnasium.Env
+        The sub-environments (their ``unwrapped`` has ``plant`` and ``state``).
+    """
+
+    def __init__(self, envs):
+        self.bases = [env.unwrapped for env in envs]
+
+    def snapshots(self) -> list:
+        """The unwrapped sub-environments (they have ``plant``, ``state`` and ``unwrapped``)."""
+        return self.bases
+
+    def states(self) -> np.ndarray:
+        """The true states, shape (num_envs, n) [state units]."""
+        return np.array([base.state for base in self.bases], dtype=float)
+
+
+@dataclass(frozen=True)
+class _Snapshot:
+    """A worker's environment as the filter's constructor sees it: its plant and its state when asked."""
+
+    plant: object
+    state: np.ndarray
+
+    @property
+    def unwrapped(self):
+        return self  # it stands where an environment does
+
+
+class WorkerSubEnvs:
+    """Sub-environments in worker processes, read through the vector environment's ``get_attr``.
+
+    Parameters
+    ----------
+    get_attr : callable
+        ``get_attr(name)`` -> one value per sub-environment, in order (``AsyncVectorEnv.get_attr``,
+        ``SubprocVecEnv.get_attr``): each call is one round trip through every worker's pipe.
+    owner : str
+        The wrapper's name, for error messages.
+    """
+
+    def __init__(self, get_attr: Callable, owner: str):
+        self._get_attr = get_attr
+        self._owner = owner
+
+    def snapshots(self) -> list:
+        """Each worker's plant and state, as objects with ``plant``, ``state`` and ``unwrapped``."""
+        try:
+            plants, states = self._get_attr("plant"), self._get_attr("state")
+        except AttributeError as error:
+            raise TypeError(
+                f"{self._owner} needs environments that reveal their plant: a worker's environment has no 'plant' "
+                f"or 'state' attribute ({error}); use an environment from safe_envs, or give yours a "
+                "ControlAffinePlant"
+            ) from error
+        return [_Snapshot(plant, np.asarray(state, dtype=float)) for plant, state in zip(plants, states)]
+
+    def states(self) -> np.ndarray:
+        """The true states, shape (num_envs, n) [state units], fetched from the workers."""
+        return np.array(self._get_attr("state"), dtype=float)
+
+
+def gymnasium_sub_envs(vector_env: gym.vector.VectorEnv, owner: str):
+    """The sub-environments of a Gymnasium ``SyncVectorEnv`` or ``AsyncVectorEnv`` (unwrapped)."""
+    if isinstance(vector_env, gym.vector.SyncVectorEnv):
+        return InProcessSubEnvs(vector_env.envs)
+    if isinstance(vector_env, gym.vector.AsyncVectorEnv):
+        return WorkerSubEnvs(vector_env.get_attr, owner)
+    raise TypeError(f"{owner} supports gymnasium.vector.SyncVectorEnv and AsyncVectorEnv (gym.make_vec(..., "
+                    f"vectorization_mode='sync' or 'async')); got {type(vector_env).__name__}")
+
+
+def sb3_sub_envs(venv, owner: str):
+    """The environments of a stable-baselines3 ``DummyVecEnv`` or ``SubprocVecEnv`` (unwrapped)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv  # the optional "rl" extra
+
+    if isinstance(venv, DummyVecEnv):
+        return InProcessSubEnvs(venv.envs)
+    if isinstance(venv, SubprocVecEnv):
+        return WorkerSubEnvs(venv.get_attr, owner)
+    raise TypeError(f"{owner} supports stable_baselines3 DummyVecEnv and SubprocVecEnv; got {type(venv).__name__}")
