@@ -6,7 +6,8 @@
 
 Sections: ``filter`` (filter cost per step against cvxpy and piqp), ``env`` (environment step against Gymnasium's
 classic control), ``growth`` (barriers, relative degree, number of environments), ``ppo`` (training wall time with
-and without the filter) and ``stability`` (a long filtered run's time and memory). Every figure is a ratio to a
+and without the filter), ``stability`` (a long filtered run's time and memory) and ``portability`` (the
+filter on Sync and Async vector envs, unpickling a filtered environment, import times). Every figure is a ratio to a
 baseline measured in the same process; times are medians and 99th percentiles.
 """
 
@@ -49,13 +50,16 @@ class Sizes:
     stability_steps: int
     ppo_kwargs: dict | None = None
     ppo_repeats: int = 2  # training runs per arm, in the order U F F U (benchmarks.ppo_cost)
+    placement_n_envs: tuple = (4, 16, 64)  # vector sizes for the filter's placement on Sync / Async vector envs
+    placement_steps: int = 300  # timed vector steps per size and placement
+    import_repeats: int = 5  # fresh processes per import (and per unpickling) timed
 
 
 FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
              5, 20000, 500, 1_000_000)
 QUICK = Sizes(100, 1000, 5000, (1, 2, 4, 8), 600, (1, 3, 5, 8), 1000, (1, 16, 256, 1024), 2048, 3, 4096, 100, 20000,
-              ppo_repeats=1)
-SECTIONS = ("filter", "env", "growth", "ppo", "stability")
+              ppo_repeats=1, placement_steps=100, import_repeats=3)
+SECTIONS = ("filter", "env", "growth", "ppo", "stability", "portability")
 
 
 def machine() -> dict:
@@ -112,6 +116,15 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         from benchmarks.stability import stability
 
         results["stability"] = stability(sizes.stability_steps)
+    if "portability" in sections:
+        _progress("portability", started)
+        from benchmarks.portability import import_times, unpickle_cost, vector_filter_placement
+
+        results["portability"] = {
+            "placement": vector_filter_placement(sizes.placement_n_envs, sizes.placement_steps),
+            "imports": import_times(repeats=sizes.import_repeats),
+            "unpickle": unpickle_cost(repeats=sizes.import_repeats),
+        }
     results["wall_s"] = time.perf_counter() - started
     results["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     return results
@@ -204,7 +217,31 @@ def tables(results: dict) -> str:
             ("rss_growth_per_step_bytes", "RSS B/step", ".3f"), ("traced_steps", "traced steps", "d"),
             ("traced_growth_per_step_bytes", "traced B/step", ".3f"),
         ]))
+    if "portability" in results:
+        out.extend(portability_tables(results["portability"]))
     return "\n\n".join(out)
+
+
+def portability_tables(portability: dict) -> list[str]:
+    """The portability section's three tables (also written into docs/portability.md)."""
+    rows = [{**row, "vs_bare": _pair(row["filtered_vs_bare"])} for row in portability["placement"]["rows"]]
+    placement = ("Filter placement on vector envs (CartSpring-v0, forces over [-8, 8] N), wall time per environment "
+                 "[us, median]\n" + format_table(rows, [
+                     ("n_envs", "N", "d"), ("mode", "vector env", "s"), ("placement", "filter", "s"),
+                     ("bare_per_env_us", "unfiltered", ".1f"), ("filtered_per_env_us", "filtered", ".1f"),
+                     ("filtered_p99_us", "p99", ".0f"), ("filter_per_env_us", "filter cost", ".1f"),
+                     ("vs_bare", "filtered/unfiltered", "s"), ("filter_vs_sync", "cost vs sync", ".2f"),
+                 ]))
+    imports = (f"Import time in a fresh process [s, median of {portability['imports']['repeats']}]; ratio to "
+               f"{portability['imports']['baseline']}\n" + format_table(portability["imports"]["rows"], [
+                   ("module", "import", "s"), ("median_s", "median [s]", ".3f"), ("max_s", "max [s]", ".3f"),
+                   ("vs_baseline", "ratio", ".2f")]))
+    unpickle = ("Loading a pickled filtered environment in a fresh process [s]; ratio to building it there\n"
+                + format_table(portability["unpickle"]["rows"], [
+                    ("env", "env", "s"), ("pickle_bytes", "bytes", "d"), ("first_load_s", "first load", ".4f"),
+                    ("second_load_s", "second load", ".4f"), ("build_s", "build", ".3f"),
+                    ("first_vs_build", "first/build", ".3f"), ("second_vs_build", "second/build", ".4f")]))
+    return [placement, imports, unpickle]
 
 
 def _finite_or_null(value):

@@ -19,7 +19,8 @@ TINY = bench.Sizes(
     filter_samples=10, filter_rollout_steps=100, env_samples=100, barrier_counts=(1, 2), barrier_steps=60,
     n_carts=(1, 2), relative_degree_steps=60, n_envs=(1, 3), n_envs_env_steps=6, n_envs_min_rounds=2,
     ppo_timesteps=32, ppo_profile_agent_steps=3, stability_steps=300,
-    ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1},
+    ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, placement_n_envs=(2,), placement_steps=10,
+    import_repeats=1,
 )
 
 
@@ -94,6 +95,21 @@ def test_ppo_and_stability(results):
     assert_ratio(stability["last_vs_first"])
     assert positive_finite(stability["first_tenth"]["median_us"]) and positive_finite(stability["rss_end_bytes"])
     assert math.isfinite(stability["rss_growth_bytes"]) and math.isfinite(stability["traced_growth_bytes"])
+
+
+def test_portability(results):
+    portability = results["portability"]
+    placements = {(row["mode"], row["placement"]) for row in portability["placement"]["rows"]}
+    assert placements == {("sync", "batched"), ("async", "batched"), ("async", "in worker")}
+    for row in portability["placement"]["rows"]:
+        assert row["n_envs"] == 2 and positive_finite(row["bare_per_env_us"]) and positive_finite(row["filtered_p99_us"])
+        assert_ratio(row["filtered_vs_bare"])
+    assert [row["module"] for row in portability["imports"]["rows"]] == ["gymnasium", "safe_envs", "wrappers"]
+    assert all(positive_finite(row["median_s"]) and positive_finite(row["vs_baseline"])
+               for row in portability["imports"]["rows"])
+    assert {row["env"] for row in portability["unpickle"]["rows"]} == {"CartSpring-v0", "ElasticTwoLink-v0"}
+    for row in portability["unpickle"]["rows"]:
+        assert all(positive_finite(row[key]) for key in ("first_load_s", "second_load_s", "build_s", "pickle_bytes"))
 
 
 def test_exact_gains_are_the_characteristic_polynomial():
