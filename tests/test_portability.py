@@ -191,3 +191,34 @@ def test_the_batched_filter_on_sb3_subproc_vec_envs_acts_as_on_dummy_ones():
             venv.close()
     assert_same_steps(*results)
     assert sum(result[3].sum() for result in results[0]) > 0
+
+
+# -- Ray -----------------------------------------------------------------------------------------------------------
+
+
+def test_a_filtered_environment_passed_to_a_ray_task_steps_as_here():
+    ray = pytest.importorskip("ray")
+
+    def filtered_rollout(env, actions):  # local, so that Ray sends it by value (tests/ is not importable there)
+        env.reset(seed=0)
+        steps = [env.step(u) for u in actions]
+        reports = [step[4]["safety_filter"] for step in steps]
+        return (np.array([step[0] for step in steps]), np.array([report["u_safe"] for report in reports]),
+                sum(report["intervened"] for report in reports))
+
+    safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"), barrier=[None, lambda x: 0.5 - x[0]],
+                             poles=[PAPER_POLES, [-2.0, -2.5]], on_corollary2_failure="ignore")
+    actions = np.random.default_rng(6).uniform(-8.0, 8.0, (200, 1))
+    started_here = not ray.is_initialized()
+    if started_here:
+        # The workers import this checkout (the installed package may point at another one).
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+    try:
+        remote = ray.get(ray.remote(filtered_rollout).remote(safe, actions))  # the env is pickled to the worker
+    finally:
+        if started_here:
+            ray.shutdown()
+    here = filtered_rollout(safe, actions)
+    assert np.array_equal(remote[0], here[0]) and np.array_equal(remote[1], here[1])
+    assert here[2] > 0  # the user's barrier on cart 1 made the filter correct some actions
