@@ -247,7 +247,9 @@ def train_ppo(
     """Train PPO on :func:`make_rl_env` (``n_envs`` copies); returns ``(model, curve)``.
 
     ``vec_env`` is ``"dummy"`` (SB3's DummyVecEnv: the copies stepped in turn in this process) or ``"subproc"``
-    (SubprocVecEnv: one process per copy, each building its own plant and filter).
+    (SubprocVecEnv: one process per copy, each building its own plant and filter: the filter acts every control
+    period, below the action repeat, and inside each worker it was measured cheaper than one batched filter here,
+    docs/portability.md).
 
     ``normalize_reward`` (default) divides the rewards PPO learns from by a running estimate of the discounted
     return's standard deviation (SB3's ``VecNormalize(norm_obs=False)``). Exploring PPO on the undamped cart chain
