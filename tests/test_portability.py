@@ -10,6 +10,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import sympy
 
 import safe_envs  # noqa: F401 - registers the environments
 from wrappers import ECBFSafetyVecEnv, ECBFSafetyVectorWrapper, ECBFSafetyWrapper
@@ -222,3 +223,14 @@ def test_a_filtered_environment_passed_to_a_ray_task_steps_as_here():
     here = filtered_rollout(safe, actions)
     assert np.array_equal(remote[0], here[0]) and np.array_equal(remote[1], here[1])
     assert here[2] > 0  # the user's barrier on cart 1 made the filter correct some actions
+
+
+def test_equal_definitions_share_one_compiled_function_and_different_ones_do_not():
+    from safe_envs.compiled import lambdified
+
+    x = sympy.Symbol("x", real=True)
+    assert lambdified((x,), [2 * x]) is lambdified((x,), [2 * x])
+    # 2 and 2.0 print differently (an int and a float literal): they must not share code
+    assert lambdified((x,), [2 * x]) is not lambdified((x,), [2.0 * x])
+    assert lambdified((x,), [2 * x], modules="math") is not lambdified((x,), [2 * x])
+    assert lambdified((x,), sympy.Matrix([[x, 1]])) is not lambdified((x,), sympy.Matrix([[x], [1]]))
