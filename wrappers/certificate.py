@@ -386,6 +386,16 @@ class BackupCertificate:
         self._anchor: np.ndarray | None = None  # the anchor of the plan certified last; None: no plan
         self._warned_invalid = False
 
+    def __getstate__(self):
+        # The compiled kernel is a module: pickle the definition and compile (or load numba's cache) on load.
+        state = self.__dict__.copy()
+        del state["_kernel"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._kernel = _compiled_module(self._source())
+
     def _source(self) -> str:
         x, a = self.plant.state_symbols, self.backup.anchor_symbols
         margins = self.margins.tolist()
