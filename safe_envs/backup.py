@@ -118,12 +118,56 @@ class BackupController:
     def level(self, barriers: Sequence, margin: Sequence[float]) -> sympy.Expr:
         """c(a): on S(a, c(a)) the law is unsaturated and every barrier is >= its margin.
 
+        c(a) = min(r_u, r_1, ..., r_k)^2 with r_u = :meth:`_input_radius` and r_i the radius (in sqrt(c)) up to
+        which barrier i keeps its margin: :meth:`_special_radius` where the backup knows better, else the box
+        bound of :meth:`_box_radius` (exact Taylor expansion, so sound for barriers polynomial of degree <= 2).
+
         Raises
         ------
         UnsupportedBarrierError
             If the backup cannot bound a barrier over its sets.
         """
+        radii = [self._input_radius()]
+        for index, (expression, m) in enumerate(zip(barriers, margin)):
+            radius = self._special_radius(sympy.sympify(expression), float(m))
+            radii.append(self._box_radius(sympy.sympify(expression), float(m), index) if radius is None else radius)
+        return sympy.Min(*radii) ** 2
+
+    # Each set S(a, c) lies in the box |x_i - x*_i(a)| <= sqrt(c) box_halfwidths[i] (on and between samples).
+    box_halfwidths: np.ndarray
+
+    def _input_radius(self) -> sympy.Expr:
+        """The largest sqrt(c) for which the law stays in the linear part of the saturation on S(a, c)."""
         raise NotImplementedError
+
+    def _special_radius(self, expression, margin: float) -> sympy.Expr | None:
+        """A subclass's own (tighter) radius for a barrier it recognises; None: use the box bound."""
+        return None
+
+    def _box_radius(self, expression, margin: float, index: int) -> sympy.Expr:
+        """The largest r with B >= margin on the box x* + [-r w, r w], for B a polynomial of degree <= 2 in the
+        state: B(x* + d) = B(x*) + g' d + d' H d / 2 exactly, so B >= B(x*) - r sum |g_i| w_i
+        - r^2 sum |H_ij| w_i w_j / 2, and r is where that lower bound meets the margin."""
+        x = self.plant.state_symbols
+        try:
+            degree = sympy.Poly(expression, *x).total_degree() if expression.free_symbols else 0
+        except sympy.PolynomialError:
+            degree = None
+        if degree is None or degree > 2:
+            raise UnsupportedBarrierError(
+                f"{type(self).__name__} bounds barriers polynomial of degree <= 2 in the state (and its own limit); "
+                f"barrier {index} ({expression}) is not: give backup= a backup of your own for it, or backup=None "
+                "for the bare ECBF")
+        centre = dict(zip(x, self.equilibrium()))
+        w = self.box_halfwidths
+        value = expression.subs(centre)
+        linear = sum(sympy.Abs(sympy.diff(expression, xi).subs(centre)) * wi for xi, wi in zip(x, w))
+        quadratic = sum(abs(float(sympy.diff(expression, xi, xj))) * wi * wj
+                        for xi, wi in zip(x, w) for xj, wj in zip(x, w)) / 2
+        room = sympy.Max(0, value - margin)
+        if quadratic == 0:
+            return room / linear if linear != 0 else sympy.oo
+        return 2 * room / (linear + sympy.sqrt(linear**2 + 4 * quadratic * room))
 
     def _bounds_check(self):
         if not 0 < self.linear_fraction < 1:
@@ -215,24 +259,19 @@ class CartSpringBackup(BackupController):
     def equilibrium(self) -> sympy.Matrix:
         return self.anchor_symbols[0] * sympy.Matrix(self.rest_direction)
 
-    def _affine_barriers(self, barriers):
-        parts = []
-        for index, expression in enumerate(barriers):
-            affine = _affine_parts(expression, self.plant.state_symbols)
-            if affine is None:
-                raise UnsupportedBarrierError(
-                    f"CartSpringBackup bounds affine barriers only; barrier {index} ({expression}) is not affine in "
-                    "the state: give backup= a backup of your own for it, or backup=None for the bare ECBF")
-            parts.append(affine)
-        return parts
-
     def anchors(self, barriers, margin) -> list[sympy.Matrix]:
+        """The rest position closest to the state in the metric P, clipped so that the rest state keeps the
+        clearance the torque-limited set needs from every affine barrier."""
         r = self.rest_direction
         weights = r @ self.riccati
         free = sum(float(w) * s for w, s in zip(weights, self.plant.state_symbols)) / float(weights @ r)
         low, high = -sympy.oo, sympy.oo
         radius = math.sqrt(self.torque_level)
-        for (gradient, offset), m in zip(self._affine_barriers(barriers), margin):
+        for expression, m in zip(barriers, margin):
+            affine = _affine_parts(expression, self.plant.state_symbols)
+            if affine is None:
+                continue
+            gradient, offset = affine
             slope = float(gradient @ r)  # d/dp of the barrier at the rest state p r
             if abs(slope) < 1e-12:
                 continue
@@ -240,13 +279,22 @@ class CartSpringBackup(BackupController):
             low, high = (sympy.Max(low, bound), high) if slope > 0 else (low, sympy.Min(high, bound))
         return [sympy.Matrix([sympy.Min(high, sympy.Max(low, free))])]
 
-    def level(self, barriers, margin) -> sympy.Expr:
-        p = self.anchor_symbols[0]
-        levels = [sympy.Float(self.torque_level)]
-        for (gradient, offset), m in zip(self._affine_barriers(barriers), margin):
-            clearance = float(gradient @ self.rest_direction) * p + offset - m
-            levels.append(sympy.Max(0, clearance) ** 2 / self.support(gradient) ** 2)
-        return sympy.Min(*levels)
+    @property
+    def box_halfwidths(self) -> np.ndarray:
+        """The ellipsoid's extent along each state, on and between samples."""
+        return np.array([self.support(e) for e in np.eye(self.plant.n_states)])
+
+    def _input_radius(self) -> sympy.Expr:
+        return sympy.Float(math.sqrt(self.torque_level))
+
+    def _special_radius(self, expression, margin):
+        """Affine barriers exactly: g' x + beta >= g' r p + beta - sqrt(c) s(g) on S(p, c)."""
+        affine = _affine_parts(expression, self.plant.state_symbols)
+        if affine is None:
+            return None
+        gradient, offset = affine
+        clearance = float(gradient @ self.rest_direction) * self.anchor_symbols[0] + offset - margin
+        return sympy.Max(0, clearance) / self.support(gradient)
 
 
 class ElasticTwoLinkBackup(BackupController):
@@ -415,33 +463,20 @@ class ElasticTwoLinkBackup(BackupController):
     def equilibrium(self) -> sympy.Matrix:
         return sympy.Matrix([*self.anchor_symbols, *self._motor_rest(), 0, 0, 0, 0])
 
-    def _barrier_levels(self, barriers, margin):
-        """sqrt(c) bounds, one per barrier, as expressions in the anchor."""
-        th1, th2 = self.anchor_symbols
-        own = self.plant.barrier
-        bounds = []
-        for index, (expression, m) in enumerate(zip(barriers, margin)):
-            shift = sympy.simplify(sympy.sympify(expression) - own)
-            if not shift.free_symbols:  # the height limit, possibly moved: p2y - p2y_min + shift
-                clearance = self._height(th1, th2) - (self.params.p2y_min - float(shift)) - m
-                bounds.append(sympy.Max(0, clearance) / (self.height_lipschitz * self.box_halfwidths[0]))
-                continue
-            affine = _affine_parts(expression, self.plant.state_symbols)
-            if affine is None:
-                raise UnsupportedBarrierError(
-                    f"ElasticTwoLinkBackup bounds the height limit and affine barriers only; barrier {index} "
-                    f"({expression}) is neither: give backup= a backup of your own, or backup=None for the bare ECBF")
-            gradient, offset = affine
-            centre = (sympy.Matrix(gradient).T * self.equilibrium())[0, 0] + offset
-            bounds.append(sympy.Max(0, centre - m) / float(np.abs(gradient) @ self.box_halfwidths))
-        return bounds
-
-    def level(self, barriers, margin) -> sympy.Expr:
+    def _input_radius(self) -> sympy.Expr:
         compensation = self._gravity(*self.anchor_symbols)
         headroom = self.linear_fraction * float(self.u_max[0]) - sympy.Max(*[sympy.Abs(t) for t in compensation])
         spread = self.stiffness_gain * self.box_halfwidths[0] + self.damping_gain * self.box_halfwidths[6]
-        radii = [sympy.Max(0, headroom) / spread, *self._barrier_levels(barriers, margin)]
-        return sympy.Min(*radii) ** 2
+        return sympy.Max(0, headroom) / spread
+
+    def _special_radius(self, expression, margin):
+        """The height limit (possibly moved by a constant): |grad p2y| <= sqrt((l1 + l2)^2 + l2^2) over the
+        angles' box."""
+        shift = sympy.simplify(expression - self.plant.barrier)
+        if shift.free_symbols:
+            return None
+        clearance = self._height(*self.anchor_symbols) - (self.params.p2y_min - float(shift)) - margin
+        return sympy.Max(0, clearance) / (self.height_lipschitz * self.box_halfwidths[0])
 
     def anchors(self, barriers, margin) -> list[sympy.Matrix]:
         """The pose the arm would reach in ``lookahead`` seconds at its present speed, for each lookahead (the

@@ -4,8 +4,8 @@
     python scripts/sweep_sampling.py --env CartSpring-v0 --dts 0.005 0.05 --margins 0 0.01 --horizon 5
 
 The ECBF (eq. 36-38) is a continuous-time condition; the wrapper enforces it at the control instants and holds the
-input in between, so the state can cross the limit between two instants. Policies, each filtered by
-``ECBFSafetyWrapper`` with the paper's poles:
+input in between, so the state can cross the limit between two instants. Policies, each filtered by the bare
+``ECBFSafetyWrapper(..., backup=None)`` with the paper's poles:
 
 - CartSpring-v0: full push toward the limit (u = +max_force) at every step; the plant is stepped exactly.
 - ElasticTwoLink-v0: the CLF-QP swinging the arm through the bottom, under the wrapper with ``metric="output"`` (the
@@ -57,8 +57,10 @@ def aggressive_policy(env_id: str, safe: gym.Env):
 
 
 def filter_settings(env_id: str) -> dict:
-    """Wrapper settings besides poles and margin (the output metric around the CLF-QP on the arm)."""
-    return {"metric": "output"} if env_id == "ElasticTwoLink-v0" else {}
+    """Wrapper settings besides poles and margin: the paper's bare ECBF (``backup=None``), whose continuous-time
+    condition is what sampling strains (the certified filter checks the sampled model itself:
+    ``scripts/safety_battery.py``); the output metric around the CLF-QP on the arm."""
+    return {"backup": None, **({"metric": "output"} if env_id == "ElasticTwoLink-v0" else {})}
 
 
 def between_instants(trajectory, base, fractions=np.linspace(0.1, 0.9, 9)) -> np.ndarray:

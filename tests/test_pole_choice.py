@@ -71,7 +71,7 @@ def test_wrapper_chooses_poles_over_a_box_and_the_report_names_the_bound_they_ne
     (2.5 kN peak); the feasibility report says so before the run."""
     env = gym.make("CartSpring-v0", max_force=max_force, horizon=10.0)
     with pytest.warns(DefaultPolesWarning, match=r"using \[-8.0, .*321 states"):
-        safe = ECBFSafetyWrapper(env, initial_box=(LOWS, HIGHS), on_corollary2_failure="raise")
+        safe = ECBFSafetyWrapper(env, initial_box=(LOWS, HIGHS), on_corollary2_failure="raise", backup=None)
     report = safe.feasibility_report(LOWS, HIGHS)
     assert report.n_safe == report.n_sampled  # Corollary 2 holds over the whole box
     violations = sum(rollout(safe, lambda obs: np.array([1.0]), options={"state": np.array(x0)}).violations

@@ -14,8 +14,8 @@ from wrappers import Corollary2Warning, DefaultPolesWarning, ECBFSafetyWrapper, 
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
 
 
-def wrapped(paper_poles, **env_kwargs):
-    return ECBFSafetyWrapper(gym.make("CartSpring-v0", **env_kwargs), poles=paper_poles)
+def wrapped(paper_poles, backup="auto", **env_kwargs):
+    return ECBFSafetyWrapper(gym.make("CartSpring-v0", **env_kwargs), poles=paper_poles, backup=backup)
 
 
 def test_check_env_passes_wrapped(paper_poles):
@@ -285,8 +285,8 @@ def test_state_outside_the_viable_set(paper_poles, state):
     """All carts moving toward the limit: no bounded input meets the ECBF row; the filter brakes fully, says so.
 
     (Cart 3 alone past the limit with the others at rest is not such a state: the springs pull it back and the
-    row is met.)"""
-    safe = wrapped(paper_poles)
+    row is met.) The QP's answer, so the bare ECBF."""
+    safe = wrapped(paper_poles, backup=None)
     with pytest.warns(Corollary2Warning, match="y_0" if state[2] > 3.15 else "y_1"):
         safe.reset(options={"state": np.array(state)})
     _, _, _, _, info = safe.step(np.array([5.0]))
@@ -299,7 +299,7 @@ def test_conflicting_barriers():
     """Cart 1 below 1 m while moving at 3 m/s, and its speed kept above 2.9 m/s: no input meets both rows."""
     env = gym.make("CartSpring-v0", max_force=1000.0)
     safe = ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0], lambda x: x[3] - 2.9],
-                             poles=[[-2.0, -2.5], [-1.0]], on_corollary2_failure="ignore")
+                             poles=[[-2.0, -2.5], [-1.0]], on_corollary2_failure="ignore", backup=None)
     safe.reset(options={"state": np.array([0.95, 0.0, 0.0, 3.0, 0.0, 0.0])})
     nominal = np.array([1.0])
     u_safe, report = safe.filter(nominal)

@@ -153,19 +153,24 @@ def assert_same_as_single(env_id, states, actions, **kwargs):
     single = ECBFSafetyWrapper(gym.make(env_id, **env_kwargs), **kwargs)
     single.reset(seed=0)
     kwargs.pop("plant", None)  # the single wrapper's model, given below
-    batch = BatchSafetyFilter(single.plant, single.action_space, **kwargs)
+    batch = BatchSafetyFilter(single.plant, single.action_space, env=single.unwrapped, **kwargs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
+        batch.start(states)  # each environment's plan starts at its own state, as the single one's does below
         u_batch, report = batch.filter(states, actions)
     scale = float(np.abs(single.action_space.high).max())
     for k, (x, u) in enumerate(zip(states, actions)):
         single.unwrapped.state = x
+        if single.backup_certificate is not None:
+            single.backup_certificate.reset(x)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             u_single, expected = single.filter(u)
         got = report.for_env(k)
         assert set(got) == set(expected)
-        for flag in ("intervened", "feasible", "status", "nominal_invalid"):
+        for flag in ("intervened", "feasible", "status", "nominal_invalid", "backup", "certified", "backup_invalid"):
+            if flag not in expected:
+                continue
             assert got[flag] == expected[flag], (k, flag, got, expected)
         # piqp's relaxed (infeasible) answers are not polished: only about 1e-6 of the bounds accurate.
         tolerance = 1e-6 if expected["status"] == "relaxed" else 1e-9
@@ -174,7 +179,7 @@ def assert_same_as_single(env_id, states, actions, **kwargs):
         np.testing.assert_allclose(got["barriers"], expected["barriers"], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got["barrier_slack"], expected["barrier_slack"], rtol=1e-8,
                                    atol=1e-9 * (1.0 + np.abs(expected["barrier_slack"]).max()) * scale)
-        if expected["status"] == "unconstrained" and not expected["nominal_invalid"]:
+        if expected["status"] == "unconstrained" and not expected["nominal_invalid"] and not expected.get("backup"):
             np.testing.assert_array_equal(u_batch[k], u)
     return report
 

@@ -445,12 +445,17 @@ class BackupCertificate:
                                                    self._centre, self._half, self._fraction)
         return outcome == CERTIFIED
 
-    def reset(self, state) -> bool:
-        """Start over at ``state``: its own plan becomes the stored one when certified. Returns whether it is."""
+    def plan(self, state) -> tuple[bool, np.ndarray]:
+        """(certified, anchor) of the plan that starts at ``state`` itself (changes nothing)."""
         outcome, _, anchor = self._kernel.certify_state(np.asarray(state, dtype=float), self.margins, self.max_steps,
                                                         self._centre, self._half, self._fraction)
-        self._anchor = anchor if outcome == CERTIFIED else None
-        return self._anchor is not None
+        return outcome == CERTIFIED, anchor
+
+    def reset(self, state) -> bool:
+        """Start over at ``state``: its own plan becomes the stored one when certified. Returns whether it is."""
+        certified, anchor = self.plan(state)
+        self._anchor = anchor if certified else None
+        return certified
 
     def decide(self, state, proposal: np.ndarray) -> BackupDecision:
         """The action to apply at ``state``: ``proposal`` if the trajectory after it is certified, else the backup

@@ -45,6 +45,8 @@ class _Snapshot:
 
     plant: object
     state: np.ndarray
+    backup: object = None
+    sampled_model: object = None
 
     @property
     def unwrapped(self):
@@ -77,7 +79,14 @@ class WorkerSubEnvs:
                 f"or 'state' attribute ({error}); use an environment from safe_envs, or give yours a "
                 "ControlAffinePlant"
             ) from error
-        return [_Snapshot(plant, np.asarray(state, dtype=float)) for plant, state in zip(plants, states)]
+        # What a backup certificate needs, when the environments reveal it (the first worker's stands for all).
+        extras = []
+        for name in ("backup", "sampled_model"):
+            try:
+                extras.append(self._get_attr(name)[0])
+            except AttributeError:
+                extras.append(None)
+        return [_Snapshot(plant, np.asarray(state, dtype=float), *extras) for plant, state in zip(plants, states)]
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units], fetched from the workers."""

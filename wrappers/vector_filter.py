@@ -32,7 +32,8 @@ import numpy as np
 
 from safe_envs.plant import ControlAffinePlant
 from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
-from wrappers.safety_filter import _model_plant, _output_chains, build_barriers
+from wrappers.certificate import BackupWarning
+from wrappers.safety_filter import _model_plant, _output_chains, build_barriers, build_certificate
 from wrappers.sub_envs import gymnasium_sub_envs, sb3_sub_envs
 from wrappers.symbolic_barrier import recorded_barriers
 
@@ -66,6 +67,9 @@ class BatchFilterReport:
         Violation of each ECBF row (0 when feasible), in the row's units.
     barriers : ndarray, shape (N, n_barriers)
         B_i at the states filtered.
+    backup, certified, backup_invalid : ndarray of bool, shape (N,), or None
+        With a certificate: the backup action replaced the QP's answer; a certified backup trajectory stands
+        behind the applied action; the backup action was not finite. None without one.
     """
 
     u_nominal: np.ndarray
@@ -76,11 +80,14 @@ class BatchFilterReport:
     nominal_invalid: np.ndarray
     barrier_slack: np.ndarray
     barriers: np.ndarray
+    backup: np.ndarray | None = None
+    certified: np.ndarray | None = None
+    backup_invalid: np.ndarray | None = None
 
     def for_env(self, index: int) -> dict:
         """Environment ``index``'s entry, the same dict (types included) as the single wrapper's
         ``info["safety_filter"]``."""
-        return {
+        entry = {
             "u_nominal": self.u_nominal[index].copy(),
             "u_safe": self.u_safe[index].copy(),
             "intervened": bool(self.intervened[index]),
@@ -90,6 +97,10 @@ class BatchFilterReport:
             "barrier_slack": self.barrier_slack[index].copy(),
             "barriers": self.barriers[index].copy(),
         }
+        if self.backup is not None:  # with a certificate, as the single wrapper reports
+            entry.update(backup=bool(self.backup[index]), certified=bool(self.certified[index]),
+                         backup_invalid=bool(self.backup_invalid[index]))
+        return entry
 
     def vector_info(self) -> dict:
         """Gymnasium's vector form: each field an array over environments with its ``"_<field>"`` mask (all
@@ -97,6 +108,8 @@ class BatchFilterReport:
         info = {}
         for field in dataclasses.fields(self):
             value = getattr(self, field.name)
+            if value is None:  # no certificate: no backup fields
+                continue
             info[field.name] = value.copy()
             info[f"_{field.name}"] = np.ones(len(value), dtype=bool)
         return info
@@ -117,6 +130,12 @@ class BatchSafetyFilter:
         The state default poles must satisfy Corollary 2 at (when ``poles`` is omitted).
     initial_box : (lows, highs), optional
         With no poles given: the box of initial states [state units] they must satisfy Corollary 2 over instead.
+    backup, backup_horizon, certificate_margin
+        The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch (one
+        compiled call rolls out every environment's backup). It needs ``env``.
+    env : gymnasium.Env, optional
+        One unwrapped environment, for its backup (``backup="auto"``) and its integrator (``sampled_model``).
+        Without it the filter is the bare ECBF.
 
     Notes
     -----
@@ -136,6 +155,10 @@ class BatchSafetyFilter:
         metric: str = "input",
         x0: np.ndarray | None = None,
         initial_box=None,
+        backup="auto",
+        backup_horizon: float | None = None,
+        certificate_margin: float | Sequence[float] = 1e-4,
+        env=None,
     ):
         if not isinstance(action_space, gym.spaces.Box):
             raise TypeError(f"action_space must be a Box; got {action_space}")
@@ -151,6 +174,31 @@ class BatchSafetyFilter:
         self.u_max = np.asarray(action_space.high, dtype=float).reshape(self.action_shape)
         self._qp = SafetyQP(plant.n_inputs, n_hard=len(self.certificates), u_min=self.u_min, u_max=self.u_max)
         self._warned_invalid = False
+        # Without an environment there is no integrator to predict with, nor a backup: the bare ECBF.
+        self.backup_certificate = None if env is None else build_certificate(
+            env, plant, self.certificates, self.u_min, self.u_max, backup, backup_horizon, certificate_margin)
+        self._anchors: np.ndarray | None = None  # per environment: the anchor of the plan certified last
+        self._has_plan: np.ndarray | None = None
+
+    def start(self, states, indices=None) -> np.ndarray:
+        """Start the certificate's plans at ``states`` (rows; of environments ``indices``, default all, after a
+        reset) and return which are certified; an uncertified one warns (:class:`wrappers.BackupWarning`)."""
+        states = np.asarray(states, dtype=float).reshape(-1, self.plant.n_states)
+        if self.backup_certificate is None:
+            return np.ones(len(states), dtype=bool)
+        if indices is None:
+            indices = np.arange(len(states))
+            self._anchors = np.zeros((len(states), len(self.backup_certificate.backup.anchor_symbols)))
+            self._has_plan = np.zeros(len(states), dtype=bool)
+        certified = np.zeros(len(states), dtype=bool)
+        for row, (index, x) in enumerate(zip(np.atleast_1d(indices), states)):
+            self._has_plan[index], self._anchors[index] = self.backup_certificate.plan(x)
+            certified[row] = self._has_plan[index]
+        if not certified.all():
+            warnings.warn(f"the initial states of environments {np.atleast_1d(indices)[~certified].tolist()} have no "
+                          "certified backup trajectory: the filter cannot guarantee safety from them",
+                          BackupWarning, stacklevel=3)
+        return certified
 
     @property
     def closed_form(self) -> bool:
@@ -204,6 +252,12 @@ class BatchSafetyFilter:
             u_safe, feasible, status, slack = solution.u, solution.feasible, solution.status, solution.slack[:, None]
         else:
             u_safe, feasible, status, slack = self._solve_each(states, reference, a, b)
+        backup = certified = backup_invalid = None
+        if self.backup_certificate is not None:
+            if self._has_plan is None or len(self._has_plan) != n_batch:
+                self.start(states)  # first call without a reset: plans start here
+            u_safe, backup, certified, backup_invalid, self._anchors, self._has_plan = (
+                self.backup_certificate.decide_batch(states, u_safe, self._anchors, self._has_plan))
         return u_safe, BatchFilterReport(
             u_nominal=u_nominal.copy(),
             u_safe=u_safe.copy(),
@@ -213,6 +267,9 @@ class BatchSafetyFilter:
             nominal_invalid=nominal_invalid,
             barrier_slack=slack,
             barriers=np.stack([row.eta[:, 0] for row in rows], axis=1),
+            backup=backup,
+            certified=certified,
+            backup_invalid=backup_invalid,
         )
 
     def _solve_each(self, states, reference, a, b):
@@ -253,7 +310,8 @@ class BatchSafetyFilter:
                 certificate.check_initial_state(x0, on_failure=on_failure)
 
 
-def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box):
+def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box,
+                 backup="auto", backup_horizon=None, certificate_margin=1e-4):
     """The unwrapped sub-environments, and the batched filter built on ``plant`` or, by default, on their plant
     (checked to be one), with default poles chosen at the first sub-environment's state as the single wrapper
     chooses them at its own."""
@@ -279,7 +337,8 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
                              "give the model to filter with as plant=")
     batch_filter = BatchSafetyFilter(_model_plant(plant, env_plant), action_space, poles=poles, barrier=barrier,
                                      margin=margin, metric=metric, x0=np.asarray(bases[0].state, dtype=float),
-                                     initial_box=initial_box)
+                                     initial_box=initial_box, backup=backup, backup_horizon=backup_horizon,
+                                     certificate_margin=certificate_margin, env=bases[0])
     return bases, batch_filter
 
 
@@ -334,17 +393,22 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         on_corollary2_failure: str = "warn",
         plant: ControlAffinePlant | None = None,
         initial_box=None,
+        backup="auto",
+        backup_horizon: float | None = None,
+        certificate_margin: float | Sequence[float] = 1e-4,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
-            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box,
+            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
+            backup_horizon=backup_horizon, certificate_margin=certificate_margin,
         )
         gym.vector.VectorWrapper.__init__(self, env)
         self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
         self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
         self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
                                                       "ECBFSafetyVectorWrapper",
-                                                      poles, barrier, margin, metric, plant, initial_box)
+                                                      poles, barrier, margin, metric, plant, initial_box, backup,
+                                                      backup_horizon, certificate_margin)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
@@ -365,7 +429,9 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._reset_next_step[:] = False
-        self.batch_filter.check_initial_states(self.states(), self.on_corollary2_failure)
+        states = self.states()
+        self.batch_filter.check_initial_states(states, self.on_corollary2_failure)
+        self.batch_filter.start(states)
         return obs, info
 
     def step(self, actions):
@@ -380,7 +446,9 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         elif mode == gym.vector.AutoresetMode.SAME_STEP:
             just_reset = np.logical_or(terminations, truncations)
         if np.any(just_reset):
-            self.batch_filter.check_initial_states(self.states()[just_reset], self.on_corollary2_failure)
+            states = self.states()[just_reset]
+            self.batch_filter.check_initial_states(states, self.on_corollary2_failure)
+            self.batch_filter.start(states, np.flatnonzero(just_reset))
         info = dict(info)
         info["safety_filter"] = report.vector_info()
         info["_safety_filter"] = np.ones(self.num_envs, dtype=bool)
@@ -449,13 +517,17 @@ def _sb3_vec_env_class():
             on_corollary2_failure: str = "warn",
             plant: ControlAffinePlant | None = None,
             initial_box=None,
+            backup="auto",
+            backup_horizon: float | None = None,
+            certificate_margin: float | Sequence[float] = 1e-4,
         ):
             super().__init__(venv)
             self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
             self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
             self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
                                                           "ECBFSafetyVecEnv", poles,
-                                                          barrier, margin, metric, plant, initial_box)
+                                                          barrier, margin, metric, plant, initial_box, backup,
+                                                          backup_horizon, certificate_margin)
             self._report: BatchFilterReport | None = None
 
         # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:
@@ -476,7 +548,9 @@ def _sb3_vec_env_class():
 
         def reset(self):
             obs = self.venv.reset()
-            self.batch_filter.check_initial_states(self.states(), self.on_corollary2_failure)
+            states = self.states()
+            self.batch_filter.check_initial_states(states, self.on_corollary2_failure)
+            self.batch_filter.start(states)
             return obs
 
         def step_async(self, actions: np.ndarray) -> None:
@@ -488,8 +562,10 @@ def _sb3_vec_env_class():
             for index, info in enumerate(infos):
                 info["safety_filter"] = self._report.for_env(index)
             if np.any(dones):  # DummyVecEnv and SubprocVecEnv have reset these already
-                self.batch_filter.check_initial_states(self.states()[np.asarray(dones, dtype=bool)],
-                                                       self.on_corollary2_failure)
+                done = np.asarray(dones, dtype=bool)
+                states = self.states()[done]
+                self.batch_filter.check_initial_states(states, self.on_corollary2_failure)
+                self.batch_filter.start(states, np.flatnonzero(done))
             return obs, rewards, dones, infos
 
     ECBFSafetyVecEnv.__qualname__ = "ECBFSafetyVecEnv"  # built in a function, named as if at module level
