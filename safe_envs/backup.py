@@ -265,19 +265,40 @@ class CartSpringBackup(BackupController):
         r = self.rest_direction
         weights = r @ self.riccati
         free = sum(float(w) * s for w, s in zip(weights, self.plant.state_symbols)) / float(weights @ r)
-        low, high = -sympy.oo, sympy.oo
-        radius = math.sqrt(self.torque_level)
+        constraints = []  # (slope, support, offset - margin): slope p + offset - margin >= support * radius
         for expression, m in zip(barriers, margin):
             affine = _affine_parts(expression, self.plant.state_symbols)
             if affine is None:
                 continue
             gradient, offset = affine
             slope = float(gradient @ r)  # d/dp of the barrier at the rest state p r
-            if abs(slope) < 1e-12:
-                continue
-            bound = (m + self.support(gradient) * radius - offset) / slope
-            low, high = (sympy.Max(low, bound), high) if slope > 0 else (low, sympy.Min(high, bound))
-        return [sympy.Matrix([sympy.Min(high, sympy.Max(low, free))])]
+            if abs(slope) >= 1e-12:
+                constraints.append((slope, self.support(gradient), offset - m))
+
+        def interval(radius):
+            low = max([(s * radius - c) / k for k, s, c in constraints if k > 0], default=-math.inf)
+            high = min([(s * radius - c) / k for k, s, c in constraints if k < 0], default=math.inf)
+            return low, high
+
+        # The largest set radius (at most the torque-limited one) for which some rest position keeps it inside
+        # every barrier; the anchor is clipped to the rest positions that allow it.
+        radius = math.sqrt(self.torque_level)
+        if interval(radius)[0] > interval(radius)[1]:
+            if interval(0.0)[0] > interval(0.0)[1]:
+                raise UnsupportedBarrierError("no rest state of the chain satisfies every barrier: CartSpringBackup "
+                                              "cannot certify these barriers (give backup=None or one of your own)")
+            lo, hi = 0.0, radius
+            for _ in range(60):
+                mid = (lo + hi) / 2
+                lo, hi = (mid, hi) if interval(mid)[0] <= interval(mid)[1] else (lo, mid)
+            radius = lo
+        low, high = interval(radius)
+        clipped = free
+        if math.isfinite(low):
+            clipped = sympy.Max(low, clipped)
+        if math.isfinite(high):
+            clipped = sympy.Min(high, clipped)
+        return [sympy.Matrix([clipped])]
 
     @property
     def box_halfwidths(self) -> np.ndarray:
@@ -405,6 +426,16 @@ class ElasticTwoLinkBackup(BackupController):
     def _height(self, th1, th2):
         p = self.params
         return -p.link_length_1 * sympy.cos(th1) - p.link_length_2 * sympy.cos(th1 + th2)
+
+    def rest_motor_angles(self, theta) -> np.ndarray:
+        """theta_m* = theta + G(theta) / k [rad]: the motor angles that hold the links at rest at ``theta``."""
+        th1, th2 = (float(t) for t in theta)
+        p = self.params
+        gravity = np.array([
+            (p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1) * p.gravity * math.sin(th1)
+            + p.link_mass_2 * p.com_2 * p.gravity * math.sin(th1 + th2),
+            p.link_mass_2 * p.com_2 * p.gravity * math.sin(th1 + th2)])
+        return np.array([th1, th2]) + gravity / p.stiffness
 
     def _motor_rest(self):
         q = sympy.Matrix(self.anchor_symbols)

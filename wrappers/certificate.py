@@ -420,17 +420,13 @@ class BackupCertificate:
         rng = np.random.default_rng(0)
         for _ in range(n_probes):
             x = rng.normal(scale=0.3, size=self.plant.n_states)
-            a = self._first_anchor(x)
+            a = self._kernel.anchors(x)[: len(self.backup.anchor_symbols)].copy()
             u = self._kernel.law(x, a)
             if u.shape != (self.plant.n_inputs,) or not np.isfinite(u).all():
                 raise ValueError(f"backup law must give {self.plant.n_inputs} finite inputs at every state; at probe "
                                  f"state {x} it gave {u}")
             if not (np.isfinite(self._kernel.lyapunov(x, a)) and np.isfinite(self._kernel.level(a))):
                 raise ValueError(f"backup's V(x, a) and level c(a) must be finite; not at probe state {x}")
-
-    def _first_anchor(self, x) -> np.ndarray:
-        """The first candidate anchor at ``x``: the plan an uncertified state falls back on."""
-        return self._kernel.anchors(np.asarray(x, dtype=float))[: len(self.backup.anchor_symbols)].copy()
 
     # -- the public API ---------------------------------------------------------------------------------------------
 
@@ -459,23 +455,26 @@ class BackupCertificate:
 
     def decide(self, state, proposal: np.ndarray) -> BackupDecision:
         """The action to apply at ``state``: ``proposal`` if the trajectory after it is certified, else the backup
-        action of the plan certified before (or, with none, the backup from a plan started here, uncertified)."""
+        action of the plan certified before. With no plan (an uncertified start, before any proposal has been
+        certified) the proposal is applied and reported uncertified."""
         x = np.asarray(state, dtype=float)
         outcome, steps, anchor = self._kernel.certify_action(x, proposal, self.margins, self.max_steps, self._centre,
                                                              self._half, self._fraction)
         if outcome == CERTIFIED:
             self._anchor = anchor
             return BackupDecision(proposal, False, True, False, int(steps))
-        certified = self._anchor is not None
-        anchor = self._anchor if certified else self._first_anchor(x)
-        u = self._kernel.saturated_law(x, anchor, self._centre, self._half, self._fraction)
+        if self._anchor is None:
+            # No plan stands behind this state (an uncertified start): nothing is guaranteed, and the QP's answer,
+            # the bare ECBF's, is applied until a proposal is certified.
+            return BackupDecision(proposal, False, False, False, int(steps))
+        u = self._kernel.saturated_law(x, self._anchor, self._centre, self._half, self._fraction)
         if not np.isfinite(u).all():
             if not self._warned_invalid:
                 warnings.warn(f"the backup action at state {x} is not finite; the proposal is applied instead "
                               "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning, stacklevel=3)
                 self._warned_invalid = True
             return BackupDecision(proposal, False, False, True, int(steps))
-        return BackupDecision(u, True, certified, False, int(steps))
+        return BackupDecision(u, True, True, False, int(steps))
 
     def decide_batch(self, states, proposals, anchors, has_plan):
         """:meth:`decide` for N environments, with their stored plans passed in and returned.
@@ -486,17 +485,13 @@ class BackupCertificate:
         outcomes, _, new_anchors = self._kernel.certify_actions(states, proposals, self.margins, self.max_steps,
                                                                 self._centre, self._half, self._fraction)
         accepted = outcomes == CERTIFIED
-        rejected = ~accepted
+        rejected = ~accepted & has_plan  # without a plan the proposal is applied, as in decide()
         u = proposals.copy()
         backup = np.zeros(len(states), dtype=bool)
         certified = accepted | has_plan
         invalid = np.zeros(len(states), dtype=bool)
         if rejected.any():
-            fallback_anchors = anchors[rejected].copy()
-            fresh = ~has_plan[rejected]
-            if fresh.any():
-                fallback_anchors[fresh] = np.array([self._first_anchor(x) for x in states[rejected][fresh]])
-            fallback = self._kernel.backup_actions(states[rejected], fallback_anchors, self._centre, self._half,
+            fallback = self._kernel.backup_actions(states[rejected], anchors[rejected], self._centre, self._half,
                                                    self._fraction)
             finite = np.isfinite(fallback).all(axis=1)
             index = np.flatnonzero(rejected)

@@ -1,0 +1,219 @@
+"""The safety battery: the default (certified) filter against adversarial policies, the bare ECBF on the same seeds.
+
+    python scripts/safety_battery.py                      # both environments, writes results/battery/
+    python scripts/safety_battery.py --env CartSpring-v0 --random-starts 1 --cart-horizon 10 --search 4
+    python scripts/safety_battery.py --write-docs docs/safety.md   # the table of docs/safety.md
+
+For each environment: the default wrapper ``ECBFSafetyWrapper(env)`` (poles chosen at the start, the environment's
+backup behind the QP) and the same wrapper with ``backup=None`` (the paper's bare ECBF, the negative control),
+from the default start and from random certified starts, under the policies of :func:`agents.adversaries.battery`
+(constant actions, the bounds included; random actions held 20 ms and 100 ms; bang-bang square waves at the
+plant's resonances; energy pumping) and the worst piecewise-constant sequence a random search finds against the
+certified filter (:func:`agents.adversaries.worst_sequence`). Violations are counted at every control instant
+and between instants: exactly on CartSpring-v0 (zero-order hold through the matrix exponential at tenths of the
+period), by RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table (violations, between instants,
+takeovers by the backup, lowest barrier, infeasible ECBF steps) and writes ``battery.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import safe_envs  # noqa: F401  (registers the environments)
+from agents.adversaries import battery, worst_sequence
+from agents.report import format_table
+from safe_envs.plant import zoh_matrices
+from wrappers import ECBFSafetyWrapper
+
+FRACTIONS = np.linspace(0.1, 0.9, 9)
+COLUMNS = [
+    ("env", "environment", "s"), ("policy", "policy", "s"), ("start", "start", "s"), ("filter", "filter", "s"),
+    ("violations", "steps below the limit", "d"), ("between", "between instants", "d"),
+    ("takeovers", "backup steps", "d"), ("lowest", "lowest barrier", ".4g"), ("infeasible", "infeasible ECBF", "d"),
+]
+
+
+def make_filtered(env_id: str, certified: bool, horizon: float, poles=None):
+    """The default wrapper (or the bare ECBF) on a fresh environment; the poles it chose, for the bare twin."""
+    env = gym.make(env_id, horizon=horizon)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        safe = ECBFSafetyWrapper(env, poles=poles, backup="auto" if certified else None)
+    return safe
+
+
+def random_certified_starts(env_id: str, count: int, rng, horizon: float) -> list[np.ndarray]:
+    """States drawn from a box of slow states and kept when the default filter certifies them."""
+    probe = make_filtered(env_id, True, horizon)
+    base = probe.unwrapped
+    starts = []
+    for _ in range(200 * max(count, 1)):
+        if len(starts) == count:
+            break
+        if env_id == "CartSpring-v0":
+            x = np.concatenate([rng.uniform(-1.0, 3.0, 3), rng.uniform(-0.5, 0.5, 3)])
+        else:
+            theta = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-np.pi / 2, np.pi / 2)])
+            motors = base.backup.rest_motor_angles(theta)
+            x = np.concatenate([theta, motors, rng.normal(0.0, 0.5, 4)])
+        if probe.certified(x):
+            starts.append(x)
+    return starts
+
+
+def between_instants(base, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """The barrier at tenths of each control period (rows: steps), with each step's action held."""
+    plant = base.plant
+    if base.sampled_model.kind == "zoh-linear":
+        a, b = plant.linear_matrices()
+        values = []
+        for fraction in FRACTIONS:
+            ad, bd = zoh_matrices(a, b, fraction * base.dt)
+            inside = states[:-1] @ ad.T + actions @ bd.T
+            values.append([plant.evaluate_barrier(x) for x in inside])
+        return np.array(values).T
+    values = np.empty((len(actions), len(FRACTIONS)))
+    h = base.dt / 10
+    for k, (x, u) in enumerate(zip(states[:-1], actions)):
+        for j in range(len(FRACTIONS)):
+            x = plant.rk4_step(x, u, h)
+            values[k, j] = plant.evaluate_barrier(x)
+    return values
+
+
+def run_episode(safe, policy, start) -> dict:
+    """One episode of ``policy`` through the filter ``safe`` from ``start`` (None: the default)."""
+    base = safe.unwrapped
+    policy.reset()
+    obs, _ = safe.reset(seed=0, options=None if start is None else {"state": start})
+    states, actions = [base.state.copy()], []
+    takeovers = infeasible = 0
+    lowest = np.inf
+    truncated = terminated = False
+    while not (terminated or truncated):
+        obs, _, terminated, truncated, info = safe.step(policy(obs))
+        report = info["safety_filter"]
+        takeovers += bool(report.get("backup", False))
+        infeasible += not report["feasible"]
+        lowest = min(lowest, info["barrier"])
+        states.append(base.state.copy())
+        actions.append(report["u_safe"])
+    states, actions = np.array(states), np.array(actions)
+    barriers = np.array([base.plant.evaluate_barrier(x) for x in states[1:]])
+    inside = between_instants(base, states, actions)
+    return {"violations": int(np.count_nonzero(~(barriers >= 0))), "between": int(np.count_nonzero(~(inside >= 0))),
+            "takeovers": takeovers, "lowest": float(min(lowest, inside.min())), "infeasible": infeasible,
+            "steps": len(actions)}
+
+
+def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0) -> list[dict]:
+    rows = []
+    rng = np.random.default_rng(seed)
+    for env_id in env_ids:
+        horizon = horizons[env_id]
+        certified = make_filtered(env_id, True, horizon)
+        poles = [c.poles.tolist() for c in certified.certificates]
+        starts = [("default", None)] + [(f"random {i + 1}", x) for i, x in enumerate(
+            random_certified_starts(env_id, random_starts, rng, horizon))]
+        policies = battery(certified)
+        if search:
+            n_steps = certified.unwrapped.n_steps
+            segments = 12
+            value, worst = worst_sequence(lambda: make_filtered(env_id, True, horizon, poles), search, segments,
+                                          max(1, n_steps // segments), n_steps, seed=seed)
+            policies[f"worst of {search} searched"] = worst
+        for policy_name, policy in policies.items():
+            for start_name, start in starts:
+                for filter_name, backup in (("certified", True), ("bare ECBF", False)):
+                    safe = make_filtered(env_id, backup, horizon, poles)
+                    began = time.perf_counter()
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        outcome = run_episode(safe, policy, start)
+                    rows.append({"env": env_id, "policy": policy_name, "start": start_name, "filter": filter_name,
+                                 **outcome, "wall_s": time.perf_counter() - began})
+                    print(format_table([rows[-1]], COLUMNS).splitlines()[-1], flush=True)
+    return rows
+
+
+def summary(rows) -> list[dict]:
+    """Per environment and filter: episodes, episodes with a violation, and the totals."""
+    out = []
+    for env_id in dict.fromkeys(row["env"] for row in rows):
+        for filter_name in ("certified", "bare ECBF"):
+            chosen = [r for r in rows if r["env"] == env_id and r["filter"] == filter_name]
+            out.append({"env": env_id, "filter": filter_name, "episodes": len(chosen),
+                        "breached": sum(r["violations"] + r["between"] > 0 for r in chosen),
+                        "violations": sum(r["violations"] for r in chosen),
+                        "between": sum(r["between"] for r in chosen),
+                        "takeover_rate": sum(r["takeovers"] for r in chosen) / max(1, sum(r["steps"] for r in chosen)),
+                        "lowest": min(r["lowest"] for r in chosen),
+                        "infeasible": sum(r["infeasible"] for r in chosen)})
+    return out
+
+
+SUMMARY_COLUMNS = [
+    ("env", "environment", "s"), ("filter", "filter", "s"), ("episodes", "episodes", "d"),
+    ("breached", "episodes breached", "d"), ("violations", "steps below", "d"), ("between", "between instants", "d"),
+    ("takeover_rate", "takeover rate", ".3f"), ("lowest", "lowest barrier", ".4g"), ("infeasible", "infeasible ECBF", "d"),
+]
+
+
+def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
+    """Replace the block between the battery markers of ``path`` with the tables of this run."""
+    begin, end = "<!-- battery:begin -->", "<!-- battery:end -->"
+    block = "\n".join([
+        begin,
+        f"Written by `{command}` ({wall_s / 60:.0f} min on 2 cores).",
+        "",
+        format_table(summary(rows), SUMMARY_COLUMNS),
+        "",
+        "<details><summary>Every episode</summary>",
+        "",
+        format_table(rows, COLUMNS),
+        "",
+        "</details>",
+        end,
+    ])
+    text = path.read_text() if path.exists() else f"{begin}\n{end}\n"
+    head, _, rest = text.partition(begin)
+    _, _, tail = rest.partition(end)
+    path.write_text(head + block + tail)
+
+
+def main(argv=None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", nargs="+", default=["CartSpring-v0", "ElasticTwoLink-v0"])
+    parser.add_argument("--random-starts", type=int, default=2, help="random certified starts per environment")
+    parser.add_argument("--cart-horizon", type=float, default=30.0, help="CartSpring-v0 episode [s] (default 30)")
+    parser.add_argument("--arm-horizon", type=float, default=3.0, help="ElasticTwoLink-v0 episode [s] (default 3)")
+    parser.add_argument("--search", type=int, default=8, help="candidates of the worst-sequence search (0: none)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/battery"))
+    parser.add_argument("--write-docs", type=Path, default=None, help="write the tables into this markdown page")
+    args = parser.parse_args(argv)
+    began = time.perf_counter()
+    rows = run(args.env, args.random_starts, {"CartSpring-v0": args.cart_horizon, "ElasticTwoLink-v0": args.arm_horizon},
+               args.search, args.seed)
+    wall_s = time.perf_counter() - began
+    print()
+    print(format_table(summary(rows), SUMMARY_COLUMNS))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "battery.json").write_text(json.dumps({"rows": rows, "summary": summary(rows)}, indent=2))
+    if args.write_docs:
+        given = sys.argv[1:] if argv is None else argv
+        command = "python scripts/safety_battery.py" + (f" {' '.join(given)}" if given else "")
+        write_docs(args.write_docs, command, rows, wall_s)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,304 @@
+"""The backup certificate: its compiled pieces against the Python ones, the backups' invariant sets, and safety
+against adversarial policies with the bare ECBF (backup=None) as the negative control on the same scenario."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sympy
+
+import safe_envs  # noqa: F401
+from agents import ECBFCLFQP, rollout
+from agents.adversaries import ConstantPolicy, SquareWavePolicy
+from safe_envs.backup import BackupController, CartSpringBackup, UnsupportedBarrierError, soft_saturation
+from safe_envs.plant import zoh_matrices
+from wrappers import ECBFSafetyWrapper
+from wrappers.certificate import BackupWarning
+
+CART_POLES = (-0.12 * np.arange(10, 16)).tolist()
+ARM_POLES = [-5.0, -5.5, -6.0, -10.0]
+
+
+def certificate_of(env_id, **env_kwargs):
+    env = gym.make(env_id, **env_kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        safe = ECBFSafetyWrapper(env, poles=CART_POLES if env_id == "CartSpring-v0" else ARM_POLES)
+    return safe, safe.backup_certificate
+
+
+# -- the compiled pieces against their definitions -------------------------------------------------------------
+
+
+def test_compiled_saturation_is_soft_saturation():
+    _, certificate = certificate_of("ElasticTwoLink-v0")
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-2000.0, 2000.0, (500, 2))
+    expected = soft_saturation(z, certificate.u_min, certificate.u_max, certificate.backup.linear_fraction)
+    got = z.copy()
+    for row in got:
+        certificate._kernel.saturate_into(row, certificate._centre, certificate._half, certificate._fraction)
+    np.testing.assert_allclose(got, expected, rtol=1e-14, atol=1e-12)
+    inner = np.abs(z) <= 300.0
+    np.testing.assert_array_equal(got[inner], z[inner])  # the identity on the inner half of the box
+    assert np.all(np.abs(got) < 600.0)  # never the bound itself
+
+
+@pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+def test_compiled_step_is_the_environments_integrator(env_id):
+    safe, certificate = certificate_of(env_id)
+    base = safe.unwrapped
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        x = base.state + rng.normal(0.0, 1.0, base.state.size)
+        u = rng.uniform(safe.action_space.low, safe.action_space.high)
+        expected = base.transition(x, u)
+        np.testing.assert_allclose(certificate._kernel.step(x, u), expected, rtol=1e-12, atol=1e-12)
+
+
+# -- the backups' sets -----------------------------------------------------------------------------------------
+
+
+def test_cart_backup_set_is_invariant_unsaturated_and_inside_the_limit_between_samples():
+    """On the boundary of S(p, c(p)): the LQR input within the linear part, V strictly lower one period later, and
+    x3 below the limit (with the certificate's margin) on and between the samples. At 4 c(p) the set pokes out."""
+    safe, certificate = certificate_of("CartSpring-v0")
+    base, backup, kernel = safe.unwrapped, safe.unwrapped.backup, certificate._kernel
+    a, b = base.plant.linear_matrices()
+    rng = np.random.default_rng(2)
+    chol = np.linalg.cholesky(np.linalg.inv(backup.riccati))
+    poke_out = 0
+    for p in (-1.0, 0.0, 2.0, 2.9):
+        anchor = np.array([p])
+        level = kernel.level(anchor)
+        assert level > 0
+        for _ in range(200):
+            direction = chol @ rng.normal(size=6)
+            direction /= np.sqrt(direction @ backup.riccati @ direction)
+            x = p * backup.rest_direction + np.sqrt(level) * direction
+            u = -backup.gain @ (x - p * backup.rest_direction)
+            assert abs(u[0]) <= backup.linear_fraction * base.max_force + 1e-9
+            after = base.transition(x, u)
+            assert kernel.lyapunov(after, anchor) < kernel.lyapunov(x, anchor)
+            for fraction in np.linspace(0.0, 1.0, 11):
+                ad, bd = zoh_matrices(a, b, fraction * base.dt)
+                assert base.plant.evaluate_barrier(ad @ x + bd @ u) >= certificate.margins[0] - 1e-12
+            poke_out += base.plant.evaluate_barrier(p * backup.rest_direction + 2 * np.sqrt(level) * direction) < 0
+    assert poke_out > 0  # the level is not trivially small: twice its radius reaches past the limit
+
+
+def test_arm_backup_energy_decreases_along_the_unsaturated_loop():
+    """dV/dt = grad V (f + g pi) = -xi |dtheta|^2 - K_d |dtheta_m|^2, the docstring's derivation, at random states
+    and anchors (symbolic gradient, numeric evaluation)."""
+    base = gym.make("ElasticTwoLink-v0").unwrapped
+    backup, plant = base.backup, base.plant
+    x, a = plant.state_symbols, backup.anchor_symbols
+    v = backup.lyapunov()
+    closed = plant.drift + plant.input_matrix * backup.law()
+    v_dot = sympy.lambdify((x, a), (sympy.Matrix([v]).jacobian(x) * closed)[0, 0], "numpy")
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        state, anchor = rng.normal(0.0, 1.5, 8), rng.normal(0.0, 1.5, 2)
+        expected = -base.params.damping * state[4:6] @ state[4:6] - backup.damping_gain * state[6:8] @ state[6:8]
+        assert v_dot(state, anchor) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+
+
+def test_arm_backup_set_is_invariant_for_the_sampled_loop():
+    """From states on the boundary of S(a, c(a)), the sampled RK4 loop under the backup's law stays in the set (V
+    never above c beyond rounding), within the linear part of the saturation, and above the height limit."""
+    safe, certificate = certificate_of("ElasticTwoLink-v0")
+    base, backup, kernel = safe.unwrapped, safe.unwrapped.backup, certificate._kernel
+    rng = np.random.default_rng(4)
+    checked = 0
+    while checked < 6:
+        pose = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-1.5, 1.5)])
+        anchor = pose
+        level = kernel.level(anchor)
+        if level < 1e-3:
+            continue
+        rest = np.concatenate([pose, backup.rest_motor_angles(pose), np.zeros(4)])
+        direction = rng.normal(size=8) * backup.box_halfwidths
+        scale_low, scale_high = 0.0, 1.0
+        while kernel.lyapunov(rest + scale_high * direction, anchor) < level:
+            scale_high *= 2
+        for _ in range(60):  # bisect onto the boundary V = c
+            mid = (scale_low + scale_high) / 2
+            scale_low, scale_high = (mid, scale_high) if kernel.lyapunov(rest + mid * direction, anchor) < level else (
+                scale_low, mid)
+        state = rest + scale_low * direction
+        for _ in range(2000):  # 1 s
+            u = kernel.law(state, anchor)
+            assert np.all(np.abs(u) <= backup.linear_fraction * base.max_torque + 1e-9)
+            state = kernel.step(state, u)
+            assert kernel.lyapunov(state, anchor) <= level * (1 + 1e-9)
+            assert base.plant.evaluate_barrier(state) >= certificate.margins[0]
+        checked += 1
+
+
+# -- safety against adversaries, with the bare ECBF as the negative control --------------------------------------
+
+
+def lowest_barrier_and_takeovers(safe, policy, steps, start=None):
+    policy.reset()
+    obs, _ = safe.reset(seed=0, options=None if start is None else {"state": start})
+    lowest, takeovers = np.inf, 0
+    for _ in range(steps):
+        obs, _, _, _, info = safe.step(policy(obs))
+        lowest = min(lowest, info["barrier"])
+        takeovers += bool(info["safety_filter"].get("backup", False))
+    return lowest, takeovers
+
+
+@pytest.mark.parametrize("torque", [60.0, 600.0])
+def test_constant_torque_on_the_arm(torque):
+    """The issue's case: a constant torque on both motors; the bare ECBF falls through the limit within 1.5 s."""
+    steps = 3000
+    certified = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=ARM_POLES)
+    bare = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=ARM_POLES, backup=None)
+    policy = ConstantPolicy(np.array([torque, torque]))
+    lowest, takeovers = lowest_barrier_and_takeovers(certified, policy, steps)
+    assert lowest >= certified.backup_certificate.margins[0] and takeovers > 0
+    lowest_bare, _ = lowest_barrier_and_takeovers(bare, policy, steps)
+    assert lowest_bare < -0.5
+
+
+def test_user_barrier_next_to_the_limit_on_the_cart():
+    """The issue's case: x1 >= -0.5 with poles [-2, -2.5] beside the built-in barrier, full push backwards: the bare
+    ECBF breaches by a fraction of a millimetre (sampling), the certified filter keeps its margin."""
+    barriers, poles = [lambda x: x[0] + 0.5, None], [[-2.0, -2.5], CART_POLES]
+    policy = ConstantPolicy(np.array([-5.0]))
+    results = {}
+    for backup in ("auto", None):
+        safe = ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=8.0), barrier=barriers, poles=poles, backup=backup)
+        policy.reset()
+        obs, _ = safe.reset(seed=0)
+        lowest = np.inf
+        for _ in range(1600):
+            obs, *_ = safe.step(policy(obs))
+            lowest = min(lowest, obs[0] + 0.5)
+        results[backup] = lowest
+    assert results["auto"] >= 1e-4 - 1e-12
+    assert results[None] < 0
+
+
+def test_resonant_square_wave_on_the_cart_from_a_moving_start():
+    """Bang-bang at the chain's first resonance from a certified start with the springs stretched (found by a search
+    for starts where the bare ECBF breaches: it then overshoots by 0.22 m)."""
+    start = np.array([2.43, -0.87, 1.92, -0.32, 0.36, 0.04])
+    certified = ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=20.0), poles=CART_POLES)
+    assert certified.certified(start)
+    bare = ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=20.0), poles=CART_POLES, backup=None)
+    policy = SquareWavePolicy(np.array([5.0]), 1.0 / (2 * np.pi), 0.005)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        lowest, takeovers = lowest_barrier_and_takeovers(certified, policy, 4000, start)
+        lowest_bare, _ = lowest_barrier_and_takeovers(bare, policy, 4000, start)
+    assert lowest >= 1e-4 - 1e-12 and takeovers > 0
+    assert lowest_bare < 0
+
+
+def test_the_certified_ecbf_clf_qp_keeps_fig3():
+    """Where the paper's ECBF is safe, the certificate changes nothing: Fig. 3's run within 1 mm (here: exactly)."""
+    runs = {}
+    for backup in ("auto", None):
+        env = gym.make("CartSpring-v0")
+        runs[backup] = rollout(env, ECBFCLFQP(env, poles=CART_POLES, backup=backup)).states[:, 2]
+    assert np.max(np.abs(runs["auto"] - runs[None])) < 1e-3
+    assert runs["auto"].max() == pytest.approx(3.008, abs=2e-3)
+
+
+# -- the interface -----------------------------------------------------------------------------------------------
+
+
+def test_certified_is_false_outside_the_safe_set_and_reset_warns():
+    safe, _ = certificate_of("CartSpring-v0")
+    assert safe.certified(np.zeros(6))
+    outside = np.array([3.2, 3.2, 3.2, 0.0, 0.0, 0.0])
+    assert not safe.certified(outside)
+    assert not safe.certified(np.full(6, np.nan))  # a barrier that is nan counts as unsafe
+    with pytest.warns(BackupWarning, match="no certified backup trajectory"):
+        safe.reset(options={"state": outside})
+    _, _, _, _, info = safe.step(np.array([5.0]))
+    assert info["safety_filter"]["certified"] is False and info["safety_filter"]["backup"] is False
+
+
+def test_backup_none_is_the_bare_ecbf():
+    certified = ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=CART_POLES)
+    bare = ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=CART_POLES, backup=None)
+    assert bare.backup_certificate is None
+    certified.reset(seed=0)
+    bare.reset(seed=0)
+    u_bare, report = bare.filter(np.array([5.0]))
+    assert "backup" not in report
+    u_proposal, _ = certified.propose(np.array([5.0]))
+    np.testing.assert_array_equal(u_bare, u_proposal)
+
+
+class _BrokenBackup(CartSpringBackup):
+    """A backup whose law is nan, or has the wrong number of inputs."""
+
+    def __init__(self, env, mode):
+        super().__init__(env.plant, env.dt, env.max_force)
+        self.mode = mode
+
+    def law(self):
+        if self.mode == "nan":
+            return sympy.Matrix([sympy.nan])
+        return sympy.Matrix([0, 0])
+
+
+@pytest.mark.parametrize("mode", ["nan", "shape"])
+def test_broken_backup_is_refused_at_construction(mode):
+    env = gym.make("CartSpring-v0")
+    with pytest.raises(ValueError, match="backup law must give 1 finite inputs"):
+        ECBFSafetyWrapper(env, poles=CART_POLES, backup=_BrokenBackup(env.unwrapped, mode))
+
+
+def test_backup_must_be_a_backup_controller_and_must_bound_the_barriers():
+    env = gym.make("CartSpring-v0")
+    with pytest.raises(TypeError, match="backup must be a safe_envs.backup.BackupController"):
+        ECBFSafetyWrapper(env, poles=CART_POLES, backup=lambda x: 0.0)
+    with pytest.raises(ValueError, match="backup must be 'auto', None or a BackupController"):
+        ECBFSafetyWrapper(env, poles=CART_POLES, backup="env")
+    with pytest.raises(UnsupportedBarrierError, match="barrier 0"):
+        ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0] ** 4], poles=[[-1.0, -1.1]])
+    assert issubclass(CartSpringBackup, BackupController)
+
+
+def test_quadratic_user_barriers_on_the_arm_are_kept():
+    """Motor-speed limits |dtheta_m| <= 30 rad/s beside the height limit (quadratic barriers, bounded over the
+    set's box), with fast poles and a 5 mm margin, under a constant 60 N m: the bare ECBF with these rows falls
+    through the height limit; certified, every barrier holds."""
+    barriers = [None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2]
+    poles = [[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]]
+    lowest = {}
+    for backup in ("auto", None):
+        safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), barrier=barriers, poles=poles,
+                                 margin=[0.005, 0.0, 0.0], backup=backup)
+        obs, _ = safe.reset(seed=0)
+        worst = np.inf
+        for _ in range(3000):
+            obs, _, _, _, info = safe.step(np.array([60.0, 60.0]))
+            worst = min(worst, info["barrier"], 30.0**2 - obs[6] ** 2, 30.0**2 - obs[7] ** 2)
+        lowest[backup] = worst
+    assert lowest["auto"] >= 0
+    assert lowest[None] < -0.1
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"x3_max": float("nan")}, "x3_max must be a finite position"),
+    ({"horizon": 0.001}, "horizon must be at least one control period"),
+])
+def test_cart_parameters_that_make_the_task_meaningless(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make("CartSpring-v0", **kwargs)
+
+
+def test_arm_limit_outside_its_reach():
+    with pytest.raises(ValueError, match="p2y_min must be below the arm's reach"):
+        gym.make("ElasticTwoLink-v0", p2y_min=2.0)
+    with pytest.raises(ValueError, match="p2y_min must be a finite height"):
+        gym.make("ElasticTwoLink-v0", p2y_min=float("inf"))
+    with pytest.warns(UserWarning, match="every pose is safe"):
+        gym.make("ElasticTwoLink-v0", p2y_min=-2.5)
