@@ -53,13 +53,15 @@ class Sizes:
     placement_n_envs: tuple = (4, 16, 64)  # vector sizes for the filter's placement on Sync / Async vector envs
     placement_steps: int = 300  # timed vector steps per size and placement
     import_repeats: int = 5  # fresh processes per import (and per unpickling) timed
+    certificate_steps: tuple = (4000, 2000)  # certified and bare steps per policy (CartSpring-v0, ElasticTwoLink-v0)
+    certificate_batch: int = 256  # vector size of the batched certified filter
 
 
 FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
              5, 20000, 500, 1_000_000)
 QUICK = Sizes(100, 1000, 5000, (1, 2, 4, 8), 600, (1, 3, 5, 8), 1000, (1, 16, 256, 1024), 2048, 3, 4096, 100, 20000,
               ppo_repeats=1, placement_steps=100, import_repeats=3)
-SECTIONS = ("filter", "env", "growth", "ppo", "stability", "portability")
+SECTIONS = ("filter", "certificate", "env", "growth", "ppo", "stability", "portability")
 
 
 def machine() -> dict:
@@ -87,6 +89,13 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         from benchmarks.filter_cost import filter_cost
 
         results["filter"] = filter_cost(n_samples=sizes.filter_samples, rollout_steps=sizes.filter_rollout_steps)
+    if "certificate" in sections:
+        _progress("certificate", started)
+        from benchmarks.certificate_cost import certificate_cost, compile_times, rollout_step_times
+
+        results["certificate"] = certificate_cost(n_steps=sizes.certificate_steps, batch_envs=sizes.certificate_batch)
+        results["certificate"]["compile"] = compile_times()
+        results["certificate"]["rollout_step"] = rollout_step_times()
     if "env" in sections:
         _progress("env", started)
         from benchmarks.env_step import env_step_cost, profile_env_step
@@ -217,9 +226,37 @@ def tables(results: dict) -> str:
             ("rss_growth_per_step_bytes", "RSS B/step", ".3f"), ("traced_steps", "traced steps", "d"),
             ("traced_growth_per_step_bytes", "traced B/step", ".3f"),
         ]))
+    if "certificate" in results:
+        out.extend(certificate_tables(results["certificate"]))
     if "portability" in results:
         out.extend(portability_tables(results["portability"]))
     return "\n\n".join(out)
+
+
+def certificate_tables(certificate: dict) -> list[str]:
+    """The certificate section's tables: certified step over the bare ECBF's step, batching, first use."""
+    rows = [{**row, "certified_us": row["certified"]["mean_us"], "bare_us": row["bare"]["mean_us"],
+             "p99_us": row["certified"]["p99_us"]} for row in certificate["policies"]]
+    steps = ("The certified filter's step against the bare ECBF's (default wrapper vs backup=None, CPU time per "
+             "step, mean)\n" + format_table(rows, [
+                 ("env", "environment", "s"), ("policy", "policy", "s"), ("takeover_rate", "takeovers", ".3f"),
+                 ("bare_us", "bare [us]", ".1f"), ("certified_us", "certified [us]", ".1f"),
+                 ("p99_us", "certified p99 [us]", ".0f"), ("ratio_mean", "ratio", ".2f")]))
+    batch = [{**row, "batched_us": 1e6 * row["batched_per_env_s"], "single_us": 1e6 * row["single_filter_s"],
+              "unfiltered_us": 1e6 * row["unfiltered_per_env_s"]} for row in certificate["batch"]]
+    batched = ("Certified, batched: filter cost per environment against the single certified wrapper's\n" + format_table(
+        batch, [("env", "environment", "s"), ("n_envs", "N", "d"), ("unfiltered_us", "unfiltered [us/env]", ".1f"),
+                ("batched_us", "batched step [us/env]", ".1f"), ("single_us", "single filter [us]", ".1f"),
+                ("ratio_to_single", "filter cost ratio", ".3f")]))
+    compile_row = [{"cold": certificate["compile"]["cold cache"], "warm": certificate["compile"]["warm cache"]}]
+    first = ("First use in a fresh process: both default certified wrappers built and reset [s]\n" + format_table(
+        compile_row, [("cold", "empty cache (compiles)", ".1f"), ("warm", "numba's cache on disk", ".1f")]))
+    rollout = ("One step of the backup rollout [us]: the environment's numpy integrator against the numba one\n"
+               + format_table(certificate["rollout_step"], [
+                   ("env", "environment", "s"), ("numpy_us", "numpy (transition)", ".2f"),
+                   ("compiled_call_us", "numba, one call", ".2f"), ("in_rollout_us", "numba, in the rollout", ".3f"),
+                   ("speedup", "speed-up", ".0f")]))
+    return [steps, batched, first, rollout]
 
 
 def portability_tables(portability: dict) -> list[str]:

@@ -20,7 +20,7 @@ TINY = bench.Sizes(
     n_carts=(1, 2), relative_degree_steps=60, n_envs=(1, 3), n_envs_env_steps=6, n_envs_min_rounds=2,
     ppo_timesteps=32, ppo_profile_agent_steps=3, stability_steps=300,
     ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, placement_n_envs=(2,), placement_steps=10,
-    import_repeats=1,
+    import_repeats=1, certificate_steps=(60, 60), certificate_batch=4,
 )
 
 
@@ -55,6 +55,15 @@ def test_filter_cost(results):
             assert positive_finite(row[f"{name}_median_us"]) and positive_finite(row[f"{name}_p99_us"])
         for key in ("overhead_vs_cvxpy", "overhead_vs_piqp", "overhead_vs_bare"):
             assert_ratio(row[key])
+
+
+def test_certificate_cost(results):
+    section = results["certificate"]
+    assert {row["env"] for row in section["policies"]} == {"CartSpring-v0", "ElasticTwoLink-v0"}
+    for row in section["policies"]:
+        assert positive_finite(row["ratio_mean"]) and 0 <= row["takeover_rate"] <= 1
+    assert all(positive_finite(row["batched_per_env_s"]) for row in section["batch"])
+    assert positive_finite(section["compile"]["cold cache"]) and positive_finite(section["compile"]["warm cache"])
 
 
 def test_env_step(results):

@@ -195,7 +195,7 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
     the ECBF-CLF-QP's controlled swing) and the output metric, plus the 5 mm sampling margin.
     """
     env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
-    safe = ECBFSafetyWrapper(env, poles=FAST_POLES, metric="output", margin=0.005)
+    safe = ECBFSafetyWrapper(env, poles=FAST_POLES, metric="output", margin=0.005, backup=None)  # the bare recipe
     trajectory = rollout(safe, random_torques(60.0, seed))
     assert trajectory.violations == 0 and np.all(np.isfinite(trajectory.states))
     assert trajectory.feasible.all() and trajectory.intervened.any()
@@ -215,7 +215,7 @@ def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min):
     env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
     motor_speed_limits = [lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2]
     safe = ECBFSafetyWrapper(env, barrier=[None, *motor_speed_limits], poles=[FAST_POLES, [-20.0], [-20.0]],
-                             margin=[0.005, 0.0, 0.0])
+                             margin=[0.005, 0.0, 0.0], backup=None)  # the bare ECBF's recipe
     assert [c.relative_degree for c in safe.certificates] == [4, 1, 1]
     trajectory = rollout(safe, random_torques(600.0, 1))
     assert trajectory.violations == 0 and trajectory.feasible.all()
@@ -230,7 +230,7 @@ def test_filter_keeps_the_clf_qp_above_the_limit(p2y_min):
     With the 5 mm sampling margin: without it the loop rides the limit with breaches of about 0.2 mm.
     """
     env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
-    safe = ECBFSafetyWrapper(env, poles=PAPER_POLES, metric="output", margin=0.005)
+    safe = ECBFSafetyWrapper(env, poles=PAPER_POLES, metric="output", margin=0.005, backup=None)  # the bare recipe
     trajectory = rollout(safe, CLFQP(safe))
     heights = end_effector_heights(safe, trajectory)
     assert trajectory.violations == 0 and heights.min() >= p2y_min
@@ -242,7 +242,7 @@ def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
     """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 2 (relative degree 4)."""
     env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=3.0)
     safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 4.0 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES],
-                             metric="output")
+                             metric="output", backup=None)
     trajectory = rollout(safe, CLFQP(safe))
     assert np.all(np.isfinite(trajectory.states))
     assert end_effector_heights(safe, trajectory).min() >= -1.0 - 1e-6

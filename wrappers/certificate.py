@@ -160,16 +160,11 @@ def saturated_law(x, a, centre, half, fraction):
 
 
 @njit(cache=True, nogil=True)
-def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
+def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, x, nxt, work, u, b):
     """(outcome, steps) of the backup from x0 for anchor a: CERTIFIED (1) once V <= c with every barrier >= its
     margin at every sample so far, BREACHED (-1) at the first sample below a margin (nan counts), else
-    HORIZON_EXCEEDED (0)."""
-    n = x0.shape[0]
-    x = x0.copy()
-    nxt = np.empty(n)
-    work = np.empty((5, n))
-    u = np.empty(centre.shape[0])
-    b = np.empty(margins.shape[0])
+    HORIZON_EXCEEDED (0). x, nxt, work, u and b are scratch arrays (reused across a batch)."""
+    x[:] = x0
     for j in range(max_steps + 1):
         barriers_into(x, b)
         for i in range(b.shape[0]):
@@ -187,19 +182,42 @@ def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
 
 
 @njit(cache=True, nogil=True)
-def certify_state(x, margins, max_steps, centre, half, fraction):
-    """(outcome, steps, anchor) of a plan that starts at x itself: the first candidate anchor whose rollout is
-    certified (steps summed over the candidates tried), else the first candidate with the last outcome."""
-    candidates = anchors(x)
+def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
+    """rollout_with, with its own scratch arrays."""
+    n = x0.shape[0]
+    return rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, np.empty(n), np.empty(n),
+                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty(margins.shape[0]))
+
+
+@njit(cache=True, nogil=True)
+def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidates, a, x, nxt, work, u, b):
+    """(outcome, steps) of a plan that starts at x0 itself, its anchor written into a: the first candidate anchor
+    whose rollout is certified (steps summed over the candidates tried), else the first candidate."""
+    anchors_into(x0, candidates)
     total = 0
     outcome = 0
     for k in range(N_CANDIDATES):
-        a = candidates[k * N_ANCHOR:(k + 1) * N_ANCHOR].copy()
-        outcome, steps = rollout(x, a, level(a), margins, max_steps, centre, half, fraction)
+        for i in range(N_ANCHOR):
+            a[i] = candidates[k * N_ANCHOR + i]
+        outcome, steps = rollout_with(x0, a, level(a), margins, max_steps, centre, half, fraction, x, nxt, work, u,
+                                      b)
         total += steps
         if outcome == 1:
-            return outcome, total, a
-    return outcome, total, candidates[:N_ANCHOR].copy()
+            return outcome, total
+    for i in range(N_ANCHOR):
+        a[i] = candidates[i]
+    return outcome, total
+
+
+@njit(cache=True, nogil=True)
+def certify_state(x, margins, max_steps, centre, half, fraction):
+    """(outcome, steps, anchor) of a plan that starts at x itself."""
+    n = x.shape[0]
+    a = np.empty(N_ANCHOR)
+    outcome, steps = certify_state_with(x, margins, max_steps, centre, half, fraction,
+                                        np.empty(N_ANCHOR * N_CANDIDATES), a, np.empty(n), np.empty(n),
+                                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty(margins.shape[0]))
+    return outcome, steps, a
 
 
 @njit(cache=True, nogil=True)
@@ -210,15 +228,18 @@ def certify_action(x, u, margins, max_steps, centre, half, fraction):
 
 @njit(cache=True, nogil=True)
 def certify_actions(states, actions, margins, max_steps, centre, half, fraction):
-    """certify_action for each row of states and actions."""
-    n = states.shape[0]
-    outcomes = np.empty(n, dtype=np.int64)
-    steps = np.empty(n, dtype=np.int64)
-    anchors = np.empty((n, N_ANCHOR))
-    for k in range(n):
-        outcome, count, a = certify_action(states[k], actions[k], margins, max_steps, centre, half, fraction)
-        outcomes[k], steps[k] = outcome, count
-        anchors[k] = a
+    """certify_action for each row of states and actions, with one set of scratch arrays."""
+    count, n = states.shape
+    outcomes = np.empty(count, dtype=np.int64)
+    steps = np.empty(count, dtype=np.int64)
+    anchors = np.empty((count, N_ANCHOR))
+    candidates = np.empty(N_ANCHOR * N_CANDIDATES)
+    start, x, nxt, work = np.empty(n), np.empty(n), np.empty(n), np.empty((5, n))
+    u, b = np.empty(centre.shape[0]), np.empty(margins.shape[0])
+    for k in range(count):
+        step_into(states[k], actions[k], start, work)
+        outcomes[k], steps[k] = certify_state_with(start, margins, max_steps, centre, half, fraction, candidates,
+                                                   anchors[k], x, nxt, work, u, b)
     return outcomes, steps, anchors
 
 
