@@ -145,12 +145,12 @@ def rollout_step_times(n_steps: int = 2000) -> list[dict]:
     return rows
 
 
-def compile_times() -> dict:
-    """Wall time of building the default certified wrapper in a fresh process: with an empty cache directory
-    (compilation), then again with the cache it left (numba's cache across processes)."""
+def compile_times(env_ids=("CartSpring-v0", "ElasticTwoLink-v0")) -> dict:
+    """Wall time of building the default certified wrappers of ``env_ids`` in a fresh process: with an empty cache
+    directory (compilation), then again with the cache it left (numba's cache across processes)."""
     code = ("import time, warnings; t = time.perf_counter(); import gymnasium as gym, safe_envs; "
             "from wrappers import ECBFSafetyWrapper; warnings.simplefilter('ignore'); "
-            "[ECBFSafetyWrapper(gym.make(i)).reset(seed=0) for i in ('CartSpring-v0', 'ElasticTwoLink-v0')]; "
+            f"[ECBFSafetyWrapper(gym.make(i)).reset(seed=0) for i in {tuple(env_ids)!r}]; "
             "print(time.perf_counter() - t)")
     out = {}
     with tempfile.TemporaryDirectory() as cache:

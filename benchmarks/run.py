@@ -55,6 +55,7 @@ class Sizes:
     import_repeats: int = 5  # fresh processes per import (and per unpickling) timed
     certificate_steps: tuple = (4000, 2000)  # certified and bare steps per policy (CartSpring-v0, ElasticTwoLink-v0)
     certificate_batch: int = 256  # vector size of the batched certified filter
+    certificate_compile_envs: tuple = ("CartSpring-v0", "ElasticTwoLink-v0")  # built in fresh processes
 
 
 FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
@@ -94,7 +95,7 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         from benchmarks.certificate_cost import certificate_cost, compile_times, rollout_step_times
 
         results["certificate"] = certificate_cost(n_steps=sizes.certificate_steps, batch_envs=sizes.certificate_batch)
-        results["certificate"]["compile"] = compile_times()
+        results["certificate"]["compile"] = compile_times(sizes.certificate_compile_envs)
         results["certificate"]["rollout_step"] = rollout_step_times()
     if "env" in sections:
         _progress("env", started)
@@ -249,7 +250,7 @@ def certificate_tables(certificate: dict) -> list[str]:
                 ("batched_us", "batched step [us/env]", ".1f"), ("single_us", "single filter [us]", ".1f"),
                 ("ratio_to_single", "filter cost ratio", ".3f")]))
     compile_row = [{"cold": certificate["compile"]["cold cache"], "warm": certificate["compile"]["warm cache"]}]
-    first = ("First use in a fresh process: both default certified wrappers built and reset [s]\n" + format_table(
+    first = ("First use in a fresh process: the default certified wrappers built and reset [s]\n" + format_table(
         compile_row, [("cold", "empty cache (compiles)", ".1f"), ("warm", "numba's cache on disk", ".1f")]))
     rollout = ("One step of the backup rollout [us]: the environment's numpy integrator against the numba one\n"
                + format_table(certificate["rollout_step"], [

@@ -62,8 +62,8 @@ def run(env_ids, n_samples: int, speeds: dict, seed: int = 0) -> list[dict]:
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
     begin, end = "<!-- certified-share:begin -->", "<!-- certified-share:end -->"
-    block = "\n".join([begin, f"Written by `{command}` ({wall_s:.0f} s on 2 cores).", "", format_table(rows, COLUMNS),
-                       end])
+    block = "\n".join([begin, f"Written by `{command}` ({wall_s:.0f} s on 2 cores).", "", "```",
+                       format_table(rows, COLUMNS), "```", end])
     text = path.read_text() if path.exists() else f"{begin}\n{end}\n"
     head, _, rest = text.partition(begin)
     _, _, tail = rest.partition(end)

@@ -21,6 +21,7 @@ TINY = bench.Sizes(
     ppo_timesteps=32, ppo_profile_agent_steps=3, stability_steps=300,
     ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, placement_n_envs=(2,), placement_steps=10,
     import_repeats=1, certificate_steps=(60, 60), certificate_batch=4,
+    certificate_compile_envs=("CartSpring-v0",),
 )
 
 

@@ -54,3 +54,28 @@ def test_fig4_script_perturbed_starts(tmp_path):
     default_run = json.loads((tmp_path / "fig4.json").read_text())["runs"][1]
     assert limit["runs"][0]["lowest_p2y"] == default_run["lowest_p2y"]
     assert limit["runs"][1]["lowest_p2y"] != default_run["lowest_p2y"]  # moved by 1e-6: not the same run
+
+
+def test_safety_battery_writes_its_table_and_the_bare_ecbf_breaches(tmp_path):
+    """A small battery on CartSpring-v0: the certified filter never breaches; on the same seeds the bare ECBF does
+    (from the resonant square wave at a random certified start), and the table lands between the page's markers."""
+    page = tmp_path / "safety.md"
+    page.write_text("# page\n<!-- battery:begin -->\nold\n<!-- battery:end -->\ntail\n")
+    run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "20",
+               "--search", "1", "--seed", "0", "--out", str(tmp_path), "--write-docs", str(page))
+    report = json.loads((tmp_path / "battery.json").read_text())
+    certified = [r for r in report["rows"] if r["filter"] == "certified"]
+    bare = [r for r in report["rows"] if r["filter"] == "bare ECBF"]
+    assert certified and all(r["violations"] == 0 and r["between"] == 0 for r in certified)
+    assert any(r["violations"] + r["between"] > 0 for r in bare)
+    text = page.read_text()
+    assert "old" not in text and text.endswith("tail\n") and "python scripts/safety_battery.py --env" in text
+    assert "episodes breached" in text
+
+
+def test_certified_share_script(tmp_path):
+    run_script("certified_share.py", "--samples", "40", "--out", str(tmp_path))
+    rows = json.loads((tmp_path / "certified_share.json").read_text())
+    for row in rows:
+        assert row["certified_outside"] == 0 and row["outside"] > 0  # never certified outside the safe set
+        assert row["certified_share"] > 0.5
