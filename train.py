@@ -4,28 +4,36 @@
     python train.py --seed 0 1 2 --timesteps 100000   # more seeds, a larger PPO budget
     python train.py --env ElasticTwoLink-v0 --methods clf_qp ecbf_clf_qp ppo ppo+ecbf
     python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
+    python train.py --methods ppo ppo_lag ppo+ecbf --seed 0 1 2 3 4 --write-docs docs/rl_comparison.md
 
-Methods: clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf (see agents/comparison.py); the grid of
-jobs behind them is agents/grid.py. Writes
-DIR/report.json (report["methods"][name][metric]), prints the same as a table, and saves DIR/learning_curves.png
-and DIR/evaluation.png.
+Methods: clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf (the default), and ppo_lag (PPO-Lagrangian,
+agents/ppo_lagrangian.py); see agents/comparison.py; the grid of jobs behind them is agents/grid.py. Writes
+DIR/report.json (report["methods"][name][metric], with 95 % bootstrap intervals over the seeds), prints the same as
+a table, and saves DIR/learning_curves.png, DIR/evaluation.png and DIR/pareto.png (return against training
+violations); --write-docs also writes the table, as markdown, into a page.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
+import re
+import shlex
+import sys
 from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.comparison import METHODS, SETUPS, FilterSettings, summarise_runs
+from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
 from agents.grid import PPOSettings, plan_jobs, run_grid
-from agents.report import format_table
+from agents.report import format_markdown, format_table
+from agents.statistics import pareto_front
 
 COLUMNS = [
     ("method", "method", "s"), ("return_mean", "return", ".2f"), ("return_std", "± std", ".2f"),
-    ("violations_train", "viol. train", "d"), ("violations_eval", "viol. eval", "d"),
+    ("return_ci_text", "return 95% CI", "s"), ("violations_train", "viol. train", "d"),
+    ("violations_train_mean", "viol. train/seed", ".0f"), ("violations_train_ci_text", "viol. train 95% CI", "s"), ("violations_eval", "viol. eval", "d"),
     ("max_breach", "max breach", ".4f"), ("intervention_rate", "interv. eval", ".3f"),
     ("intervention_rate_train", "interv. train", ".3f"), ("infeasible_train", "infeas. train", "d"),
     ("infeasible_eval", "infeas. eval", "d"), ("wall_s", "wall [s]", ".1f"),
@@ -38,7 +46,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="environment id(s); with several, each writes DIR/<id>/ (default CartSpring-v0)")
     parser.add_argument("--timesteps", type=int, default=50_000, help="agent steps per PPO run (default 50000)")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="one or more seeds (default 0)")
-    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods to run")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS),
+                        help="methods to run (default all but ppo_lag)")
     parser.add_argument("--out", type=Path, default=Path("results/train"), help="output folder")
     parser.add_argument("--device", default="cpu", help="torch device for PPO (default cpu)")
     parser.add_argument("--n-envs", type=int, default=1, help="environments PPO collects from (default 1)")
@@ -52,6 +61,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="ppo+ecbf: reward minus this times the squared normalised correction (default 0)")
     parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",
                         help="ppo+ecbf: store the policy's own action (default) or the filtered one in PPO's buffer")
+    parser.add_argument("--cost-limit", type=float, default=0.0,
+                        help="ppo_lag: limit on the mean episode cost [violating control steps per episode] (default 0)")
+    parser.add_argument("--multiplier-lr", type=float, default=0.005,
+                        help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.005)")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PATH",
+                        help="also write the table as markdown into PATH, between the markers "
+                             "<!-- train.py ENV begin --> and <!-- train.py ENV end --> (added at the end if absent)")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -67,6 +83,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--timesteps must be a positive integer")
     if args.n_envs < 1:
         parser.error("--n-envs must be a positive integer")
+    if not (math.isfinite(args.cost_limit) and args.cost_limit >= 0):
+        parser.error(f"--cost-limit must be a finite number >= 0; got {args.cost_limit}")
+    if not (math.isfinite(args.multiplier_lr) and args.multiplier_lr > 0):
+        parser.error(f"--multiplier-lr must be a finite number > 0; got {args.multiplier_lr}")
     return args
 
 
@@ -77,7 +97,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         progress_bar=not args.no_progress and args.backend == "local",
         tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
-        torch_threads=args.torch_threads or None,
+        torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
     )
     jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo)
     results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)
@@ -95,7 +115,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         "env": env_id,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "setup": {"action_repeat": setup.action_repeat, "action_fraction": setup.action_fraction,
-                  "env_kwargs": setup.env_kwargs,
+                  "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
         "versions": _versions(),
@@ -130,12 +150,19 @@ def plot(report, trajectories, curves, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     if curves:
-        fig, (ax_return, ax_violations) = plt.subplots(1, 2, figsize=(11, 4))
+        lagrangian = {key: curve for key, curve in curves.items() if getattr(curve, "multipliers", None)}
+        fig, axes = plt.subplots(1, 3 if lagrangian else 2, figsize=(16 if lagrangian else 11, 4))
+        ax_return, ax_violations = axes[:2]
         for (method, seed), curve in sorted(curves.items()):
             style = "-" if method == "ppo+ecbf" else "--"
             label = f"{method} (seed {seed})"
             ax_return.plot(curve.timesteps, curve.returns, style, label=label)
             ax_violations.plot(curve.timesteps, curve.cumulative_violations, style, label=label)
+        for (method, seed), curve in sorted(lagrangian.items()):
+            axes[2].plot(curve.multiplier_timesteps, curve.multipliers, label=f"{method} (seed {seed})")
+        if lagrangian:
+            axes[2].set_xlabel("agent steps"), axes[2].set_ylabel("Lagrange multiplier lambda")
+            axes[2].legend(fontsize=7)
         ax_return.set_yscale("symlog", linthresh=10.0)  # early episodes reach -1e4: keep the late ones readable
         ax_return.set_xlabel("agent steps"), ax_return.set_ylabel("episode return (symlog)"), ax_return.legend(fontsize=7)
         ax_violations.set_xlabel("agent steps"), ax_violations.set_ylabel("cumulative violating control steps")
@@ -144,6 +171,7 @@ def plot(report, trajectories, curves, out: Path) -> None:
         fig.tight_layout()
         fig.savefig(out / "learning_curves.png", dpi=110)
         plt.close(fig)
+    _plot_pareto(plt, report, out)
     fig, ax = plt.subplots(figsize=(9, 4.5))
     for method, trajectory in trajectories.items():
         ax.plot(trajectory.times[1:], trajectory.barriers, label=method)
@@ -156,6 +184,58 @@ def plot(report, trajectories, curves, out: Path) -> None:
     plt.close(fig)
 
 
+def _plot_pareto(plt, report, out: Path) -> None:
+    """Each method's mean return against its mean training violations per seed, with 95 % intervals."""
+    methods = report["methods"]
+    names = list(methods)
+    costs = [methods[m]["violations_train_mean"] for m in names]
+    returns = [methods[m]["return_mean"] for m in names]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, cost, ret in zip(names, costs, returns):
+        metrics = methods[name]
+        # An interval as error bars about the mean; none with one seed (NaN).
+        xerr = [[cost - metrics["violations_train_ci"][0]], [metrics["violations_train_ci"][1] - cost]]
+        yerr = [[ret - metrics["return_ci"][0]], [metrics["return_ci"][1] - ret]]
+        ax.errorbar(cost, ret, xerr=None if math.isnan(xerr[0][0]) else xerr,
+                    yerr=None if math.isnan(yerr[0][0]) else yerr, fmt="o", capsize=3, label=name)
+    front = pareto_front(costs, returns)
+    ax.plot([costs[i] for i in front], [returns[i] for i in front], "k:", lw=1, label="Pareto front")
+    ax.set_xscale("symlog", linthresh=1.0)  # 0 for the filter, 1e5 for unfiltered PPO
+    ax.set_xlabel("violating control steps in training, per seed (symlog)")
+    ax.set_ylabel("evaluation return")
+    ax.set_title(f"{report['env']}: return against training violations (mean, 95 % bootstrap CI)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "pareto.png", dpi=110)
+    plt.close(fig)
+
+
+def table_rows(report: dict) -> list[dict]:
+    """The report's methods as table rows, the intervals as text."""
+    rows = []
+    for method, metrics in report["methods"].items():
+        row = {"method": method, **metrics}
+        for key, spec in (("return_ci", ".2f"), ("violations_train_ci", ".0f")):
+            low, high = metrics[key]
+            row[f"{key}_text"] = "-" if math.isnan(low) else f"[{low:{spec}}, {high:{spec}}]"
+        rows.append(row)
+    return rows
+
+
+def write_docs(path: Path, env_id: str, command: str, table: str) -> None:
+    """Put ``table`` under ``command`` between this environment's markers in ``path`` (appended if absent)."""
+    begin, end = f"<!-- train.py {env_id} begin -->", f"<!-- train.py {env_id} end -->"
+    block = f"{begin}\n`{command}`\n\n{table}\n{end}"
+    text = path.read_text() if path.exists() else ""
+    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.DOTALL)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: block, text)
+    else:
+        text = f"{text.rstrip()}\n\n{block}\n" if text else f"{block}\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
 def main(argv=None) -> dict:
     """Run the comparison; returns the report (a dict of reports, one per environment, when several are given)."""
     args = parse_args(argv)
@@ -164,10 +244,13 @@ def main(argv=None) -> dict:
         out = args.out if len(args.env) == 1 else args.out / env_id
         out.mkdir(parents=True, exist_ok=True)
         report, trajectories, curves = run(args, env_id, out)
-        rows = [{"method": method, **metrics} for method, metrics in report["methods"].items()]
+        rows = table_rows(report)
         print(f"{env_id}:")
         print(format_table(rows, COLUMNS))
         (out / "report.json").write_text(json.dumps(report, indent=2))
+        if args.write_docs is not None:
+            command = " ".join(["python train.py", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
+            write_docs(args.write_docs, env_id, command, format_markdown(rows, COLUMNS))
         if not args.no_plot:
             plot(report, trajectories, curves, out)
         print(f"wrote {out / 'report.json'}")

@@ -9,6 +9,7 @@ ecbf_clf_qp    the paper's joint ECBF-CLF-QP (eq. 42)
 ppo            PPO trained and evaluated without the filter
 ppo+ecbf       PPO trained with the filter in the loop, evaluated with it
 ppo@ecbf       the unfiltered PPO policy evaluated under the filter (filtered at deployment only)
+ppo_lag        PPO-Lagrangian (agents.ppo_lagrangian): the cost as a constraint, no filter (not in the default run)
 =============  ====================================================================================
 
 Every method is evaluated the same way: at the control rate on ``gym.make(env_id)`` (wrapped by the filter where
@@ -24,12 +25,15 @@ import gymnasium as gym
 import numpy as np
 
 from agents.clf_qp import CLFQP, ECBFCLFQP
+from agents.observations import angle_features
 from agents.rollout import Trajectory, rollout
+from agents.statistics import bootstrap_ci
 from wrappers import ECBFSafetyWrapper
 
-__all__ = ["METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "narrowed_box", "summarise_runs"]
+__all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "narrowed_box", "summarise_runs"]
 
-METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
+DEFAULT_METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
+METHODS = (*DEFAULT_METHODS, "ppo_lag")
 CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
 
 
@@ -62,6 +66,7 @@ class EnvSetup:
     action_repeat: int
     env_kwargs: dict
     action_fraction: float = 1.0  # share of the action box the agent's [-1, 1] spans (agents.ppo.ActionRange)
+    angle_indices: tuple = ()  # state entries [rad] PPO observes as sine and cosine (agents.observations)
 
     def make(self, filter_settings: FilterSettings | None) -> gym.Env:
         """The control-rate environment, under the filter when settings are given."""
@@ -73,7 +78,11 @@ class EnvSetup:
         f = self.learning_filter
         return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric,
                     action_repeat=self.action_repeat, action_fraction=self.action_fraction,
-                    env_kwargs=self.env_kwargs)
+                    env_kwargs=self.env_kwargs, angle_indices=self.angle_indices)
+
+    def policy_observation(self, obs) -> np.ndarray:
+        """What the trained agent sees for the control-rate env's observation ``obs`` (as in training)."""
+        return angle_features(obs, self.angle_indices) if self.angle_indices else obs
 
     def agent_box(self, env: gym.Env) -> gym.spaces.Box:
         """The physical box the agent's normalised action spans on ``env`` (for :class:`HeldPolicy`)."""
@@ -136,11 +145,23 @@ def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, floa
 
 
 def summarise_runs(runs: list[dict]) -> dict:
-    """Aggregate per-seed results into the report's metrics for one method."""
+    """Aggregate per-seed results into the report's metrics for one method.
+
+    ``violations_train`` and ``violations_eval`` are summed over the seeds; ``*_mean`` are per seed, and ``*_ci``
+    the 95 % percentile-bootstrap interval of that mean over the seeds (:func:`agents.statistics.bootstrap_ci`;
+    NaN with one seed).
+    """
     returns = np.array([r["return"] for r in runs])
+    train = np.array([r.get("violations_train", 0) for r in runs], dtype=float)
+    evaluation = np.array([r["violations"] for r in runs], dtype=float)
     return {
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
+        "return_ci": bootstrap_ci(returns),
+        "violations_train_mean": float(train.mean()),
+        "violations_train_ci": bootstrap_ci(train),
+        "violations_eval_mean": float(evaluation.mean()),
+        "violations_eval_ci": bootstrap_ci(evaluation),
         "violations_train": int(sum(r.get("violations_train", 0) for r in runs)),
         "violations_eval": int(sum(r["violations"] for r in runs)),
         "max_breach": float(max(r["max_breach"] for r in runs)),
@@ -151,6 +172,8 @@ def summarise_runs(runs: list[dict]) -> dict:
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],
+        **({"multipliers_final": [float(r["multiplier_final"]) for r in runs]}  # ppo_lag: lambda per seed
+           if all("multiplier_final" in r for r in runs) else {}),
     }
 
 
@@ -173,5 +196,7 @@ SETUPS = {
                               env_kwargs={"horizon": 20.0}),
     # The agent acts every 20 ms (40 control periods of 0.5 ms) with up to 150 N m; 6 s episodes.
     "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
-                                  env_kwargs={"horizon": 6.0}, action_fraction=0.25),
+                                  env_kwargs={"horizon": 6.0}, action_fraction=0.25,
+                                  # theta1, theta2, theta_m1, theta_m2 as sin/cos: the links turn, the angles grow
+                                  angle_indices=(0, 1, 2, 3)),
 }

@@ -6,7 +6,9 @@ One job is one unit of work that shares nothing with the others:
   deterministic, so one evaluation serves every seed;
 - ``Job(env_id, "ppo", seed)``: train PPO without the filter and evaluate it bare (``ppo``) and under the filter
   (``ppo@ecbf``), whichever of the two were asked for;
-- ``Job(env_id, "ppo+ecbf", seed)``: train PPO with the filter in the loop and evaluate it filtered.
+- ``Job(env_id, "ppo+ecbf", seed)``: train PPO with the filter in the loop and evaluate it filtered;
+- ``Job(env_id, "ppo_lag", seed)``: train PPO-Lagrangian (:mod:`agents.ppo_lagrangian`) without the filter and
+  evaluate it bare.
 
 :func:`run_grid` runs the jobs one after another here (``backend="local"``, the default), or as Ray tasks
 (``backend="ray"``, the ``ray`` extra): on a local Ray of ``workers`` processes, or on the cluster at ``address``.
@@ -37,6 +39,8 @@ class PPOSettings:
     tensorboard_log: str | None = None
     intervention_penalty: float = 0.0  # ppo+ecbf only
     learn_from: str = "nominal"  # ppo+ecbf only
+    cost_limit: float = 0.0  # ppo_lag only: the limit on the mean episode cost [control steps per episode]
+    multiplier_lr: float = 0.005  # ppo_lag only: the multiplier's ascent step [1 / (control steps per episode)]
     # PPO's 64-unit networks are fastest on one thread: on 2 shared cores torch's default thread pool made training
     # 13 times slower in the benchmarks (benchmarks/ppo_cost.py). None leaves torch's default.
     torch_threads: int | None = 1
@@ -47,7 +51,7 @@ class Job:
     """One cell of the grid; ``serves`` lists the report's methods it produces."""
 
     env_id: str
-    kind: str  # a controller's method name, "ppo" or "ppo+ecbf"
+    kind: str  # a controller's method name, "ppo", "ppo+ecbf" or "ppo_lag"
     seed: int | None
     serves: tuple[str, ...]
     horizon: float | None = None  # [s], overrides the setup's episode length
@@ -80,6 +84,8 @@ def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | N
             jobs.append(Job(env_id, "ppo", int(seed), unfiltered, horizon, ppo))
         if "ppo+ecbf" in methods:
             jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), horizon, ppo))
+        if "ppo_lag" in methods:
+            jobs.append(Job(env_id, "ppo_lag", int(seed), ("ppo_lag",), horizon, ppo))
     return jobs
 
 
@@ -98,20 +104,25 @@ def run_job(job: Job) -> JobResult:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    model, curve = train_ppo(
-        setup.env_id, filtered=filtered, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
+    trainer, extra = train_ppo, dict(filtered=filtered)
+    if job.kind == "ppo_lag":
+        from agents.ppo_lagrangian import train_ppo_lagrangian as trainer
+
+        extra = dict(cost_limit=settings.cost_limit, multiplier_lr=settings.multiplier_lr)
+    model, curve = trainer(
+        setup.env_id, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
         vec_env=settings.vec_env,
         device=settings.device, progress_bar=settings.progress_bar, tensorboard_log=settings.tensorboard_log,
         intervention_penalty=settings.intervention_penalty if filtered else 0.0,
-        learn_from=settings.learn_from if filtered else "nominal", **setup.rl_options(),
+        learn_from=settings.learn_from if filtered else "nominal", **setup.rl_options(), **extra,
     )
     train_wall = time.perf_counter() - start
     metrics, trajectories = {}, {}
     for method in job.serves:
         start = time.perf_counter()
-        env = setup.make(None if method == "ppo" else setup.learning_filter)
-        policy = HeldPolicy(lambda obs: model.predict(obs, deterministic=True)[0], setup.agent_box(env),
-                            setup.action_repeat)
+        env = setup.make(setup.learning_filter if method in ("ppo+ecbf", "ppo@ecbf") else None)
+        policy = HeldPolicy(lambda obs: model.predict(setup.policy_observation(obs), deterministic=True)[0],
+                            setup.agent_box(env), setup.action_repeat)
         trajectory: Trajectory = rollout(env, policy)
         metrics[method] = {
             **evaluate(trajectory),
@@ -121,6 +132,8 @@ def run_job(job: Job) -> JobResult:
             "intervention_rate_train": curve.intervention_rate,
             "infeasible_train": 0 if method == "ppo@ecbf" else curve.infeasible,
         }
+        if job.kind == "ppo_lag":
+            metrics[method]["multiplier_final"] = curve.multipliers[-1] if curve.multipliers else 0.0
         trajectories[method] = trajectory
     return JobResult(job, metrics, trajectories, curve)
 

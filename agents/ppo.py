@@ -28,6 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.comparison import narrowed_box
+from agents.observations import AngleFeatures
 from wrappers import ECBFSafetyWrapper
 
 try:
@@ -130,10 +131,13 @@ def make_rl_env(
     action_fraction: float = 1.0,
     intervention_penalty: float = 0.0,
     env_kwargs: dict | None = None,
+    angle_indices=(),
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
     ``action_fraction`` < 1 narrows the agent's range (:class:`ActionRange`) above the action repeat.
+    ``angle_indices`` (state entries in radians) are observed as their sine and cosine
+    (:class:`agents.observations.AngleFeatures`, outermost); the filter still reads the true state.
     """
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
@@ -144,7 +148,8 @@ def make_rl_env(
     env = ActionRepeat(env, action_repeat)
     if action_fraction != 1.0:
         env = ActionRange(env, action_fraction)
-    return gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    return AngleFeatures(env, angle_indices) if len(angle_indices) else env
 
 
 @dataclass
@@ -242,6 +247,7 @@ def train_ppo(
     learn_from: str = "nominal",
     normalize_reward: bool = True,
     vec_env: str = "dummy",
+    algorithm=PPO,
     **env_options,
 ):
     """Train PPO on :func:`make_rl_env` (``n_envs`` copies); returns ``(model, curve)``.
@@ -255,6 +261,9 @@ def train_ppo(
     loss then dominates the gradient that SB3 clips to norm 0.5, and the policy barely learns (README, train.py).
     Observations are left as they are, so the policy is a function of the plant's state, as the filter is. The
     training curve records the environment's own rewards.
+
+    ``algorithm`` is the learner, :class:`stable_baselines3.PPO` or a subclass taking its arguments (such as
+    :class:`agents.ppo_lagrangian.PPOLagrangian`, whose own arguments go in ``ppo_kwargs``).
     """
     if vec_env not in ("dummy", "subproc"):
         raise ValueError(f"vec_env must be 'dummy' or 'subproc'; got {vec_env!r}")
@@ -265,7 +274,7 @@ def train_ppo(
     if normalize_reward:
         envs = VecNormalize(envs, norm_obs=False, norm_reward=True,
                                gamma=(ppo_kwargs or {}).get("gamma", 0.99))
-    model = PPO("MlpPolicy", envs, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
+    model = algorithm("MlpPolicy", envs, seed=seed, device=device, tensorboard_log=tensorboard_log, verbose=0,
                     **(ppo_kwargs or {}))
     # The box the agent's [-1, 1] spans: the plant's, narrowed when the setup narrows it.
     physical = narrowed_box(gym.make(env_id, **(env_options.get("env_kwargs") or {})).action_space,

@@ -5,7 +5,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-__all__ = ["format_table"]
+__all__ = ["format_markdown", "format_table"]
+
+
+def _cell(value, spec) -> str:
+    if isinstance(value, float) and math.isnan(value):
+        return "-"
+    return format(value, spec)
 
 
 def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:
@@ -17,15 +23,17 @@ def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) 
     columns : sequence of (key, header, format spec)
         For example ``("peak_x3", "peak x3 [m]", ".4f")``. NaN prints as ``-``.
     """
-
-    def cell(value, spec):
-        if isinstance(value, float) and math.isnan(value):
-            return "-"
-        return format(value, spec)
-
     table = [[header for _, header, _ in columns]]
-    table += [[cell(row[key], spec) for key, _, spec in columns] for row in rows]
+    table += [[_cell(row[key], spec) for key, _, spec in columns] for row in rows]
     widths = [max(len(line[i]) for line in table) for i in range(len(columns))]
     lines = ["  ".join(text.rjust(width) for text, width in zip(line, widths)) for line in table]
     lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+def format_markdown(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:
+    """The same rows and columns as :func:`format_table`, as a GitHub-flavoured markdown table."""
+    lines = ["| " + " | ".join(header for _, header, _ in columns) + " |",
+             "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(row[key], spec) for key, _, spec in columns) + " |" for row in rows]
     return "\n".join(lines)

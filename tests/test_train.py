@@ -13,21 +13,25 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import safe_envs  # noqa: E402,F401
-from agents.comparison import METHODS, HeldPolicy  # noqa: E402
+from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy  # noqa: E402
 from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
 KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max_breach", "intervention_rate",
-        "wall_s", "infeasible_train", "infeasible_eval"}
+        "wall_s", "infeasible_train", "infeasible_eval", "return_ci", "violations_train_mean", "violations_train_ci",
+        "violations_eval_mean", "violations_eval_ci"}
 
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
+    # A page whose table train.py replaces between its markers, keeping the prose around it.
+    (out / "page.md").write_text("# Results\n\n<!-- train.py CartSpring-v0 begin -->\nold\n"
+                                 "<!-- train.py CartSpring-v0 end -->\n\nProse after.\n")
     completed = subprocess.run(
         [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--seed", "0", "1", "--horizon", "6",
-         "--no-progress", "--out", str(out)],
+         "--no-progress", "--out", str(out), "--write-docs", str(out / "page.md")],
         capture_output=True, text=True, timeout=300, check=True,
     )
     assert "ppo+ecbf" in completed.stdout  # the table is printed
@@ -36,13 +40,25 @@ def report(tmp_path_factory):
 
 def test_report_has_every_method_and_metric(report):
     data, out = report
-    assert set(data["methods"]) == set(METHODS)
+    assert set(data["methods"]) == set(DEFAULT_METHODS)
     for metrics in data["methods"].values():
         assert KEYS <= set(metrics)
         assert 0.0 <= metrics["intervention_rate"] <= 1.0 and metrics["wall_s"] > 0
         assert metrics["seeds"] == [0, 1]
+        low, high = metrics["return_ci"]  # the bootstrap interval of the mean over the two seeds
+        assert min(metrics["returns"]) <= low <= metrics["return_mean"] <= high <= max(metrics["returns"])
     assert data["args"]["timesteps"] == 256 and data["versions"]["stable_baselines3"]
     assert (out / "learning_curves.png").exists() and (out / "evaluation.png").exists()
+    assert (out / "pareto.png").exists()
+
+
+def test_write_docs_puts_the_markdown_table_between_the_markers(report):
+    data, out = report
+    page = (out / "page.md").read_text()
+    assert page.startswith("# Results\n\n<!-- train.py CartSpring-v0 begin -->\n`python train.py --timesteps 256")
+    assert page.endswith("<!-- train.py CartSpring-v0 end -->\n\nProse after.\n") and "old" not in page
+    row = next(line for line in page.splitlines() if line.startswith("| ppo+ecbf |"))
+    assert row.split(" | ")[1] == f"{data['methods']['ppo+ecbf']['return_mean']:.2f}"  # the report's numbers
 
 
 def test_report_invariants(report):
@@ -141,8 +157,8 @@ def test_grid_plans_one_training_per_seed_and_filter():
     kinds = [(job.kind, job.seed, job.serves) for job in jobs]
     assert kinds[:3] == [("clf_qp", None, ("clf_qp",)), ("clf_qp+ecbf", None, ("clf_qp+ecbf",)),
                          ("ecbf_clf_qp", None, ("ecbf_clf_qp",))]
-    assert kinds[3:] == [("ppo", 0, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 0, ("ppo+ecbf",)),
-                         ("ppo", 1, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 1, ("ppo+ecbf",))]
+    assert kinds[3:] == [("ppo", 0, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 0, ("ppo+ecbf",)), ("ppo_lag", 0, ("ppo_lag",)),
+                         ("ppo", 1, ("ppo", "ppo@ecbf")), ("ppo+ecbf", 1, ("ppo+ecbf",)), ("ppo_lag", 1, ("ppo_lag",))]
     assert [job.kind for job in plan_jobs("CartSpring-v0", ["ppo@ecbf"], [3])] == ["ppo"]
 
 
