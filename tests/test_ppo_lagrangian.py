@@ -105,3 +105,25 @@ def test_the_grid_runs_ppo_lag_as_train_py_does():
     assert metrics["intervention_rate"] == 0.0 and metrics["intervention_rate_train"] == 0.0  # no filter
     assert metrics["multiplier_final"] == result.curve.multipliers[-1] >= 0.0
     assert metrics["violations_train"] == result.curve.violations
+
+
+def test_the_multiplier_and_episode_cost_go_to_sb3s_logger(tmp_path):
+    """What TensorBoard shows (--tensorboard): the same records, here through SB3's CSV output."""
+    import csv
+
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+
+    from agents.ppo import make_rl_env
+
+    env = make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=False, action_repeat=20,
+                                           env_kwargs={"horizon": 1.0, "x3_max": -1.0}), n_envs=1, seed=0)
+    model = PPOLagrangian("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0, multiplier_lr=0.01)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(total_timesteps=96, log_interval=1)
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    logged = [float(row["lagrangian/multiplier"]) for row in rows if row.get("lagrangian/multiplier")]
+    # SB3 writes a rollout's records at the next dump, so the last update is still in memory.
+    assert logged == pytest.approx([h[1] for h in model.multiplier_history][: len(logged)]) and len(logged) >= 2
+    assert all(float(row["lagrangian/episode_cost"]) == pytest.approx(200.0) for row in rows
+               if row.get("lagrangian/episode_cost"))
