@@ -63,8 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="ppo+ecbf: store the policy's own action (default) or the filtered one in PPO's buffer")
     parser.add_argument("--cost-limit", type=float, default=0.0,
                         help="ppo_lag: limit on the mean episode cost [violating control steps per episode] (default 0)")
-    parser.add_argument("--multiplier-lr", type=float, default=0.005,
-                        help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.005)")
+    parser.add_argument("--multiplier-lr", type=float, default=0.001,
+                        help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.001)")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PATH",
                         help="also write the table as markdown into PATH, between the markers "
                              "<!-- train.py ENV begin --> and <!-- train.py ENV end --> (added at the end if absent)")

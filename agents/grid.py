@@ -40,7 +40,7 @@ class PPOSettings:
     intervention_penalty: float = 0.0  # ppo+ecbf only
     learn_from: str = "nominal"  # ppo+ecbf only
     cost_limit: float = 0.0  # ppo_lag only: the limit on the mean episode cost [control steps per episode]
-    multiplier_lr: float = 0.005  # ppo_lag only: the multiplier's ascent step [1 / (control steps per episode)]
+    multiplier_lr: float = 0.001  # ppo_lag only: the multiplier's ascent step [1 / (control steps per episode)]
     # PPO's 64-unit networks are fastest on one thread: on 2 shared cores torch's default thread pool made training
     # 13 times slower in the benchmarks (benchmarks/ppo_cost.py). None leaves torch's default.
     torch_threads: int | None = 1

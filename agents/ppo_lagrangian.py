@@ -102,10 +102,11 @@ class PPOLagrangian(PPO):
         As for :class:`stable_baselines3.PPO`.
     cost_limit : float, default 0
         The limit d on the mean episode cost [control steps outside the safe set per episode].
-    multiplier_lr : float, default 0.005
-        Step size of the dual ascent [1 / (control steps per episode)] per rollout. A random policy on
-        CartSpring-v0 spends of the order of 1000 of an episode's 4000 control steps beyond the limit, so the
-        first update raises lambda by about 5, where the cost's advantage outweighs the reward's.
+    multiplier_lr : float, default 0.001
+        Step size of the dual ascent [1 / (control steps per episode)] per rollout. An exploring policy on
+        CartSpring-v0 spends of the order of 1000 of an episode's 4000 control steps beyond the limit, so one
+        update raises lambda by about 1, to equal weights on the reward's and the cost's advantage. Chosen on seed
+        100 (not one of the comparison's seeds) from 0.001 and 0.005 (docs/rl_comparison.md).
     initial_multiplier : float, default 0
         lambda before the first update, >= 0.
     cost_critic_arch : tuple of int, default (64, 64)
@@ -120,7 +121,7 @@ class PPOLagrangian(PPO):
     The cost critic and its optimiser are saved and loaded with the policy.
     """
 
-    def __init__(self, policy, env, *, cost_limit: float = 0.0, multiplier_lr: float = 0.005,
+    def __init__(self, policy, env, *, cost_limit: float = 0.0, multiplier_lr: float = 0.001,
                  initial_multiplier: float = 0.0, cost_critic_arch=(64, 64), normalize_cost: bool = True,
                  _init_setup_model: bool = True, **ppo_kwargs):
         for name, value in (("cost_limit", cost_limit), ("initial_multiplier", initial_multiplier)):
@@ -248,7 +249,7 @@ class PPOLagrangian(PPO):
         self.logger.record("lagrangian/multiplier", self.multiplier)
 
 
-def train_ppo_lagrangian(env_id: str, *, cost_limit: float = 0.0, multiplier_lr: float = 0.005,
+def train_ppo_lagrangian(env_id: str, *, cost_limit: float = 0.0, multiplier_lr: float = 0.001,
                          ppo_kwargs: dict | None = None, **train_options):
     """Train :class:`PPOLagrangian` on :func:`agents.ppo.make_rl_env` without the filter; returns (model, curve).
 
