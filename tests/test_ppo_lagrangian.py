@@ -127,3 +127,20 @@ def test_the_multiplier_and_episode_cost_go_to_sb3s_logger(tmp_path):
     assert logged == pytest.approx([h[1] for h in model.multiplier_history][: len(logged)]) and len(logged) >= 2
     assert all(float(row["lagrangian/episode_cost"]) == pytest.approx(200.0) for row in rows
                if row.get("lagrangian/episode_cost"))
+
+
+def test_save_and_load_keep_the_multiplier_and_the_cost_critic(tmp_path):
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from agents.ppo import make_rl_env
+
+    env = make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=False, action_repeat=20,
+                                           env_kwargs={"horizon": 1.0, "x3_max": -1.0}), n_envs=1, seed=0)
+    model = PPOLagrangian("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0, multiplier_lr=0.01)
+    model.learn(total_timesteps=64)
+    model.save(tmp_path / "lag")
+    loaded = PPOLagrangian.load(tmp_path / "lag", env=env)
+    assert loaded.multiplier == model.multiplier > 0 and loaded.cost_limit == 0.0
+    states = torch.randn(5, 6)
+    torch.testing.assert_close(loaded.cost_critic(states), model.cost_critic(states))
