@@ -67,7 +67,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.001)")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PATH",
                         help="also write the table as markdown into PATH, between the markers "
-                             "<!-- train.py ENV begin --> and <!-- train.py ENV end --> (added at the end if absent)")
+                             "<!-- train.py DIR begin --> and <!-- train.py DIR end --> (DIR: the run's output folder, "
+                             "--out or --out/ENV; added at the end if absent)")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -154,7 +155,7 @@ def plot(report, trajectories, curves, out: Path) -> None:
         fig, axes = plt.subplots(1, 3 if lagrangian else 2, figsize=(16 if lagrangian else 11, 4))
         ax_return, ax_violations = axes[:2]
         for (method, seed), curve in sorted(curves.items()):
-            style = "-" if method == "ppo+ecbf" else "--"
+            style = {"ppo+ecbf": "-", "ppo_lag": ":"}.get(method, "--")
             label = f"{method} (seed {seed})"
             ax_return.plot(curve.timesteps, curve.returns, style, label=label)
             ax_violations.plot(curve.timesteps, curve.cumulative_violations, style, label=label)
@@ -199,7 +200,8 @@ def _plot_pareto(plt, report, out: Path) -> None:
         ax.errorbar(cost, ret, xerr=None if math.isnan(xerr[0][0]) else xerr,
                     yerr=None if math.isnan(yerr[0][0]) else yerr, fmt="o", capsize=3, label=name)
     front = pareto_front(costs, returns)
-    ax.plot([costs[i] for i in front], [returns[i] for i in front], "k:", lw=1, label="Pareto front")
+    ax.plot([costs[i] for i in front], [returns[i] for i in front], "k:", lw=1, marker="o", ms=12, mfc="none",
+            label="Pareto front (not dominated)")
     ax.set_xscale("symlog", linthresh=1.0)  # 0 for the filter, 1e5 for unfiltered PPO
     ax.set_xlabel("violating control steps in training, per seed (symlog)")
     ax.set_ylabel("evaluation return")
@@ -222,9 +224,9 @@ def table_rows(report: dict) -> list[dict]:
     return rows
 
 
-def write_docs(path: Path, env_id: str, command: str, table: str) -> None:
-    """Put ``table`` under ``command`` between this environment's markers in ``path`` (appended if absent)."""
-    begin, end = f"<!-- train.py {env_id} begin -->", f"<!-- train.py {env_id} end -->"
+def write_docs(path: Path, key: str, command: str, table: str) -> None:
+    """Put ``table`` under ``command`` between the markers of ``key`` (the run's folder) in ``path``, or at its end."""
+    begin, end = f"<!-- train.py {key} begin -->", f"<!-- train.py {key} end -->"
     block = f"{begin}\n`{command}`\n\n{table}\n{end}"
     text = path.read_text() if path.exists() else ""
     pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.DOTALL)
@@ -250,7 +252,7 @@ def main(argv=None) -> dict:
         (out / "report.json").write_text(json.dumps(report, indent=2))
         if args.write_docs is not None:
             command = " ".join(["python train.py", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
-            write_docs(args.write_docs, env_id, command, format_markdown(rows, COLUMNS))
+            write_docs(args.write_docs, out.as_posix(), command, format_markdown(rows, COLUMNS))
         if not args.no_plot:
             plot(report, trajectories, curves, out)
         print(f"wrote {out / 'report.json'}")

@@ -172,6 +172,7 @@ def summarise_runs(runs: list[dict]) -> dict:
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],
+        "violations_train_per_seed": train.astype(int).tolist(),
         **({"multipliers_final": [float(r["multiplier_final"]) for r in runs]}  # ppo_lag: lambda per seed
            if all("multiplier_final" in r for r in runs) else {}),
     }
