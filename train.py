@@ -33,7 +33,8 @@ from agents.statistics import pareto_front
 COLUMNS = [
     ("method", "method", "s"), ("return_mean", "return", ".2f"), ("return_std", "± std", ".2f"),
     ("return_ci_text", "return 95% CI", "s"), ("violations_train", "viol. train", "d"),
-    ("violations_train_mean", "viol. train/seed", ".0f"), ("violations_train_ci_text", "viol. train 95% CI", "s"), ("violations_eval", "viol. eval", "d"),
+    ("violations_train_mean", "viol. train/seed", ".0f"), ("violations_train_ci_text", "viol. train 95% CI", "s"),
+    ("violations_eval", "viol. eval", "d"),
     ("max_breach", "max breach", ".4f"), ("intervention_rate", "interv. eval", ".3f"),
     ("intervention_rate_train", "interv. train", ".3f"), ("infeasible_train", "infeas. train", "d"),
     ("infeasible_eval", "infeas. eval", "d"), ("wall_s", "wall [s]", ".1f"),
@@ -62,7 +63,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",
                         help="ppo+ecbf: store the policy's own action (default) or the filtered one in PPO's buffer")
     parser.add_argument("--cost-limit", type=float, default=0.0,
-                        help="ppo_lag: limit on the mean episode cost [violating control steps per episode] (default 0)")
+                        help="ppo_lag: limit on the mean episode cost [violating control steps per episode] "
+                             "(default 0)")
     parser.add_argument("--multiplier-lr", type=float, default=0.001,
                         help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.001)")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PATH",

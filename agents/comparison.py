@@ -30,7 +30,8 @@ from agents.rollout import Trajectory, rollout
 from agents.statistics import bootstrap_ci
 from wrappers import ECBFSafetyWrapper
 
-__all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate", "narrowed_box", "summarise_runs"]
+__all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate",
+           "narrowed_box", "summarise_runs"]
 
 DEFAULT_METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
 METHODS = (*DEFAULT_METHODS, "ppo_lag")

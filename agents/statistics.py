@@ -67,6 +67,9 @@ def pareto_front(costs, returns) -> list[int]:
     costs, returns = np.asarray(costs, dtype=float), np.asarray(returns, dtype=float)
     if costs.shape != returns.shape or costs.ndim != 1:
         raise ValueError(f"costs and returns must be 1-d of the same length; got {costs.shape} and {returns.shape}")
-    front = [i for i in range(costs.size)
-             if not np.any((costs <= costs[i]) & (returns >= returns[i]) & ((costs < costs[i]) | (returns > returns[i])))]
+    def dominated(i: int) -> bool:
+        no_worse = (costs <= costs[i]) & (returns >= returns[i])
+        return bool(np.any(no_worse & ((costs < costs[i]) | (returns > returns[i]))))
+
+    front = [i for i in range(costs.size) if not dominated(i)]
     return sorted(front, key=lambda i: (costs[i], -returns[i]))
