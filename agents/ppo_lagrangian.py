@@ -143,10 +143,16 @@ class PPOLagrangian(PPO):
         super()._setup_model()
         n_inputs = int(np.prod(self.observation_space.shape))
         layers, width = [], n_inputs
-        for hidden in self.cost_critic_arch:
-            layers += [th.nn.Linear(width, hidden), th.nn.Tanh()]
-            width = hidden
-        self.cost_critic = th.nn.Sequential(*layers, th.nn.Linear(width, 1)).to(self.device)
+        # The critic draws from its own random streams, so that PPO's (its initialisation, its action samples) are
+        # those of plain PPO with the same seed: with lambda held at 0 the policy learns exactly as ppo's does.
+        seed = 0 if self.seed is None else int(self.seed)
+        with th.random.fork_rng(devices=[]):
+            th.manual_seed(seed)
+            for hidden in self.cost_critic_arch:
+                layers += [th.nn.Linear(width, hidden), th.nn.Tanh()]
+                width = hidden
+            self.cost_critic = th.nn.Sequential(*layers, th.nn.Linear(width, 1)).to(self.device)
+        self._critic_batches = th.Generator().manual_seed(seed)
         self.cost_optimizer = th.optim.Adam(self.cost_critic.parameters(), lr=self.lr_schedule(1.0))
         # A second SB3 buffer only for its GAE(lambda): costs as rewards, the cost critic's values as values.
         self.cost_buffer = RolloutBuffer(self.n_steps, self.observation_space, self.action_space, device=self.device,
@@ -162,7 +168,8 @@ class PPOLagrangian(PPO):
         return super()._init_callback([_CostRecorder(), *callbacks], progress_bar)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "cost_critic", "cost_optimizer", "cost_buffer"]
+        return [*super()._excluded_save_params(), "cost_critic", "cost_optimizer", "cost_buffer",
+                "_critic_batches"]
 
     def _get_torch_save_params(self):
         state_dicts, variables = super()._get_torch_save_params()
@@ -227,7 +234,8 @@ class PPOLagrangian(PPO):
         returns = th.as_tensor(self.cost_buffer.returns.reshape(-1), dtype=th.float32, device=self.device)
         losses = []
         for _ in range(self.n_epochs):
-            for batch in th.randperm(len(returns), device=self.device).split(self.batch_size):
+            order = th.randperm(len(returns), generator=self._critic_batches).to(self.device)
+            for batch in order.split(self.batch_size):
                 loss = th.nn.functional.mse_loss(self.cost_critic(observations[batch]).squeeze(-1), returns[batch])
                 self.cost_optimizer.zero_grad()
                 loss.backward()

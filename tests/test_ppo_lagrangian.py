@@ -144,3 +144,16 @@ def test_save_and_load_keep_the_multiplier_and_the_cost_critic(tmp_path):
     assert loaded.multiplier == model.multiplier > 0 and loaded.cost_limit == 0.0
     states = torch.randn(5, 6)
     torch.testing.assert_close(loaded.cost_critic(states), model.cost_critic(states))
+
+
+def test_with_the_multiplier_held_at_zero_the_policy_learns_exactly_as_ppo():
+    """Under a limit no episode reaches lambda stays 0, the mixed advantage is A_r: the same policy as ppo's."""
+    from agents.ppo import train_ppo
+
+    options = {**TINY, "env_kwargs": {"horizon": 1.0, "x3_max": -1.0}}  # every step costs; ignored
+    ppo, ppo_curve = train_ppo("CartSpring-v0", filtered=False, **options)
+    lag, lag_curve = train_ppo_lagrangian("CartSpring-v0", cost_limit=1e9, **options)
+    assert lag_curve.multipliers == [0.0, 0.0] and lag_curve.violations == ppo_curve.violations > 0
+    for name, value in ppo.policy.state_dict().items():
+        assert np.array_equal(value.numpy(), lag.policy.state_dict()[name].numpy()), name
+    assert lag_curve.returns == ppo_curve.returns
