@@ -37,7 +37,8 @@ COLUMNS = [
     ("violations_eval", "viol. eval", "d"),
     ("max_breach", "max breach", ".4f"), ("intervention_rate", "interv. eval", ".3f"),
     ("intervention_rate_train", "interv. train", ".3f"), ("infeasible_train", "infeas. train", "d"),
-    ("infeasible_eval", "infeas. eval", "d"), ("wall_s", "wall [s]", ".1f"),
+    ("infeasible_eval", "infeas. eval", "d"), ("takeover_rate_train", "takeover train", ".3f"),
+    ("takeover_rate", "takeover eval", ".3f"), ("wall_s", "wall [s]", ".1f"),
 ]
 
 
@@ -71,6 +72,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="also write the table as markdown into PATH, between the markers "
                              "<!-- train.py DIR begin --> and <!-- train.py DIR end --> (DIR: the run's output folder, "
                              "--out or --out/ENV; added at the end if absent)")
+    parser.add_argument("--bare-ecbf", action="store_true",
+                        help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
+                             "to measure what the certificate costs in return and buys in safety")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -102,7 +106,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
         torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
     )
-    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo)
+    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf)
     results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)
     per_method = {method: [] for method in args.methods}
     trajectories, curves = {}, {}

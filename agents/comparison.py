@@ -46,10 +46,11 @@ class FilterSettings:
     barrier: object = None
     margin: object = 0.0
     metric: str = "input"
+    backup: object = "auto"  # the certificate behind the QP; None: the paper's bare ECBF
 
     def wrap(self, env: gym.Env) -> gym.Env:
         return ECBFSafetyWrapper(env, poles=self.poles, barrier=self.barrier, margin=self.margin,
-                                 metric=self.metric, on_corollary2_failure="ignore")
+                                 metric=self.metric, on_corollary2_failure="ignore", backup=self.backup)
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,7 @@ class EnvSetup:
     def rl_options(self) -> dict:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
         f = self.learning_filter
-        return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric,
+        return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric, backup=f.backup,
                     action_repeat=self.action_repeat, action_fraction=self.action_fraction,
                     env_kwargs=self.env_kwargs, angle_indices=self.angle_indices)
 
@@ -128,6 +129,7 @@ def evaluate(trajectory: Trajectory) -> dict:
         "max_breach": float(max(0.0, -float(np.min(trajectory.barriers)))),
         "intervention_rate": float(np.mean(trajectory.intervened)),
         "infeasible": int(np.count_nonzero(~trajectory.feasible)),  # steps the filter (or the QP) could not meet
+        "takeover_rate": float(np.mean(trajectory.backup)) if trajectory.backup is not None else 0.0,
     }
 
 
@@ -138,7 +140,7 @@ def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, floa
     env = setup.make(settings if method == "clf_qp+ecbf" else None)
     if method == "ecbf_clf_qp":
         controller = ECBFCLFQP(env, poles=settings.poles, barrier=settings.barrier, margin=settings.margin,
-                               on_corollary2_failure="ignore")
+                               on_corollary2_failure="ignore", backup=settings.backup)
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller)
@@ -170,6 +172,8 @@ def summarise_runs(runs: list[dict]) -> dict:
         "intervention_rate_train": float(np.mean([r.get("intervention_rate_train", 0.0) for r in runs])),
         "infeasible_eval": int(sum(r["infeasible"] for r in runs)),
         "infeasible_train": int(sum(r.get("infeasible_train", 0) for r in runs)),
+        "takeover_rate": float(np.mean([r.get("takeover_rate", 0.0) for r in runs])),
+        "takeover_rate_train": float(np.mean([r.get("takeover_rate_train", 0.0) for r in runs])),
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],

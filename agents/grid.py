@@ -56,11 +56,16 @@ class Job:
     serves: tuple[str, ...]
     horizon: float | None = None  # [s], overrides the setup's episode length
     ppo: PPOSettings = field(default_factory=PPOSettings)
+    bare_ecbf: bool = False  # the filters without their certificate (backup=None): the paper's bare ECBF
 
     def setup(self) -> EnvSetup:
         setup = SETUPS[self.env_id]
         if self.horizon is not None:
             setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
+        if self.bare_ecbf:
+            setup = dataclasses.replace(
+                setup, controller_filter=dataclasses.replace(setup.controller_filter, backup=None),
+                learning_filter=dataclasses.replace(setup.learning_filter, backup=None))
         return setup
 
 
@@ -74,18 +79,19 @@ class JobResult:
     curve: object = None  # agents.ppo.TrainingCurve
 
 
-def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None) -> list[Job]:
+def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None,
+              bare_ecbf: bool = False) -> list[Job]:
     """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
     ppo = ppo or PPOSettings()
-    jobs = [Job(env_id, method, None, (method,), horizon, ppo) for method in methods if method in CONTROLLERS]
+    jobs = [Job(env_id, method, None, (method,), horizon, ppo, bare_ecbf) for method in methods if method in CONTROLLERS]
     unfiltered = tuple(m for m in ("ppo", "ppo@ecbf") if m in methods)
     for seed in seeds:
         if unfiltered:
-            jobs.append(Job(env_id, "ppo", int(seed), unfiltered, horizon, ppo))
+            jobs.append(Job(env_id, "ppo", int(seed), unfiltered, horizon, ppo, bare_ecbf))
         if "ppo+ecbf" in methods:
-            jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), horizon, ppo))
+            jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), horizon, ppo, bare_ecbf))
         if "ppo_lag" in methods:
-            jobs.append(Job(env_id, "ppo_lag", int(seed), ("ppo_lag",), horizon, ppo))
+            jobs.append(Job(env_id, "ppo_lag", int(seed), ("ppo_lag",), horizon, ppo, bare_ecbf))
     return jobs
 
 
@@ -131,6 +137,7 @@ def run_job(job: Job) -> JobResult:
             "violations_train": 0 if method == "ppo@ecbf" else curve.violations,
             "intervention_rate_train": curve.intervention_rate,
             "infeasible_train": 0 if method == "ppo@ecbf" else curve.infeasible,
+            "takeover_rate_train": 0.0 if method == "ppo@ecbf" else curve.takeover_rate,
         }
         if job.kind == "ppo_lag":
             metrics[method]["multiplier_final"] = curve.multipliers[-1] if curve.multipliers else 0.0

@@ -47,7 +47,8 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     The reward is the sum over the held steps; ``info["cost"]`` is the number of held steps that ended outside the
     safe set, ``info["control_steps"]`` the number of steps taken, ``info["interventions"]`` how many of them the
-    safety filter changed (0 without a filter), ``info["infeasible"]`` how many it reported infeasible, and
+    safety filter changed (0 without a filter), ``info["infeasible"]`` how many it reported infeasible,
+    ``info["takeovers"]`` how many the certificate's backup acted in, and
     ``info["applied_action"]`` the mean action the plant received. ``info["barrier"]`` is the smallest barrier value
     seen, and ``info["safety_filter"]`` the last step's report, when there is one.
     """
@@ -60,7 +61,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.repeat = int(repeat)
 
     def step(self, action):
-        total_reward, cost, interventions, infeasible, lowest_barrier = 0.0, 0.0, 0, 0, np.inf
+        total_reward, cost, interventions, infeasible, takeovers, lowest_barrier = 0.0, 0.0, 0, 0, 0, np.inf
         box = self.env.action_space
         applied = np.zeros(box.shape)
         for steps in range(1, self.repeat + 1):
@@ -71,11 +72,13 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             report = info.get("safety_filter")
             interventions += int(bool(report and report["intervened"]))
             infeasible += int(bool(report and not report["feasible"]))
+            takeovers += int(bool(report and report.get("backup", False)))
             applied += report["u_safe"] if report else np.clip(action, box.low, box.high)
             if terminated or truncated:
                 break
         info = dict(info)
         info.update(cost=cost, control_steps=steps, interventions=interventions, infeasible=infeasible,
+                    takeovers=takeovers,
                     barrier=lowest_barrier,
                     applied_action=applied / steps)
         return obs, total_reward, terminated, truncated, info
@@ -132,17 +135,19 @@ def make_rl_env(
     intervention_penalty: float = 0.0,
     env_kwargs: dict | None = None,
     angle_indices=(),
+    backup="auto",
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
     ``action_fraction`` < 1 narrows the agent's range (:class:`ActionRange`) above the action repeat.
     ``angle_indices`` (state entries in radians) are observed as their sine and cosine
-    (:class:`agents.observations.AngleFeatures`, outermost); the filter still reads the true state.
+    (:class:`agents.observations.AngleFeatures`, outermost); the filter still reads the true state. ``backup`` is
+    the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF).
     """
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
         env = ECBFSafetyWrapper(env, poles=poles, barrier=barrier, margin=margin, metric=metric,
-                                on_corollary2_failure="ignore")
+                                on_corollary2_failure="ignore", backup=backup)
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
     env = ActionRepeat(env, action_repeat)
@@ -163,6 +168,12 @@ class TrainingCurve:
     control_steps: int = 0
     interventions: int = 0
     infeasible: int = 0  # control steps the filter reported infeasible (it applied the least-violating action)
+    takeovers: int = 0  # control steps in which the certificate's backup action replaced the QP's answer
+
+    @property
+    def takeover_rate(self) -> float:
+        """Share of control steps in which the backup acted."""
+        return self.takeovers / self.control_steps if self.control_steps else 0.0
 
     @property
     def intervention_rate(self) -> float:
@@ -203,6 +214,7 @@ class SafetyStatsCallback(BaseCallback):
             self.curve.control_steps += int(info.get("control_steps", 1))
             self.curve.interventions += int(info.get("interventions", 0))
             self.curve.infeasible += int(info.get("infeasible", 0))
+            self.curve.takeovers += int(info.get("takeovers", 0))
             if dones[i]:
                 self.curve.timesteps.append(int(self.num_timesteps))
                 self.curve.returns.append(float(self._episode_returns[i]))
@@ -231,6 +243,7 @@ class SafetyStatsCallback(BaseCallback):
         self.logger.record("safety/violations", self.curve.violations)
         self.logger.record("safety/intervention_rate", self.curve.intervention_rate)
         self.logger.record("safety/infeasible_steps", self.curve.infeasible)
+        self.logger.record("safety/takeover_rate", self.curve.takeover_rate)
 
 
 def train_ppo(

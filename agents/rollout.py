@@ -30,6 +30,9 @@ class Trajectory:
     intervened, feasible : ndarray of bool, shape (T,)
         From ``info["safety_filter"]``; without a filter, ``intervened`` is all False and ``feasible`` comes from
         the policy's own QP (``policy.last_result``, the QP controllers) or is all True.
+    backup : ndarray of bool, shape (T,)
+        Steps in which a backup certificate's backup action was applied (the filter's report, or a certifying
+        controller's ``last_decision``); all False without one.
     """
 
     times: np.ndarray
@@ -41,6 +44,7 @@ class Trajectory:
     barriers: np.ndarray
     intervened: np.ndarray
     feasible: np.ndarray
+    backup: np.ndarray | None = None
 
     @property
     def episode_return(self) -> float:
@@ -70,7 +74,7 @@ def rollout(
     obs, info = env.reset(seed=seed, options=options)
     base = env.unwrapped
     states, times = [np.array(base.state, dtype=float)], [0.0]
-    actions, nominal, rewards, costs, barriers, intervened, feasible = [], [], [], [], [], [], []
+    actions, nominal, rewards, costs, barriers, intervened, feasible, backup = [], [], [], [], [], [], [], []
     step = 0
     while max_steps is None or step < max_steps:
         action = np.asarray(policy(obs), dtype=float)
@@ -81,6 +85,8 @@ def rollout(
         actions.append(report["u_safe"] if report else np.clip(np.atleast_1d(action), env.action_space.low,
                                                                 env.action_space.high))
         intervened.append(bool(report["intervened"]) if report else False)
+        decision = getattr(policy, "last_decision", None)  # a certifying controller reports on its own certificate
+        backup.append(bool(report.get("backup", False)) if report else bool(decision is not None and decision.backup))
         if report:
             feasible.append(bool(report["feasible"]))
         else:
@@ -104,4 +110,5 @@ def rollout(
         barriers=np.array(barriers, dtype=float),
         intervened=np.array(intervened),
         feasible=np.array(feasible),
+        backup=np.array(backup, dtype=bool),
     )
