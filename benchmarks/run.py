@@ -282,6 +282,22 @@ def portability_tables(portability: dict) -> list[str]:
     return [placement, imports, unpickle]
 
 
+def write_certificate_docs(page: Path, command: str, results: dict) -> None:
+    """Replace the block between ``<!-- certificate-cost:begin -->`` and its end marker of ``page`` with the
+    certificate section's tables."""
+    begin, end = "<!-- certificate-cost:begin -->", "<!-- certificate-cost:end -->"
+    machine = results["machine"]
+    lines = [begin, f"Written by `{command}` ({results['wall_s'] / 60:.0f} min; {machine['nproc']} cores, load "
+                    f"average {machine.get('load_average_end', ['?'])[0]:.1f} at the end).", ""]
+    for table in certificate_tables(results["certificate"]):
+        title, _, body = table.partition("\n")
+        lines += [f"{title}:", "", "```", body, "```", ""]
+    text = page.read_text() if page.exists() else f"{begin}\n{end}\n"
+    head, _, rest = text.partition(begin)
+    _, _, tail = rest.partition(end)
+    page.write_text(head + "\n".join(lines + [end]) + tail)
+
+
 def _finite_or_null(value):
     """``value`` with every NaN or infinity replaced by None, so that the file is strict JSON."""
     if isinstance(value, dict):
@@ -298,10 +314,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--quick", action="store_true", help="a short version of every section")
     parser.add_argument("--out", type=Path, default=None, help="write DIR/benchmarks.json")
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="sections to run")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="write the certificate section's tables between PAGE's certificate-cost markers")
     args = parser.parse_args(argv)
     results = run(QUICK if args.quick else FULL, args.sections)
     results["command"] = " ".join(["python -m benchmarks", *(argv if argv is not None else sys.argv[1:])])
     print(tables(results))
+    if args.write_docs is not None and "certificate" in results:
+        write_certificate_docs(args.write_docs, results["command"], results)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / "benchmarks.json"

@@ -302,3 +302,30 @@ def test_arm_limit_outside_its_reach():
         gym.make("ElasticTwoLink-v0", p2y_min=float("inf"))
     with pytest.warns(UserWarning, match="every pose is safe"):
         gym.make("ElasticTwoLink-v0", p2y_min=-2.5)
+
+
+class _BackupNanFarOut(CartSpringBackup):
+    """The cart's LQR backup, but nan where |x1| > 2 m (finite at the construction probes near rest)."""
+
+    def __init__(self, env):
+        super().__init__(env.plant, env.dt, env.max_force)
+
+    def law(self):
+        x1 = self.plant.state_symbols[0]
+        # 0 where |x1| <= 2, nan beyond it in compiled code (the two roots differ only in 4 against 4.0: sympy
+        # keeps them apart)
+        return super().law() + sympy.Matrix([sympy.sqrt(4 - x1**2) - sympy.sqrt(sympy.Float(4.0) - x1**2)])
+
+
+def test_a_backup_that_turns_nan_at_run_time_is_flagged_and_never_reaches_the_plant():
+    env = gym.make("CartSpring-v0")
+    safe = ECBFSafetyWrapper(env, poles=CART_POLES, backup=_BackupNanFarOut(env.unwrapped))
+    with pytest.warns(BackupWarning, match="no certified backup trajectory"):  # the law is nan along every rollout
+        safe.reset(options={"state": np.array([2.5, 2.5, 2.5, 1.0, 1.0, 1.0])})
+    certificate = safe.backup_certificate
+    certificate._anchor = np.array([2.5])  # a plan stands behind the state, but its law is nan here
+    with pytest.warns(BackupWarning, match="not finite"):
+        _, _, _, _, info = safe.step(np.array([5.0]))
+    report = info["safety_filter"]
+    assert report["backup_invalid"] and not report["backup"] and not report["certified"]
+    assert np.isfinite(report["u_safe"]).all() and np.isfinite(safe.unwrapped.state).all()
