@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
-__all__ = ["format_markdown", "format_table"]
+__all__ = ["format_markdown", "format_table", "write_block"]
 
 
 def _cell(value, spec) -> str:
@@ -37,3 +38,16 @@ def format_markdown(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]
              "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(_cell(row[key], spec) for key, _, spec in columns) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def write_block(page: Path, name: str, lines: Sequence[str]) -> None:
+    """Put ``lines`` between ``<!-- name:begin -->`` and ``<!-- name:end -->`` in the markdown ``page``, replacing
+    what was there (the markers are appended to a page that lacks them; a missing page is created)."""
+    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
+    page = Path(page)
+    text = page.read_text() if page.exists() else ""
+    if begin not in text:
+        text += f"\n{begin}\n{end}\n"
+    head, _, rest = text.partition(begin)
+    _, _, tail = rest.partition(end)
+    page.write_text(head + "\n".join([begin, *lines, end]) + tail)

@@ -26,7 +26,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.report import format_table  # noqa: E402
+from agents.report import format_table, write_block  # noqa: E402
 
 __all__ = ["FULL", "QUICK", "SECTIONS", "Sizes", "main", "run"]
 
@@ -283,19 +283,14 @@ def portability_tables(portability: dict) -> list[str]:
 
 
 def write_certificate_docs(page: Path, command: str, results: dict) -> None:
-    """Replace the block between ``<!-- certificate-cost:begin -->`` and its end marker of ``page`` with the
-    certificate section's tables."""
-    begin, end = "<!-- certificate-cost:begin -->", "<!-- certificate-cost:end -->"
+    """The certificate section's tables between the ``certificate-cost`` markers of ``page``."""
     machine = results["machine"]
-    lines = [begin, f"Written by `{command}` ({results['wall_s'] / 60:.0f} min; {machine['nproc']} cores, load "
-                    f"average {machine.get('load_average_end', ['?'])[0]:.1f} at the end).", ""]
+    lines = [f"Written by `{command}` ({results['wall_s'] / 60:.0f} min; {machine['nproc']} cores, load average "
+             f"{(machine.get('load_average_end') or [float('nan')])[0]:.1f} at the end).", ""]
     for table in certificate_tables(results["certificate"]):
         title, _, body = table.partition("\n")
         lines += [f"{title}:", "", "```", body, "```", ""]
-    text = page.read_text() if page.exists() else f"{begin}\n{end}\n"
-    head, _, rest = text.partition(begin)
-    _, _, tail = rest.partition(end)
-    page.write_text(head + "\n".join(lines + [end]) + tail)
+    write_block(page, "certificate-cost", lines)
 
 
 def _finite_or_null(value):

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.report import format_table
+from agents.report import format_table, write_block
 from wrappers import ECBFSafetyWrapper
 
 COLUMNS = [("env", "environment", "s"), ("speed", "speeds within", ".2f"), ("inside", "states inside", "d"),
@@ -61,13 +61,9 @@ def run(env_ids, n_samples: int, speeds: dict, seed: int = 0) -> list[dict]:
 
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
-    begin, end = "<!-- certified-share:begin -->", "<!-- certified-share:end -->"
-    block = "\n".join([begin, f"Written by `{command}` ({wall_s:.0f} s on 2 cores).", "", "```",
-                       format_table(rows, COLUMNS), "```", end])
-    text = path.read_text() if path.exists() else f"{begin}\n{end}\n"
-    head, _, rest = text.partition(begin)
-    _, _, tail = rest.partition(end)
-    path.write_text(head + block + tail)
+    """The table between the ``certified-share`` markers of the page ``path``."""
+    write_block(path, "certified-share", [f"Written by `{command}` ({wall_s:.0f} s on 2 cores).", "", "```",
+                                          format_table(rows, COLUMNS), "```"])
 
 
 def main(argv=None) -> list[dict]:

@@ -29,7 +29,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.adversaries import battery, worst_sequence
-from agents.report import format_table
+from agents.report import format_table, write_block
 from safe_envs.plant import zoh_matrices
 from wrappers import ECBFSafetyWrapper
 
@@ -168,10 +168,8 @@ SUMMARY_COLUMNS = [
 
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
-    """Replace the block between the battery markers of ``path`` with the tables of this run."""
-    begin, end = "<!-- battery:begin -->", "<!-- battery:end -->"
-    block = "\n".join([
-        begin,
+    """The battery's tables between the ``battery`` markers of the page ``path``."""
+    write_block(path, "battery", [
         f"Written by `{command}` ({wall_s / 60:.0f} min on 2 cores).",
         "",
         "```", format_table(summary(rows), SUMMARY_COLUMNS), "```",
@@ -181,12 +179,7 @@ def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
         "```", format_table(rows, COLUMNS), "```",
         "",
         "</details>",
-        end,
     ])
-    text = path.read_text() if path.exists() else f"{begin}\n{end}\n"
-    head, _, rest = text.partition(begin)
-    _, _, tail = rest.partition(end)
-    path.write_text(head + block + tail)
 
 
 def main(argv=None) -> list[dict]:
