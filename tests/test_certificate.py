@@ -212,6 +212,9 @@ def test_the_certified_ecbf_clf_qp_keeps_fig3():
 
 
 def test_certified_is_false_outside_the_safe_set_and_reset_warns():
+    arm, _ = certificate_of("ElasticTwoLink-v0")
+    assert arm.certified(arm.unwrapped.initial_state)  # the default starts are certified
+    assert not arm.certified(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))  # hanging down: below -1 m
     safe, _ = certificate_of("CartSpring-v0")
     assert safe.certified(np.zeros(6))
     outside = np.array([3.2, 3.2, 3.2, 0.0, 0.0, 0.0])
