@@ -89,13 +89,17 @@ def certificate_cost(n_steps=(4000, 2000), batch_envs: int = 256, batch_steps: i
             for action in actions:
                 vector_bare.step(action)
             unfiltered = (time.thread_time() - start) / batch_steps / batch_envs
+            # The single wrapper over the same stretch of episode as the batch: the first batch_steps + 1 steps from
+            # the start, the first one (as the batch's warm-up) not counted.
             policy = HeldRandomPolicy(certified.action_space, 1, seed=0)
-            single, _ = _step_times(certified, lambda obs: 0.1 * policy(obs), 500)
+            single, _ = _step_times(certified, lambda obs: 0.1 * policy(obs), batch_steps + 1)
+            single = single[1:]
             plain = gym.make(env_id, horizon=1e6)
             plain.reset(seed=0)
-            plain_times = np.empty(500)
+            plain_times = np.empty(batch_steps)
             policy.reset()
-            for k in range(500):
+            policy(None)
+            for k in range(batch_steps):
                 action = 0.1 * policy(None)
                 start = time.thread_time()
                 plain.step(action)
