@@ -58,8 +58,8 @@ class EnvSetup:
     """One environment's settings for the whole comparison.
 
     ``controller_filter`` serves the paper's controllers (the wrapper around the CLF-QP and the ECBF-CLF-QP's
-    rows); ``learning_filter`` serves PPO. They differ where the filtered policy decides which poles work (README,
-    "What we noticed").
+    rows); ``learning_filter`` serves PPO. They differ where the filtered policy decides which poles work
+    (docs/reliability.md, "What we noticed").
     """
 
     env_id: str
@@ -184,7 +184,7 @@ def summarise_runs(runs: list[dict]) -> dict:
 
 
 CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
-# The elastic arm (README, "What we noticed"): around the CLF-QP the paper's poles with the output metric and the
+# The elastic arm (docs/reliability.md, "What we noticed"): around the CLF-QP the paper's poles with the output metric and the
 # 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster and two
 # motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m, see
 # agents.ppo.ActionRange), the filter keeps the whole 600 N m.

@@ -91,7 +91,7 @@ class ActionRange(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     filter below keeps the whole box for its corrections. On ElasticTwoLink-v0 a random policy holding torques of
     up to 600 N m for 20 ms puts the arm where no bounded torque can keep the end effector above the limit; a
     quarter of the range (150 N m, above the ECBF-CLF-QP's peak) keeps exploration inside what the filter can
-    catch (README, "train.py on ElasticTwoLink-v0").
+    catch (docs/guide.md, "train.py").
     """
 
     def __init__(self, env: gym.Env, fraction: float):
@@ -273,7 +273,7 @@ def train_ppo(
     ``normalize_reward`` (default) divides the rewards PPO learns from by a running estimate of the discounted
     return's standard deviation (SB3's ``VecNormalize(norm_obs=False)``). Exploring PPO on the undamped cart chain
     pushes the carts metres away, with episode returns down to -1e4 against -33 for the CLF-QP; unscaled, the value
-    loss then dominates the gradient that SB3 clips to norm 0.5, and the policy barely learns (README, train.py).
+    loss then dominates the gradient that SB3 clips to norm 0.5, and the policy barely learns (docs/guide.md, train.py).
     Observations are left as they are, so the policy is a function of the plant's state, as the filter is. The
     training curve records the environment's own rewards.
 

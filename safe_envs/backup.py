@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 import sympy
 
+from safe_envs.elastic_two_link import arm_terms
 from safe_envs.plant import ControlAffinePlant, zoh_matrices
 
 __all__ = ["BackupController", "CartSpringBackup", "ElasticTwoLinkBackup", "UnsupportedBarrierError",
@@ -404,7 +405,12 @@ class ElasticTwoLinkBackup(BackupController):
                 f"stiffness_gain {stiffness_gain} is too low for this arm: k K_p / (k + K_p) must exceed the gravity "
                 f"gradient bound {self.gravity_gradient_bound:.4g} N m/rad for the backup's potential to be convex")
         # d_min: D depends on cos(theta2) only; its least eigenvalue over a fine grid, less 1 % for the grid.
-        d_min = min(float(np.linalg.eigvalsh(_inertia_matrix(p, c))[0]) for c in np.linspace(-1.0, 1.0, 2001))
+        q1, q2 = sympy.symbols("_q1 _q2", real=True)
+        (d11, d12, d22), gravity, _ = arm_terms(p, q1, q2)
+        inertia_at = sympy.lambdify(q2, [[d11, d12], [d12, d22]], "numpy")
+        self._gravity_at = sympy.lambdify((q1, q2), list(gravity), "math")
+        d_min = min(float(np.linalg.eigvalsh(np.array(inertia_at(t), dtype=float))[0])
+                    for t in np.arccos(np.linspace(-1.0, 1.0, 2001)))
         self.inertia_floor = 0.99 * d_min
         self.anchor_symbols = tuple(sympy.symbols("q_hold1 q_hold2", real=True))
         s = math.sqrt(2.0)
@@ -416,26 +422,19 @@ class ElasticTwoLinkBackup(BackupController):
 
     # The arm's terms, symbolic in the state and anchor symbols.
     def _gravity(self, th1, th2):
-        p = self.params
-        return sympy.Matrix([
-            (p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1) * p.gravity * sympy.sin(th1)
-            + p.link_mass_2 * p.com_2 * p.gravity * sympy.sin(th1 + th2),
-            p.link_mass_2 * p.com_2 * p.gravity * sympy.sin(th1 + th2),
-        ])
+        return arm_terms(self.params, th1, th2)[1]
 
     def _height(self, th1, th2):
-        p = self.params
-        return -p.link_length_1 * sympy.cos(th1) - p.link_length_2 * sympy.cos(th1 + th2)
+        return arm_terms(self.params, th1, th2)[2]
+
+    def _inertia(self, th2) -> sympy.Matrix:
+        (d11, d12, d22), _, _ = arm_terms(self.params, 0, th2)
+        return sympy.Matrix([[d11, d12], [d12, d22]])
 
     def rest_motor_angles(self, theta) -> np.ndarray:
         """theta_m* = theta + G(theta) / k [rad]: the motor angles that hold the links at rest at ``theta``."""
-        th1, th2 = (float(t) for t in theta)
-        p = self.params
-        gravity = np.array([
-            (p.link_mass_1 * p.com_1 + p.link_mass_2 * p.link_length_1) * p.gravity * math.sin(th1)
-            + p.link_mass_2 * p.com_2 * p.gravity * math.sin(th1 + th2),
-            p.link_mass_2 * p.com_2 * p.gravity * math.sin(th1 + th2)])
-        return np.array([th1, th2]) + gravity / p.stiffness
+        theta = np.asarray(theta, dtype=float)
+        return theta + np.array(self._gravity_at(*theta), dtype=float) / self.params.stiffness
 
     def _motor_rest(self):
         q = sympy.Matrix(self.anchor_symbols)
@@ -464,7 +463,7 @@ class ElasticTwoLinkBackup(BackupController):
         speeds, motor_speeds = sympy.Matrix(x[4:6]), sympy.Matrix(x[6:8])
         k, jm = self.params.stiffness, self.params.motor_inertia
         w, wm = self.link_bandwidth, self.motor_bandwidth
-        inertia = sympy.Matrix(_inertia_matrix(self.params, sympy.cos(x[1]), symbolic=True))
+        inertia = self._inertia(x[1])
         link_torque = (inertia * (-w**2 * (theta - sympy.Matrix(self.anchor_symbols)) - 2 * w * speeds)
                        + self._gravity(x[0], x[1]))
         reference = theta + link_torque / k
@@ -485,7 +484,7 @@ class ElasticTwoLinkBackup(BackupController):
     def lyapunov(self) -> sympy.Expr:
         x = self.plant.state_symbols
         speeds, motor_speeds = sympy.Matrix(x[4:6]), sympy.Matrix(x[6:8])
-        inertia = sympy.Matrix(_inertia_matrix(self.params, sympy.cos(x[1]), symbolic=True))
+        inertia = self._inertia(x[1])
         kinetic = (speeds.T * inertia * speeds)[0, 0] / 2 + self.params.motor_inertia / 2 * (
             motor_speeds.T * motor_speeds)[0, 0]
         rest = self._potential(self.anchor_symbols, list(self._motor_rest()))
@@ -526,16 +525,6 @@ class ElasticTwoLinkBackup(BackupController):
         length = sympy.Min(sympy.Max(0, self.preferred_clearance - clearance) / norm_squared,
                            self.max_anchor_shift / sympy.sqrt(norm_squared))
         return sympy.Matrix([th1, th2]) + length * gradient
-
-
-def _inertia_matrix(p, cos2, symbolic: bool = False):
-    """D(theta) of the arm at cos(theta2) = ``cos2`` (numeric array, or nested lists of sympy expressions)."""
-    d11 = p.link_mass_1 * p.com_1**2 + p.inertia_1 + p.link_mass_2 * (
-        p.link_length_1**2 + p.com_2**2 + 2 * p.link_length_1 * p.com_2 * cos2) + p.inertia_2
-    d12 = p.link_mass_2 * (p.com_2**2 + p.link_length_1 * p.com_2 * cos2) + p.inertia_2
-    d22 = p.link_mass_2 * p.com_2**2 + p.inertia_2
-    rows = [[d11, d12], [d12, d22]]
-    return rows if symbolic else np.array(rows, dtype=float)
 
 
 def _as_matrix(array: np.ndarray) -> sympy.Matrix:

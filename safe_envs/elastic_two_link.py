@@ -10,12 +10,11 @@ import sympy
 from gymnasium import spaces
 
 from safe_envs import rendering
-from safe_envs.backup import ElasticTwoLinkBackup
 from safe_envs.base import PlantEnv, SampledModel
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import clipped_symmetric, validated_vector
 
-__all__ = ["ElasticTwoLinkEnv", "ElasticTwoLinkParams", "elastic_two_link_plant"]
+__all__ = ["ElasticTwoLinkEnv", "ElasticTwoLinkParams", "arm_terms", "elastic_two_link_plant"]
 
 
 @dataclass(frozen=True)
@@ -109,6 +108,28 @@ class ElasticTwoLinkParams:
         return self.link_mass_2 * self.link_length_2**2 / 12 if self.link_inertia_2 is None else self.link_inertia_2
 
 
+def arm_terms(params: ElasticTwoLinkParams, th1, th2):
+    """The arm's pose-dependent terms at link angles (th1, th2) (sympy expressions or symbols), with the parameters
+    as exact rationals: the entries (d11, d12, d22) of the inertia matrix D(theta) [kg m^2], the gravity torque
+    G(theta) [N m] (a (2, 1) matrix) and the end-effector height p2y [m]. The one place these are written: the plant
+    and its backup (:class:`safe_envs.backup.ElasticTwoLinkBackup`) both take them from here."""
+    p = params
+    num = sympy.nsimplify
+    l1, l2, m1, m2 = num(p.link_length_1), num(p.link_length_2), num(p.link_mass_1), num(p.link_mass_2)
+    c1, c2, i1, i2 = num(p.com_1), num(p.com_2), num(p.inertia_1), num(p.inertia_2)
+    g0 = num(p.gravity)
+    cos2 = sympy.cos(th2)
+    d11 = m1 * c1**2 + i1 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * cos2) + i2
+    d12 = m2 * (c2**2 + l1 * c2 * cos2) + i2
+    d22 = m2 * c2**2 + i2
+    gravity = sympy.Matrix([
+        (m1 * c1 + m2 * l1) * g0 * sympy.sin(th1) + m2 * c2 * g0 * sympy.sin(th1 + th2),
+        m2 * c2 * g0 * sympy.sin(th1 + th2),
+    ])
+    p2y = -l1 * sympy.cos(th1) - l2 * sympy.cos(th1 + th2)
+    return (d11, d12, d22), gravity, p2y
+
+
 def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
     """The symbolic model of eqs. (47)-(48): D(th) th'' + C(th, th') th' + G(th) = -k (th - th_m) - xi th',
     J_m th_m'' = k (th - th_m) + tau.
@@ -126,16 +147,9 @@ def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
     c1, c2, i1, i2 = num(p.com_1), num(p.com_2), num(p.inertia_1), num(p.inertia_2)
     jm, k, xi, g0 = num(p.motor_inertia), num(p.stiffness), num(p.damping), num(p.gravity)
 
-    cos2, sin2 = sympy.cos(th2), sympy.sin(th2)
-    d11 = m1 * c1**2 + i1 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * cos2) + i2
-    d12 = m2 * (c2**2 + l1 * c2 * cos2) + i2
-    d22 = m2 * c2**2 + i2
-    h = -m2 * l1 * c2 * sin2
+    (d11, d12, d22), gravity, p2y = arm_terms(p, th1, th2)
+    h = -m2 * l1 * c2 * sympy.sin(th2)
     coriolis = sympy.Matrix([[h * w2, h * (w1 + w2)], [-h * w1, 0]])
-    gravity = sympy.Matrix([
-        (m1 * c1 + m2 * l1) * g0 * sympy.sin(th1) + m2 * c2 * g0 * sympy.sin(th1 + th2),
-        m2 * c2 * g0 * sympy.sin(th1 + th2),
-    ])
     theta, theta_m = sympy.Matrix([th1, th2]), sympy.Matrix([tm1, tm2])
     dtheta, dtheta_m = sympy.Matrix([w1, w2]), sympy.Matrix([wm1, wm2])
     joint_torque = -k * (theta - theta_m) - xi * dtheta  # eq. (48)
@@ -147,7 +161,6 @@ def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
     drift = sympy.Matrix([dtheta, dtheta_m, link_acceleration, motor_acceleration])
     input_matrix = sympy.zeros(8, 2)
     input_matrix[6, 0] = input_matrix[7, 1] = 1 / jm
-    p2y = -l1 * sympy.cos(th1) - l2 * sympy.cos(th1 + th2)
     target = [num(t) if abs(t - np.pi) > 1e-15 else sympy.pi for t in p.theta_target]
     return ControlAffinePlant(
         "ElasticTwoLink",
@@ -303,10 +316,12 @@ class ElasticTwoLinkEnv(PlantEnv):
         return SampledModel("rk4", self.dt, self.substeps)
 
     @property
-    def backup(self) -> ElasticTwoLinkBackup:
+    def backup(self):
         """The backup a certificate falls back on: brake the links and hold a pose, PD on the motors with gravity
         compensation through the springs (:class:`safe_envs.backup.ElasticTwoLinkBackup`, built on first use)."""
         if self._backup is None:
+            from safe_envs.backup import ElasticTwoLinkBackup  # backup.py builds on this module's arm_terms
+
             self._backup = ElasticTwoLinkBackup(self.plant, self.params, self.max_torque)
         return self._backup
 

@@ -9,7 +9,7 @@ input in between, so the state can cross the limit between two instants. Policie
 
 - CartSpring-v0: full push toward the limit (u = +max_force) at every step; the plant is stepped exactly.
 - ElasticTwoLink-v0: the CLF-QP swinging the arm through the bottom, under the wrapper with ``metric="output"`` (the
-  README's recipe); RK4 substeps keep the integration step at 0.5 ms or less whatever the control period.
+  recipe of docs/reliability.md); RK4 substeps keep the integration step at 0.5 ms or less whatever the control period.
 
 Prints a table (largest breach beyond the limit at the control instants and, on the linear CartSpring-v0, between
 them too, at tenths of the period; steps beyond it; infeasible QP steps) and writes ``sampling.json``.

@@ -11,7 +11,7 @@ import sympy
 import safe_envs  # noqa: F401
 from agents import ECBFCLFQP, rollout
 from agents.adversaries import ConstantPolicy, SquareWavePolicy
-from safe_envs.backup import BackupController, CartSpringBackup, UnsupportedBarrierError, soft_saturation
+from safe_envs.backup import CartSpringBackup, UnsupportedBarrierError, soft_saturation
 from safe_envs.plant import zoh_matrices
 from wrappers import ECBFSafetyWrapper
 from wrappers.certificate import BackupWarning
@@ -266,7 +266,6 @@ def test_backup_must_be_a_backup_controller_and_must_bound_the_barriers():
         ECBFSafetyWrapper(env, poles=CART_POLES, backup="env")
     with pytest.raises(UnsupportedBarrierError, match="barrier 0"):
         ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0] ** 4], poles=[[-1.0, -1.1]])
-    assert issubclass(CartSpringBackup, BackupController)
 
 
 def test_quadratic_user_barriers_on_the_arm_are_kept():

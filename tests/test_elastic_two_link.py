@@ -256,7 +256,7 @@ def fig4_runs(p2y_min, n_starts, seed=0):
 
     The closed loop is chaotic at that scale (the arm is pushed along the limit at up to 600 N m): a change of
     rounding anywhere in the stack redraws which runs stop short or lose the swing. So the claims are tested over
-    several starts, each at the rate measured over 10 starts per level (README, "Results: the paper's Fig. 4").
+    several starts, each at the rate measured over 10 starts per level (docs/results.md, "Fig. 4").
     """
     rng = np.random.default_rng(seed)
     runs = []

@@ -102,7 +102,7 @@ def test_safe_from_other_initial_states_and_poles(seed):
     """Random initial states that satisfy Corollary 2 for faster poles, pushed hard toward the limit.
 
     Faster poles brake later and harder, so the force bound is wide (the guarantee needs a feasible QP: a bound
-    too tight for the poles is reported as feasible=False, see the README).
+    too tight for the poles is reported as feasible=False, see docs/reliability.md).
     """
     rng = np.random.default_rng(seed)
     poles = (-0.12 * rng.uniform(0.8, 1.5) * np.arange(10, 16)).tolist()
