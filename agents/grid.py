@@ -83,7 +83,8 @@ def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | N
               bare_ecbf: bool = False) -> list[Job]:
     """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
     ppo = ppo or PPOSettings()
-    jobs = [Job(env_id, method, None, (method,), horizon, ppo, bare_ecbf) for method in methods if method in CONTROLLERS]
+    jobs = [Job(env_id, method, None, (method,), horizon, ppo, bare_ecbf)
+            for method in methods if method in CONTROLLERS]
     unfiltered = tuple(m for m in ("ppo", "ppo@ecbf") if m in methods)
     for seed in seeds:
         if unfiltered:

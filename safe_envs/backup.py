@@ -3,8 +3,8 @@
 A backup is what a safety certificate falls back on when it cannot vouch for a policy's action: a feedback law
 u = pi(x, a) within the action bounds and a family of sets S(a, c) = {x : V(x, a) <= c} that the law keeps
 invariant and that lie inside the safe set. Outside S(a, c(a)) a backup may apply another law, its braking law,
-which needs no proof: the certificate's rollouts check where it goes. The parameter a, the *anchor*, is chosen when a backup plan starts: the
-rest position of the cart chain, the pose the arm is to hold. Everything a compiler needs is symbolic (sympy), so
+which needs no proof: the certificate's rollouts check where it goes. The parameter a, the *anchor*, is chosen
+when a backup plan starts: the rest position of the cart chain, the pose the arm is to hold. Everything a compiler needs is symbolic (sympy), so
 that :class:`wrappers.BackupCertificate` can roll the closed loop out in compiled code every control period.
 
 Every law here is applied through :func:`soft_saturation`: the identity on the inner ``linear_fraction`` of the
@@ -220,7 +220,8 @@ class CartSpringBackup(BackupController):
                             ("input_weight", input_weight)):
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-        self.plant, self.dt, self.horizon, self.linear_fraction = plant, float(dt), float(horizon), float(linear_fraction)
+        self.plant, self.dt = plant, float(dt)
+        self.horizon, self.linear_fraction = float(horizon), float(linear_fraction)
         self._bounds_check()
         a, b = plant.linear_matrices()
         n, m = b.shape

@@ -4,6 +4,7 @@
 >>> safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8])
 """
 
+from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
@@ -19,6 +20,8 @@ from wrappers.vector_filter import (
 )
 
 __all__ = [
+    "BackupCertificate",
+    "BackupWarning",
     "BatchFilterReport",
     "BatchProjection",
     "BatchSafetyFilter",
