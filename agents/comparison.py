@@ -185,9 +185,9 @@ def summarise_runs(runs: list[dict]) -> dict:
 
 CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
 # The elastic arm (docs/reliability.md, "What we noticed"): around the CLF-QP the paper's poles with the output
-# metric and the 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster and two
-# motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m, see
-# agents.ppo.ActionRange), the filter keeps the whole 600 N m.
+# metric and the 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster
+# and two motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m,
+# see agents.ppo.ActionRange), the filter keeps the whole 600 N m.
 ARM_CONTROLLER_FILTER = FilterSettings(poles=[-5.0, -5.5, -6.0, -10.0], margin=0.005, metric="output")
 ARM_LEARNING_FILTER = FilterSettings(
     barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],

@@ -1,11 +1,12 @@
 """Backup controllers and their invariant sets, revealed next to the plant (``env.unwrapped.backup``).
 
-A backup is what a safety certificate falls back on when it cannot vouch for a policy's action: a feedback law
-u = pi(x, a) within the action bounds and a family of sets S(a, c) = {x : V(x, a) <= c} that the law keeps
-invariant and that lie inside the safe set. Outside S(a, c(a)) a backup may apply another law, its braking law,
-which needs no proof: the certificate's rollouts check where it goes. The parameter a, the *anchor*, is chosen
-when a backup plan starts: the rest position of the cart chain, the pose the arm is to hold. Everything a compiler needs is symbolic (sympy), so
-that :class:`wrappers.BackupCertificate` can roll the closed loop out in compiled code every control period.
+A backup is what a safety certificate falls back on when it cannot vouch for a policy's action: a feedback law u =
+pi(x, a) within the action bounds and a family of sets S(a, c) = {x : V(x, a) <= c} that the law keeps invariant and
+that lie inside the safe set. Outside S(a, c(a)) a backup may apply another law, its braking law, which needs no
+proof: the certificate's rollouts check where it goes. The parameter a, the *anchor*, is chosen when a backup plan
+starts: the rest position of the cart chain, the pose the arm is to hold. Everything a compiler needs is symbolic
+(sympy), so that :class:`wrappers.BackupCertificate` can roll the closed loop out in compiled code every control
+period.
 
 Every law here is applied through :func:`soft_saturation`: the identity on the inner ``linear_fraction`` of the
 action box, smooth and strictly inside the box beyond it. The level c(a) of each set is chosen so that on S(a, c)

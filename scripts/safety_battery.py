@@ -163,7 +163,8 @@ def summary(rows) -> list[dict]:
 SUMMARY_COLUMNS = [
     ("env", "environment", "s"), ("filter", "filter", "s"), ("episodes", "episodes", "d"),
     ("breached", "episodes breached", "d"), ("violations", "steps below", "d"), ("between", "between instants", "d"),
-    ("takeover_rate", "takeover rate", ".3f"), ("lowest", "lowest barrier", ".4g"), ("infeasible", "infeasible ECBF", "d"),
+    ("takeover_rate", "takeover rate", ".3f"), ("lowest", "lowest barrier", ".4g"),
+    ("infeasible", "infeasible ECBF", "d"),
 ]
 
 
@@ -194,8 +195,8 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--write-docs", type=Path, default=None, help="write the tables into this markdown page")
     args = parser.parse_args(argv)
     began = time.perf_counter()
-    rows = run(args.env, args.random_starts, {"CartSpring-v0": args.cart_horizon, "ElasticTwoLink-v0": args.arm_horizon},
-               args.search, args.seed)
+    horizons = {"CartSpring-v0": args.cart_horizon, "ElasticTwoLink-v0": args.arm_horizon}
+    rows = run(args.env, args.random_starts, horizons, args.search, args.seed)
     wall_s = time.perf_counter() - began
     print()
     print(format_table(summary(rows), SUMMARY_COLUMNS))
