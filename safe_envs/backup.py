@@ -408,9 +408,8 @@ class ElasticTwoLinkBackup(BackupController):
                 f"gradient bound {self.gravity_gradient_bound:.4g} N m/rad for the backup's potential to be convex")
         # d_min: D depends on cos(theta2) only; its least eigenvalue over a fine grid, less 1 % for the grid.
         q1, q2 = sympy.symbols("_q1 _q2", real=True)
-        (d11, d12, d22), gravity, _ = arm_terms(p, q1, q2)
+        (d11, d12, d22), _, _ = arm_terms(p, q1, q2)
         inertia_at = sympy.lambdify(q2, [[d11, d12], [d12, d22]], "numpy")
-        self._gravity_at = sympy.lambdify((q1, q2), list(gravity), "math")
         d_min = min(float(np.linalg.eigvalsh(np.array(inertia_at(t), dtype=float))[0])
                     for t in np.arccos(np.linspace(-1.0, 1.0, 2001)))
         self.inertia_floor = 0.99 * d_min
@@ -436,7 +435,8 @@ class ElasticTwoLinkBackup(BackupController):
     def rest_motor_angles(self, theta) -> np.ndarray:
         """theta_m* = theta + G(theta) / k [rad]: the motor angles that hold the links at rest at ``theta``."""
         theta = np.asarray(theta, dtype=float)
-        return theta + np.array(self._gravity_at(*theta), dtype=float) / self.params.stiffness
+        gravity = self._gravity(float(theta[0]), float(theta[1]))  # sympy on floats: numbers, nothing to pickle
+        return theta + np.array(gravity, dtype=float).reshape(2) / self.params.stiffness
 
     def _motor_rest(self):
         q = sympy.Matrix(self.anchor_symbols)
