@@ -34,6 +34,10 @@ __all__ = ["BatchProjection", "QPResult", "SafetyQP", "project_onto_halfspace_bo
 
 _ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it holds or fails as it stands
 _RELAXED_FEASIBILITY_TOLERANCE = 1e-9  # a least-violating input this close to the normalised row is feasible
+# The cost's minimiser this close to a normalised row (relative to the input's size) meets it: the rounding of a
+# row whose entries reach 1e6. The filter's own answer, put on a row by piqp and polished, lies that close to it, so
+# filtering it again returns it unchanged rather than asking piqp to solve a problem whose minimiser is on a row.
+_MINIMISER_ROUNDING = 1e-12
 
 
 _NO_SLACK = np.zeros(0)
@@ -220,10 +224,11 @@ class SafetyQP:
                 u_free = np.linalg.lstsq(cost_matrix, cost_target, rcond=None)[0]
         else:
             u_free = np.asarray(cost_minimiser, dtype=float).reshape(m)
+        rounding = _MINIMISER_ROUNDING * max(1.0, float(np.abs(u_free).max()))
         if (
             (u_free >= self.u_min).all()
             and (u_free <= self.u_max).all()
-            and (hard_a @ u_free >= hard_b).all()
+            and (hard_a @ u_free >= hard_b - rounding).all()
             and (soft_a @ u_free >= soft_b).all()
         ):
             return self._result(u_free, np.zeros(self.n_soft), True, "unconstrained", 0)
