@@ -15,8 +15,13 @@ draw:
 - a nominal action that already meets the rows is returned unchanged, bit for bit; filtering twice changes nothing.
 
 The share of draws that the filter passed, corrected and found infeasible is recorded (hypothesis ``event``) and
-asserted by the last test, so the properties cannot pass without reaching the corrections. The same seed gives the
-same trajectory through the wrapper.
+asserted, so the properties cannot pass without reaching the corrections; the same checks catch two deliberately
+broken filters (one that passes the nominal through, one that filters full force instead of the nominal). The same
+seed gives the same trajectory through the wrapper.
+
+With the certificate (``backup="auto"``), runs of held actions within the bounds from certified starts near the
+limit keep B >= 0 at every control instant; the bare ECBF on the same runs breaks the limit on some of them, and
+that is asserted too.
 """
 
 from __future__ import annotations
