@@ -244,7 +244,7 @@ def test_a_safe_nominal_action_is_returned_unchanged_and_filtering_is_idempotent
     event("corrected twice" if report["feasible"] else "infeasible twice")
 
 
-# Found by hypothesis in CI: piqp meets the second row to 1.8e-15, which was once reported as a slack.
+# Pinned from a hypothesis draw: piqp meets the second row to 1.8e-15, which must not be reported as a slack.
 @example(force=6.0)
 @settings(max_examples=20, deadline=None, derandomize=True)
 @given(force=st.floats(-20.0, 20.0))
