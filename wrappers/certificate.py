@@ -40,6 +40,10 @@ from safe_envs.plant import ControlAffinePlant, zoh_matrices
 __all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "CERTIFIED", "BREACHED", "HORIZON_EXCEEDED"]
 
 CERTIFIED, HORIZON_EXCEEDED, BREACHED = 1, 0, -1  # rollout outcomes of the compiled kernel
+# numpy's error model: a division by zero gives inf or nan, which every check of the kernel counts as unsafe, rather
+# than raising from inside a rollout; without Python's checks the arm's rollout step is about twice as fast
+# (benchmarks/rollout_compilers.py). Not fastmath: it would let the compiler assume no nan and drop those checks.
+_JIT = "@njit(cache=True, nogil=True, error_model='numpy')"
 
 
 class BackupWarning(UserWarning):
@@ -98,7 +102,7 @@ def _function(name: str, arguments: Sequence[tuple[str, Sequence[sympy.Symbol]]]
     """The source of numba functions of array arguments: ``name`` returning a float when ``scalar``; else
     ``name_into(..., out)`` writing the outputs into ``out`` and ``name(...)`` returning a new array."""
     printer = _Printer({"fully_qualified_modules": True, "inline": True})
-    lines = ["@njit(cache=True, nogil=True)", f"def {name}({', '.join(a for a, _ in arguments)}):"]
+    lines = [_JIT, f"def {name}({', '.join(a for a, _ in arguments)}):"]
     renames = {}
     for array, symbols in arguments:
         for index, symbol in enumerate(symbols):
@@ -121,14 +125,14 @@ def _function(name: str, arguments: Sequence[tuple[str, Sequence[sympy.Symbol]]]
     header = f"def {name}({', '.join(a for a, _ in arguments)}):"
     into = source.replace(header, f"def {name}_into({', '.join(a for a, _ in arguments)}, out):")
     wrapper = "\n".join([
-        "@njit(cache=True, nogil=True)", header, f"    out = np.empty({len(reduced)})",
+        _JIT, header, f"    out = np.empty({len(reduced)})",
         f"    {name}_into({', '.join(a for a, _ in arguments)}, out)", "    return out"])
     return into + "\n\n" + wrapper
 
 
 _KERNEL = '''
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def saturate_into(z, centre, half, fraction):
     """safe_envs.backup.soft_saturation, in place."""
     for i in range(z.shape[0]):
@@ -141,7 +145,7 @@ def saturate_into(z, centre, half, fraction):
             z[i] = centre[i] + e
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def backup_law_into(x, a, c, out):
     """The backup's law on its set S(a, c) = {V <= c}, its braking law outside."""
     if lyapunov(x, a) <= c:
@@ -150,7 +154,7 @@ def backup_law_into(x, a, c, out):
         brake_into(x, a, out)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def saturated_law(x, a, centre, half, fraction):
     """The backup action at x for anchor a, through safe_envs.backup.soft_saturation."""
     z = np.empty(centre.shape[0])
@@ -159,7 +163,7 @@ def saturated_law(x, a, centre, half, fraction):
     return z
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, x, nxt, work, u, b):
     """(outcome, steps) of the backup from x0 for anchor a: CERTIFIED (1) once V <= c with every barrier >= its
     margin at every sample so far, BREACHED (-1) at the first sample below a margin (nan counts), else
@@ -181,7 +185,7 @@ def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, x, nxt, w
     return 0, max_steps
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
     """rollout_with, with its own scratch arrays."""
     n = x0.shape[0]
@@ -189,7 +193,7 @@ def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
                         np.empty((5, n)), np.empty(centre.shape[0]), np.empty(margins.shape[0]))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidates, a, x, nxt, work, u, b):
     """(outcome, steps) of a plan that starts at x0 itself, its anchor written into a: the first candidate anchor
     whose rollout is certified (steps summed over the candidates tried), else the first candidate."""
@@ -209,7 +213,7 @@ def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidate
     return outcome, total
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def certify_state(x, margins, max_steps, centre, half, fraction):
     """(outcome, steps, anchor) of a plan that starts at x itself."""
     n = x.shape[0]
@@ -220,13 +224,13 @@ def certify_state(x, margins, max_steps, centre, half, fraction):
     return outcome, steps, a
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def certify_action(x, u, margins, max_steps, centre, half, fraction):
     """(outcome, steps, anchor) of the plan that applies u at x, then the backup from the next state."""
     return certify_state(step(x, u), margins, max_steps, centre, half, fraction)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def certify_actions(states, actions, margins, max_steps, centre, half, fraction):
     """certify_action for each row of states and actions, with one set of scratch arrays."""
     count, n = states.shape
@@ -243,7 +247,7 @@ def certify_actions(states, actions, margins, max_steps, centre, half, fraction)
     return outcomes, steps, anchors
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model='numpy')
 def backup_actions(states, anchors, centre, half, fraction):
     """The saturated backup action for each row of states and anchors."""
     out = np.empty((states.shape[0], centre.shape[0]))
@@ -258,7 +262,7 @@ def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
     (5, n) scratch array), and ``step(x, u)`` returning a new array."""
     n, m = plant.n_states, plant.n_inputs
     allocating = "\n".join([
-        "@njit(cache=True, nogil=True)",
+        _JIT,
         "def step(x, u):",
         f"    out = np.empty({n})",
         f"    step_into(x, u, out, np.empty((5, {n})))",
@@ -270,7 +274,7 @@ def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
             f"_AD = np.array({np.asarray(a).tolist()!r})",
             f"_BD = np.array({np.asarray(b).tolist()!r})",
             "",
-            "@njit(cache=True, nogil=True)",
+            _JIT,
             "def step_into(x, u, out, work):",
             f"    for i in range({n}):",
             "        acc = 0.0",
@@ -288,7 +292,7 @@ def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
         dynamics = _function("dynamics", [("x", plant.state_symbols), ("u", inputs)], list(closed), scalar=False)
         # The same arithmetic, entry by entry, as ControlAffinePlant.rk4_step.
         return dynamics + "\n\n" + "\n".join([
-            "@njit(cache=True, nogil=True)",
+            _JIT,
             "def step_into(x, u, out, work):",
             f"    h = {h!r}",
             "    k1, k2, k3, k4, y = work[0], work[1], work[2], work[3], work[4]",
