@@ -13,7 +13,7 @@ from wrappers.clf import RESCLF
 from wrappers.ecbf import ExponentialCBF
 from wrappers.certificate import BackupDecision, BackupWarning
 from wrappers.qp import QPResult, SafetyQP
-from wrappers.safety_filter import build_barriers, build_certificate
+from wrappers.filter_parts import build_barriers, build_certificate
 
 __all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
 

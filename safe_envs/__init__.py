@@ -7,6 +7,7 @@ series-elastic actuators; ``env.unwrapped.plant`` is each one's :class:`ControlA
 
 from gymnasium.envs.registration import register
 
+from safe_envs.base import PlantEnv, SampledModel
 from safe_envs.cart_spring import CartSpringEnv, CartSpringParams, cart_spring_plant
 from safe_envs.elastic_two_link import ElasticTwoLinkEnv, ElasticTwoLinkParams, elastic_two_link_plant
 from safe_envs.plant import ControlAffinePlant
@@ -17,6 +18,8 @@ __all__ = [
     "ControlAffinePlant",
     "ElasticTwoLinkEnv",
     "ElasticTwoLinkParams",
+    "PlantEnv",
+    "SampledModel",
     "cart_spring_plant",
     "elastic_two_link_plant",
 ]

@@ -208,7 +208,7 @@ def test_bad_construction():
         ECBFSafetyWrapper(env, barrier=[None, lambda x: 1 - x[0]], poles=[[-1.0] * 6])
     with pytest.raises(RelativeDegreeError, match="barrier 0"):
         ECBFSafetyWrapper(env, barrier=lambda x: 2.0 + 0 * x[0], poles=[-1.0])
-    with pytest.raises(TypeError, match="must reveal its plant"):
+    with pytest.raises(TypeError, match="give the filter your model as plant=.*or use an environment that reveals"):
         ECBFSafetyWrapper(gym.make("Pendulum-v1"), poles=[-1.0])
 
 

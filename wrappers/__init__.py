@@ -10,7 +10,8 @@ from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
 from wrappers.qp import QPResult, SafetyQP
 from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
-from wrappers.safety_filter import DefaultPolesWarning, ECBFSafetyWrapper, build_barriers
+from wrappers.filter_parts import DefaultPolesWarning, StateReader, build_barriers, build_certificate
+from wrappers.safety_filter import ECBFSafetyWrapper
 from wrappers.vector_filter import (
     BatchFilterReport,
     BatchProjection,
@@ -39,7 +40,9 @@ __all__ = [
     "RESCLF",
     "RelativeDegreeError",
     "SafetyQP",
+    "StateReader",
     "build_barriers",
+    "build_certificate",
     "choose_poles",
     "feasibility_report",
     "lie_derivatives",

@@ -14,146 +14,16 @@ from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
-import sympy
 
+from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
-from wrappers.certificate import BackupCertificate, BackupWarning
-from wrappers.ecbf import ExponentialCBF
-from wrappers.lie_derivatives import lie_derivatives
-from wrappers.pole_choice import FeasibilityReport, choose_poles, feasibility_report, pole_shape
+from wrappers.certificate import BackupWarning
+from wrappers.filter_parts import StateReader, build_barriers, build_certificate, filter_plant, output_chains
+from wrappers.pole_choice import FeasibilityReport, feasibility_report
 from wrappers.qp import SafetyQP
 from wrappers.symbolic_barrier import recorded_barriers
 
-__all__ = ["DefaultPolesWarning", "ECBFSafetyWrapper", "build_barriers", "build_certificate"]
-
-
-class DefaultPolesWarning(UserWarning):
-    """No poles were given: the filter chose them (the message says which)."""
-
-
-def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, initial_box=None) -> list[ExponentialCBF]:
-    """ECBFs from the ``barrier`` and ``poles`` arguments of the wrapper and the controllers.
-
-    Parameters
-    ----------
-    plant : ControlAffinePlant
-    barrier : None, callable, or list of (callable or None)
-        ``None`` is the environment's own constraint ``plant.barrier``. A callable takes the state vector (a sympy
-        column of ``plant.state_symbols``, indexable as ``x[0]``) and returns B(x), written with sympy functions
-        where it needs them (``sympy.sin``). A list gives several barriers, ``None`` in it standing for the
-        environment's own.
-    poles : sequence of float, or list of them, optional
-        One list of poles per barrier (a flat list when there is one barrier); ``None`` for a barrier (or for all)
-        picks the slowest poles -s [1, 1.1, ...] that satisfy Corollary 2 at ``x0`` (or over ``initial_box``),
-        :func:`wrappers.pole_choice.choose_poles`, and says which in a :class:`DefaultPolesWarning`.
-    margin : float or list of float
-        Tightening of each barrier (see :class:`ExponentialCBF`); one value for all, or one per barrier.
-    x0 : ndarray, optional
-        The initial state the default poles must satisfy Corollary 2 at; with neither it nor ``initial_box``, the
-        default poles are -[1, 1.1, ...].
-    initial_box : (lows, highs), optional
-        A box of initial states [state units] the default poles must satisfy Corollary 2 over (sampled, vertices
-        included); takes the place of ``x0``.
-
-    Raises
-    ------
-    wrappers.pole_choice.PoleChoiceError
-        If default poles are asked for and none in the searched range satisfies Corollary 2 there.
-    """
-    barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
-    if poles is None:
-        poles_list = [None] * len(barriers)
-    else:
-        poles_list = list(poles)
-        if len(barriers) == 1 and (len(poles_list) == 0 or (poles_list[0] is not None and np.ndim(poles_list[0]) == 0)):
-            poles_list = [poles_list]
-    if len(poles_list) != len(barriers):
-        raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
-    margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
-    if len(margins) != len(barriers):
-        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, {len(margins)} margins")
-    certificates = []
-    for index, (entry, barrier_poles, barrier_margin) in enumerate(zip(barriers, poles_list, margins)):
-        name = "the environment's barrier" if entry is None else f"barrier {index}"
-        if entry is None:
-            expression = plant.barrier
-        elif callable(entry):
-            expression = entry(plant.state_vector)
-        else:
-            raise TypeError(f"{name} must be a callable of the state vector or None; got {type(entry).__name__}")
-        expression = sympy.sympify(expression)
-        if barrier_poles is None:
-            def certificate_for(candidate, expression=expression, name=name, barrier_margin=barrier_margin):
-                return ExponentialCBF(plant, expression, candidate, name=name, margin=barrier_margin)
-
-            relative_degree = lie_derivatives(plant, expression, name=name).relative_degree
-            if x0 is None and initial_box is None:
-                barrier_poles = (-pole_shape(relative_degree)).tolist()
-                chosen = f"{barrier_poles} (no initial state to check Corollary 2 at)"
-            else:
-                choice = choose_poles(certificate_for, relative_degree, None if initial_box is not None else x0,
-                                      box=initial_box, name=name)
-                barrier_poles, chosen = choice.poles.tolist(), str(choice)
-            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=3)
-        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=barrier_margin))
-    return certificates
-
-
-def _model_plant(plant, env_plant) -> ControlAffinePlant:
-    """The model the ECBF rows are built from: ``plant`` when given (checked against the environment's state and
-    input dimensions), else the environment's own ``env_plant``. Shared with :mod:`wrappers.vector_filter`."""
-    if plant is None:
-        return env_plant
-    if not isinstance(plant, ControlAffinePlant):
-        raise ValueError(f"plant must be a ControlAffinePlant; got {type(plant).__name__}")
-    if (plant.n_states, plant.n_inputs) != (env_plant.n_states, env_plant.n_inputs):
-        raise ValueError(
-            f"plant must have the environment's {env_plant.n_states} states and {env_plant.n_inputs} inputs; "
-            f"{plant.name!r} has {plant.n_states} states and {plant.n_inputs} inputs"
-        )
-    return plant
-
-
-def _output_chains(plant, metric: str):
-    """The Lie-derivative chains of the tracking outputs for ``metric="output"`` (their L_g L_f^{r-1} rows make the
-    decoupling matrix A(x), eq. 4); None for ``"input"``. Shared with :mod:`wrappers.vector_filter`."""
-    if metric not in ("input", "output"):
-        raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
-    if metric == "input":
-        return None
-    if plant.output is None or len(plant.output) != plant.n_inputs:
-        raise ValueError(
-            "metric='output' needs a tracking output with one entry per input (a square decoupling matrix); "
-            f"plant {plant.name!r} has {0 if plant.output is None else len(plant.output)}"
-        )
-    return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
-
-
-def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", horizon=None,
-                      margin=1e-4) -> BackupCertificate | None:
-    """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
-
-    ``backup="auto"`` takes the environment's own (``base.backup``); an environment without one gets the bare
-    ECBF and a :class:`wrappers.BackupWarning` saying so. ``backup=None`` is the paper's bare ECBF. Every barrier
-    of ``certificates`` is checked along the backup trajectories. Shared by the wrappers and the controllers.
-    """
-    if backup is None:
-        return None
-    if isinstance(backup, str):
-        if backup != "auto":
-            raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
-        backup = getattr(base, "backup", None)
-        if backup is None:
-            warnings.warn(f"{type(base).__name__} reveals no backup controller: the filter is the bare ECBF, with no "
-                          "guarantee under bounded inputs (give backup= a safe_envs.backup.BackupController)",
-                          BackupWarning, stacklevel=3)
-            return None
-    sampled_model = getattr(base, "sampled_model", None)
-    if sampled_model is None:
-        raise TypeError(f"a backup certificate predicts with the environment's integrator: {type(base).__name__} "
-                        "has no 'sampled_model' (a safe_envs.SampledModel); give backup=None for the bare ECBF")
-    return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
-                             horizon=horizon, margin=margin)
+__all__ = ["ECBFSafetyWrapper"]
 
 
 class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -163,8 +33,10 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Parameters
     ----------
     env : gymnasium.Env
-        An environment whose ``unwrapped`` has ``plant`` (a :class:`safe_envs.ControlAffinePlant`) and ``state``.
-        Its action space must be a Box: the bounds enter the QP.
+        Any environment with a Box action space (the bounds enter the QP). One of :mod:`safe_envs` (a
+        :class:`safe_envs.PlantEnv`) reveals its model as ``env.unwrapped.plant``; for any other, give the model as
+        ``plant=`` and, when ``env.unwrapped`` keeps no ``state`` attribute, a reader of the state as ``state=``
+        (``docs/custom_plant.md``).
     poles : sequence of float, or list of them, optional
         ECBF poles, one list per barrier; omitted, the filter picks the slowest poles -s [1, 1.1, ...] that satisfy
         Corollary 2 at the environment's current state (or over ``initial_box``) and says which
@@ -184,7 +56,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     plant : ControlAffinePlant, optional
         The model the ECBF rows are built from; default ``env.unwrapped.plant``, the environment's own. Give a
         model with other parameters to study model error: the environment still evolves with its true parameters.
-        It must have the environment's state and input dimensions.
+        It must have the environment's state and input dimensions (one input per action entry). For an
+        environment that reveals no plant (Gymnasium's ``Pendulum-v1``, say) it is required.
+    state : callable, optional
+        ``state(env.unwrapped)`` -> the true state the model's symbols stand for, shape (n,) [state units],
+        read every control period. Default ``env.unwrapped.state``. A wrong shape or a non-finite entry raises a
+        ValueError; so does a non-finite ``env.unwrapped.state`` of an environment that reveals no plant.
     initial_box : (lows, highs), optional
         With no poles given: choose them to satisfy Corollary 2 over this box of initial states [state units]
         rather than at the current state only.
@@ -192,8 +69,13 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         The certificate behind the QP (:class:`wrappers.BackupCertificate`): the QP's answer is applied only when
         the trajectory after it, followed by the backup law, stays in every barrier's safe set and reaches the
         backup's invariant set; otherwise the backup action of the plan certified the step before is applied.
-        ``"auto"`` (default): the environment's own backup (``env.unwrapped.backup``). ``None``: the paper's bare
-        ECBF, with no guarantee once the inputs are bounded or the plant is sampled.
+        ``"auto"`` (default): the environment's own backup (``env.unwrapped.backup``; an environment without one
+        gets the bare ECBF and a :class:`wrappers.BackupWarning`). ``None``: the paper's bare ECBF, with no
+        guarantee once the inputs are bounded or the plant is sampled.
+    sampled_model : safe_envs.SampledModel, optional
+        How the environment steps the model over one control period, which the certificate predicts with; default
+        ``env.unwrapped.sampled_model``. Needed with a backup on an environment that does not say it (for example
+        ``SampledModel("rk4", dt=0.05)``); unused with ``backup=None``.
     backup_horizon : float, optional
         Longest backup rollout [s]; default the backup's own (12 s on CartSpring-v0, 2 s on ElasticTwoLink-v0).
     certificate_margin : float or list of float
@@ -242,44 +124,45 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         backup="auto",
         backup_horizon: float | None = None,
         certificate_margin: float | Sequence[float] = 1e-4,
+        state: Callable | None = None,
+        sampled_model: SampledModel | None = None,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
-            backup_horizon=backup_horizon, certificate_margin=certificate_margin,
+            backup_horizon=backup_horizon, certificate_margin=certificate_margin, state=state,
+            sampled_model=sampled_model,
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
-        if not hasattr(base, "plant") or not hasattr(base, "state"):
-            raise TypeError(
-                f"env must reveal its plant: {type(base).__name__} has no 'plant' and 'state' attributes "
-                "(use an environment from safe_envs, or give yours a ControlAffinePlant)"
-            )
         if not isinstance(env.action_space, gym.spaces.Box):
             raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
             raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
-        self.plant = _model_plant(plant, base.plant)
-        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=np.asarray(base.state, float),
+        env_plant = getattr(base, "plant", None)
+        self.plant = filter_plant(plant, env_plant, env.action_space, owner="ECBFSafetyWrapper")
+        # An environment revealing its plant keeps a finite state of the plant's shape: read as it is, on the hot
+        # path; anything else is checked at every read.
+        self._read_state = StateReader(base, self.plant.n_states, state, checked=env_plant is None)
+        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=self._read_state.initial(),
                                            initial_box=initial_box)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self.on_corollary2_failure = on_corollary2_failure
         self.metric = metric
-        self._output_chains = _output_chains(self.plant, metric)
+        self._output_chains = output_chains(self.plant, metric)
         low = np.asarray(env.action_space.low, dtype=float)
         high = np.asarray(env.action_space.high, dtype=float)
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
         self._action_shape, self._action_dtype = env.action_space.shape, env.action_space.dtype
         self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
-        self._base = base
         self._warned_invalid = False
         self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high, backup,
-                                                    backup_horizon, certificate_margin)
+                                                    backup_horizon, certificate_margin, sampled_model)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        x0 = np.asarray(self.env.unwrapped.state, dtype=float)
+        x0 = np.asarray(self._read_state(), dtype=float)
         for certificate in self.certificates:
             certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
         if self.backup_certificate is not None and not self.backup_certificate.reset(x0):
@@ -293,7 +176,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         Always False outside a barrier's safe set (or within ``certificate_margin`` of its edge); with
         ``backup=None``, whether the state is inside every barrier's safe set."""
-        x = np.asarray(self._base.state if state is None else state, dtype=float)
+        x = np.asarray(self._read_state() if state is None else state, dtype=float)
         if self.backup_certificate is None:
             return all(float(c.lie.values(x.tolist())[0]) >= 0 for c in self.certificates)
         return self.backup_certificate.certified(x)
@@ -306,10 +189,11 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
         """The safe action for the environment's current state, and the diagnostics put in ``info``."""
-        u_proposal, report = self.propose(action)
+        state = self._read_state()  # once: a state= function is called once per control period
+        u_proposal, report = self._propose(action, state)
         if self.backup_certificate is None:
             return u_proposal, report
-        decision = self.backup_certificate.decide(self._base.state, u_proposal)
+        decision = self.backup_certificate.decide(state, u_proposal)
         if decision.backup:
             report["u_safe"] = decision.u.copy()
             report["intervened"] = True
@@ -319,6 +203,9 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def propose(self, action) -> tuple[np.ndarray, dict]:
         """The ECBF QP's answer for the environment's current state (the paper's filter, before the certificate)."""
+        return self._propose(action, self._read_state())
+
+    def _propose(self, action, state) -> tuple[np.ndarray, dict]:
         shape = self._action_shape
         if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
             u_nominal = action  # what a policy in physical units passes every step: nothing to convert or check
@@ -346,7 +233,6 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             reference = np.zeros(shape)
             reference_list = reference.tolist()
 
-        state = self._base.state
         x_list = state.tolist() if isinstance(state, np.ndarray) else np.asarray(state, dtype=float).tolist()
         if self._one_row_in_input_metric and self._qp.closed_form:
             # The common case (one barrier, the input metric): straight to the QP's closed form on floats, the

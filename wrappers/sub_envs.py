@@ -17,6 +17,10 @@ import numpy as np
 
 __all__ = ["InProcessSubEnvs", "WorkerSubEnvs", "gymnasium_sub_envs", "sb3_sub_envs"]
 
+NO_STATE_HELP = ("the vector filters read each sub-environment's env.unwrapped.state (after reset); for an "
+                 "environment that keeps its state elsewhere, wrap each sub-environment in "
+                 "ECBFSafetyWrapper(env, plant=..., state=...) instead")
+
 
 class InProcessSubEnvs:
     """Sub-environments in this process: their plants and states are read directly.
@@ -31,20 +35,24 @@ class InProcessSubEnvs:
         self.bases = [env.unwrapped for env in envs]
 
     def snapshots(self) -> list:
-        """The unwrapped sub-environments (they have ``plant``, ``state`` and ``unwrapped``)."""
+        """The unwrapped sub-environments (those of :mod:`safe_envs` have ``plant``, ``state`` and ``unwrapped``)."""
         return self.bases
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units]."""
-        return np.array([base.state for base in self.bases], dtype=float)
+        try:
+            return np.array([base.state for base in self.bases], dtype=float)
+        except AttributeError as error:
+            raise TypeError(f"a sub-environment has no 'state' attribute ({error}): {NO_STATE_HELP}") from error
 
 
 @dataclass(frozen=True)
 class _Snapshot:
-    """A worker's environment as the filter's constructor sees it: its plant and its state when asked."""
+    """A worker's environment as the filter's constructor sees it: its plant and its state when asked (None for
+    what it does not have)."""
 
     plant: object
-    state: np.ndarray
+    state: np.ndarray | None
     backup: object = None
     sampled_model: object = None
 
@@ -63,34 +71,39 @@ class WorkerSubEnvs:
         ``SubprocVecEnv.get_attr``): each call is one round trip through every worker's pipe.
     owner : str
         The wrapper's name, for error messages.
+    num_envs : int
+        How many sub-environments there are.
     """
 
-    def __init__(self, get_attr: Callable, owner: str):
+    def __init__(self, get_attr: Callable, owner: str, num_envs: int):
         self._get_attr = get_attr
         self._owner = owner
+        self.num_envs = int(num_envs)
+
+    def _all_or_none(self, name: str) -> list | None:
+        """Every worker's ``name``, or None when a worker's environment has no such attribute."""
+        try:
+            return self._get_attr(name)
+        except AttributeError:
+            return None
 
     def snapshots(self) -> list:
-        """Each worker's plant and state, as objects with ``plant``, ``state`` and ``unwrapped``."""
-        try:
-            plants, states = self._get_attr("plant"), self._get_attr("state")
-        except AttributeError as error:
-            raise TypeError(
-                f"{self._owner} needs environments that reveal their plant: a worker's environment has no 'plant' "
-                f"or 'state' attribute ({error}); use an environment from safe_envs, or give yours a "
-                "ControlAffinePlant"
-            ) from error
+        """Each worker's plant and state (None where it has none), as objects with ``plant``, ``state`` and
+        ``unwrapped``."""
+        plants, states = self._all_or_none("plant"), self._all_or_none("state")
+        plants = [None] * self.num_envs if plants is None else plants
+        states = [None] * self.num_envs if states is None else [np.asarray(state, dtype=float) for state in states]
         # What a backup certificate needs, when the environments reveal it (the first worker's stands for all).
-        extras = []
-        for name in ("backup", "sampled_model"):
-            try:
-                extras.append(self._get_attr(name)[0])
-            except AttributeError:
-                extras.append(None)
-        return [_Snapshot(plant, np.asarray(state, dtype=float), *extras) for plant, state in zip(plants, states)]
+        extras = [None if values is None else values[0]
+                  for values in (self._all_or_none("backup"), self._all_or_none("sampled_model"))]
+        return [_Snapshot(plant, state, *extras) for plant, state in zip(plants, states)]
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units], fetched from the workers."""
-        return np.array(self._get_attr("state"), dtype=float)
+        states = self._all_or_none("state")
+        if states is None:
+            raise TypeError(f"{self._owner}: a worker's environment has no 'state' attribute: {NO_STATE_HELP}")
+        return np.array(states, dtype=float)
 
 
 def gymnasium_sub_envs(vector_env: gym.vector.VectorEnv, owner: str):
@@ -98,7 +111,7 @@ def gymnasium_sub_envs(vector_env: gym.vector.VectorEnv, owner: str):
     if isinstance(vector_env, gym.vector.SyncVectorEnv):
         return InProcessSubEnvs(vector_env.envs)
     if isinstance(vector_env, gym.vector.AsyncVectorEnv):
-        return WorkerSubEnvs(vector_env.get_attr, owner)
+        return WorkerSubEnvs(vector_env.get_attr, owner, vector_env.num_envs)
     raise TypeError(f"{owner} supports gymnasium.vector.SyncVectorEnv and AsyncVectorEnv (gym.make_vec(..., "
                     f"vectorization_mode='sync' or 'async')); got {type(vector_env).__name__}")
 
@@ -110,5 +123,5 @@ def sb3_sub_envs(venv, owner: str):
     if isinstance(venv, DummyVecEnv):
         return InProcessSubEnvs(venv.envs)
     if isinstance(venv, SubprocVecEnv):
-        return WorkerSubEnvs(venv.get_attr, owner)
+        return WorkerSubEnvs(venv.get_attr, owner, venv.num_envs)
     raise TypeError(f"{owner} supports stable_baselines3 DummyVecEnv and SubprocVecEnv; got {type(venv).__name__}")

@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
 from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.certificate import BackupWarning
-from wrappers.safety_filter import _model_plant, _output_chains, build_barriers, build_certificate
+from wrappers.filter_parts import build_barriers, build_certificate, filter_plant, output_chains
 from wrappers.sub_envs import gymnasium_sub_envs, sb3_sub_envs
 from wrappers.symbolic_barrier import recorded_barriers
 
@@ -136,6 +137,9 @@ class BatchSafetyFilter:
     env : gymnasium.Env, optional
         One unwrapped environment, for its backup (``backup="auto"``) and its integrator (``sampled_model``).
         Without it the filter is the bare ECBF.
+    sampled_model : safe_envs.SampledModel, optional
+        How the environments step the model over one control period, for the certificate; default
+        ``env.sampled_model`` (see :class:`wrappers.ECBFSafetyWrapper`).
 
     Notes
     -----
@@ -159,6 +163,7 @@ class BatchSafetyFilter:
         backup_horizon: float | None = None,
         certificate_margin: float | Sequence[float] = 1e-4,
         env=None,
+        sampled_model: SampledModel | None = None,
     ):
         if not isinstance(action_space, gym.spaces.Box):
             raise TypeError(f"action_space must be a Box; got {action_space}")
@@ -169,14 +174,15 @@ class BatchSafetyFilter:
                              f"{action_space.shape}")
         self.certificates = build_barriers(plant, barrier, poles, margin, x0=x0, initial_box=initial_box)
         self.metric = metric
-        self._output_chains = _output_chains(plant, metric)
+        self._output_chains = output_chains(plant, metric)
         self.u_min = np.asarray(action_space.low, dtype=float).reshape(self.action_shape)
         self.u_max = np.asarray(action_space.high, dtype=float).reshape(self.action_shape)
         self._qp = SafetyQP(plant.n_inputs, n_hard=len(self.certificates), u_min=self.u_min, u_max=self.u_max)
         self._warned_invalid = False
         # Without an environment there is no integrator to predict with, nor a backup: the bare ECBF.
         self.backup_certificate = None if env is None else build_certificate(
-            env, plant, self.certificates, self.u_min, self.u_max, backup, backup_horizon, certificate_margin)
+            env, plant, self.certificates, self.u_min, self.u_max, backup, backup_horizon, certificate_margin,
+            sampled_model)
         self._anchors: np.ndarray | None = None  # per environment: the anchor of the plan certified last
         self._has_plan: np.ndarray | None = None
 
@@ -311,20 +317,19 @@ class BatchSafetyFilter:
 
 
 def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box,
-                 backup="auto", backup_horizon=None, certificate_margin=1e-4):
+                 backup="auto", backup_horizon=None, certificate_margin=1e-4, sampled_model=None):
     """The unwrapped sub-environments, and the batched filter built on ``plant`` or, by default, on their plant
     (checked to be one), with default poles chosen at the first sub-environment's state as the single wrapper
     chooses them at its own."""
     bases = [env.unwrapped for env in envs]
-    for base in bases:
-        if not hasattr(base, "plant") or not hasattr(base, "state"):
-            raise TypeError(
-                f"{owner} needs environments that reveal their plant: {type(base).__name__} has no 'plant' and "
-                "'state' attributes (use an environment from safe_envs, or give yours a ControlAffinePlant)"
-            )
-    env_plant = bases[0].plant
-    for index, base in enumerate(bases[1:], start=1):
-        other = base.plant
+    env_plants = [getattr(base, "plant", None) for base in bases]
+    if plant is None and any(other is None for other in env_plants):
+        raise TypeError(f"{owner} needs a model of the sub-environments and none was given: "
+                        f"{type(bases[env_plants.index(None)]).__name__} reveals no 'plant'; give the model as "
+                        "plant= (a safe_envs.ControlAffinePlant; env.unwrapped.state is read as its state, see "
+                        "docs/custom_plant.md), or use environments that reveal their plant (safe_envs.PlantEnv)")
+    env_plant = env_plants[0]
+    for index, other in enumerate(env_plants[1:], start=1):
         # A model given explicitly may stand for sub-environments that differ (randomised parameters, say).
         if plant is None and other is not env_plant and not (
             other.state_symbols == env_plant.state_symbols
@@ -335,10 +340,12 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
             raise ValueError(f"{owner} filters all sub-environments with one model: sub-environment {index} has a "
                              f"different plant from sub-environment 0 ({other.name!r} vs {env_plant.name!r}); "
                              "give the model to filter with as plant=")
-    batch_filter = BatchSafetyFilter(_model_plant(plant, env_plant), action_space, poles=poles, barrier=barrier,
-                                     margin=margin, metric=metric, x0=np.asarray(bases[0].state, dtype=float),
+    model = filter_plant(plant, env_plant, action_space, owner=owner)
+    first_state = getattr(bases[0], "state", None)  # none before the first reset, on some environments
+    batch_filter = BatchSafetyFilter(model, action_space, poles=poles, barrier=barrier, margin=margin, metric=metric,
+                                     x0=None if first_state is None else np.asarray(first_state, dtype=float),
                                      initial_box=initial_box, backup=backup, backup_horizon=backup_horizon,
-                                     certificate_margin=certificate_margin, env=bases[0])
+                                     certificate_margin=certificate_margin, env=bases[0], sampled_model=sampled_model)
     return bases, batch_filter
 
 
@@ -356,11 +363,15 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
     ----------
     env : gymnasium.vector.VectorEnv
         From ``gym.make_vec(id, num_envs, vectorization_mode="sync")`` or ``"async"`` (possibly wrapped), over
-        environments whose ``unwrapped`` has ``plant`` and ``state`` (those of :mod:`safe_envs`), all with the same
-        plant.
+        environments whose ``unwrapped`` has ``state`` and, unless ``plant`` is given, ``plant`` (those of
+        :mod:`safe_envs`), all with the same plant.
     poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
         As for :class:`wrappers.ECBFSafetyWrapper`; ``plant`` (default: the sub-environments' own, which must then be
-        one) is the model every sub-environment is filtered with.
+        one) is the model every sub-environment is filtered with. The state is always ``env.unwrapped.state`` (no
+        ``state=`` reader: with worker processes it would have to run in the workers); an environment that keeps it
+        elsewhere takes one :class:`wrappers.ECBFSafetyWrapper` per sub-environment.
+    backup, backup_horizon, certificate_margin, sampled_model
+        The certificate, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch.
 
     Notes
     -----
@@ -396,11 +407,12 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         backup="auto",
         backup_horizon: float | None = None,
         certificate_margin: float | Sequence[float] = 1e-4,
+        sampled_model: SampledModel | None = None,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
-            backup_horizon=backup_horizon, certificate_margin=certificate_margin,
+            backup_horizon=backup_horizon, certificate_margin=certificate_margin, sampled_model=sampled_model,
         )
         gym.vector.VectorWrapper.__init__(self, env)
         self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
@@ -408,7 +420,7 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
                                                       "ECBFSafetyVectorWrapper",
                                                       poles, barrier, margin, metric, plant, initial_box, backup,
-                                                      backup_horizon, certificate_margin)
+                                                      backup_horizon, certificate_margin, sampled_model)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
@@ -489,9 +501,12 @@ def _sb3_vec_env_class():
         ----------
         venv : stable_baselines3.common.vec_env.VecEnv
             A ``DummyVecEnv`` or ``SubprocVecEnv`` (possibly wrapped, for example by ``VecMonitor``) over
-            environments whose ``unwrapped`` has ``plant`` and ``state``, all with the same plant.
+            environments whose ``unwrapped`` has ``state`` and, unless ``plant`` is given, ``plant``, all with the
+            same plant.
         poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
             As for :class:`wrappers.ECBFSafetyVectorWrapper`.
+        backup, backup_horizon, certificate_margin, sampled_model
+            The certificate, as for :class:`wrappers.ECBFSafetyVectorWrapper`.
 
         Notes
         -----
@@ -520,6 +535,7 @@ def _sb3_vec_env_class():
             backup="auto",
             backup_horizon: float | None = None,
             certificate_margin: float | Sequence[float] = 1e-4,
+            sampled_model: SampledModel | None = None,
         ):
             super().__init__(venv)
             self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
@@ -527,7 +543,7 @@ def _sb3_vec_env_class():
             self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
                                                           "ECBFSafetyVecEnv", poles,
                                                           barrier, margin, metric, plant, initial_box, backup,
-                                                          backup_horizon, certificate_margin)
+                                                          backup_horizon, certificate_margin, sampled_model)
             self._report: BatchFilterReport | None = None
 
         # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:

@@ -1,0 +1,274 @@
+"""The parts every safety filter is built from: the model, its ECBFs, the metric's output chains, the certificate
+and the reader of the true state.
+
+:class:`wrappers.ECBFSafetyWrapper`, the batched filters of :mod:`wrappers.vector_filter` and the controllers of
+:mod:`agents.clf_qp` build their filters from these, so that one environment gets the same rows, metric and
+certificate whichever of them filters it.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+import sympy
+
+from safe_envs.base import SampledModel
+from safe_envs.plant import ControlAffinePlant
+from wrappers.certificate import BackupCertificate, BackupWarning
+from wrappers.ecbf import ExponentialCBF
+from wrappers.lie_derivatives import lie_derivatives
+from wrappers.pole_choice import choose_poles, pole_shape
+
+__all__ = ["DefaultPolesWarning", "StateReader", "build_barriers", "build_certificate", "filter_plant",
+           "output_chains"]
+
+
+class DefaultPolesWarning(UserWarning):
+    """No poles were given: the filter chose them (the message says which)."""
+
+
+def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, initial_box=None) -> list[ExponentialCBF]:
+    """ECBFs from the ``barrier`` and ``poles`` arguments of the wrapper and the controllers.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+    barrier : None, callable, or list of (callable or None)
+        ``None`` is the environment's own constraint ``plant.barrier``. A callable takes the state vector (a sympy
+        column of ``plant.state_symbols``, indexable as ``x[0]``) and returns B(x), written with sympy functions
+        where it needs them (``sympy.sin``). A list gives several barriers, ``None`` in it standing for the
+        environment's own.
+    poles : sequence of float, or list of them, optional
+        One list of poles per barrier (a flat list when there is one barrier); ``None`` for a barrier (or for all)
+        picks the slowest poles -s [1, 1.1, ...] that satisfy Corollary 2 at ``x0`` (or over ``initial_box``),
+        :func:`wrappers.pole_choice.choose_poles`, and says which in a :class:`DefaultPolesWarning`.
+    margin : float or list of float
+        Tightening of each barrier (see :class:`ExponentialCBF`); one value for all, or one per barrier.
+    x0 : ndarray, optional
+        The initial state the default poles must satisfy Corollary 2 at; with neither it nor ``initial_box``, the
+        default poles are -[1, 1.1, ...].
+    initial_box : (lows, highs), optional
+        A box of initial states [state units] the default poles must satisfy Corollary 2 over (sampled, vertices
+        included); takes the place of ``x0``.
+
+    Raises
+    ------
+    wrappers.pole_choice.PoleChoiceError
+        If default poles are asked for and none in the searched range satisfies Corollary 2 there.
+    """
+    barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
+    if poles is None:
+        poles_list = [None] * len(barriers)
+    else:
+        poles_list = list(poles)
+        if len(barriers) == 1 and (len(poles_list) == 0 or (poles_list[0] is not None and np.ndim(poles_list[0]) == 0)):
+            poles_list = [poles_list]
+    if len(poles_list) != len(barriers):
+        raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
+    margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
+    if len(margins) != len(barriers):
+        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, {len(margins)} margins")
+    certificates = []
+    for index, (entry, barrier_poles, barrier_margin) in enumerate(zip(barriers, poles_list, margins)):
+        name = "the environment's barrier" if entry is None else f"barrier {index}"
+        if entry is None:
+            expression = plant.barrier
+        elif callable(entry):
+            expression = entry(plant.state_vector)
+        else:
+            raise TypeError(f"{name} must be a callable of the state vector or None; got {type(entry).__name__}")
+        expression = sympy.sympify(expression)
+        if barrier_poles is None:
+            def certificate_for(candidate, expression=expression, name=name, barrier_margin=barrier_margin):
+                return ExponentialCBF(plant, expression, candidate, name=name, margin=barrier_margin)
+
+            relative_degree = lie_derivatives(plant, expression, name=name).relative_degree
+            if x0 is None and initial_box is None:
+                barrier_poles = (-pole_shape(relative_degree)).tolist()
+                chosen = f"{barrier_poles} (no initial state to check Corollary 2 at)"
+            else:
+                choice = choose_poles(certificate_for, relative_degree, None if initial_box is not None else x0,
+                                      box=initial_box, name=name)
+                barrier_poles, chosen = choice.poles.tolist(), str(choice)
+            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=3)
+        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=barrier_margin))
+    return certificates
+
+
+NO_PLANT_HELP = ("give the filter your model as plant= (a safe_envs.ControlAffinePlant, with state= when "
+                 "env.unwrapped has no 'state'; see docs/custom_plant.md), or use an environment that reveals its "
+                 "plant as env.unwrapped.plant (a safe_envs.PlantEnv)")
+
+
+def filter_plant(plant, env_plant, action_space=None, owner: str = "the filter") -> ControlAffinePlant:
+    """The model the ECBF rows are built from.
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant or None
+        The model given to the filter (``plant=``); None: the environment's own.
+    env_plant : ControlAffinePlant or None
+        The environment's own model (``env.unwrapped.plant``), None when it reveals none.
+    action_space : gymnasium.spaces.Box, optional
+        The environment's action space: a model given for an environment without a plant must have one input per
+        entry of it.
+    owner : str
+        Who asks, for the error messages.
+
+    Raises
+    ------
+    TypeError
+        If there is neither a model nor an environment's plant (the message names both ways out).
+    ValueError
+        If ``plant`` is not a ControlAffinePlant, or its dimensions differ from the environment's plant or action.
+    """
+    if plant is None:
+        if env_plant is None:
+            raise TypeError(f"{owner} needs a model of the environment and none was given: {NO_PLANT_HELP}")
+        return env_plant
+    if not isinstance(plant, ControlAffinePlant):
+        raise ValueError(f"plant must be a ControlAffinePlant; got {type(plant).__name__}")
+    if env_plant is not None and (plant.n_states, plant.n_inputs) != (env_plant.n_states, env_plant.n_inputs):
+        raise ValueError(
+            f"plant must have the environment's {env_plant.n_states} states and {env_plant.n_inputs} inputs; "
+            f"{plant.name!r} has {plant.n_states} states and {plant.n_inputs} inputs"
+        )
+    if action_space is not None and tuple(action_space.shape) != (plant.n_inputs,):
+        raise ValueError(f"plant must have one input per action entry: the action space has shape "
+                         f"{action_space.shape}, {plant.name!r} has {plant.n_inputs} inputs")
+    return plant
+
+
+def output_chains(plant, metric: str):
+    """The Lie-derivative chains of the tracking outputs for ``metric="output"`` (their L_g L_f^{r-1} rows make the
+    decoupling matrix A(x), eq. 4); None for ``"input"``."""
+    if metric not in ("input", "output"):
+        raise ValueError(f"metric must be 'input' or 'output'; got {metric!r}")
+    if metric == "input":
+        return None
+    if plant.output is None or len(plant.output) != plant.n_inputs:
+        raise ValueError(
+            "metric='output' needs a tracking output with one entry per input (a square decoupling matrix); "
+            f"plant {plant.name!r} has {0 if plant.output is None else len(plant.output)}"
+        )
+    return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
+
+
+def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", horizon=None, margin=1e-4,
+                      sampled_model: SampledModel | None = None) -> BackupCertificate | None:
+    """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
+
+    ``backup="auto"`` takes the environment's own (``base.backup``); an environment without one gets the bare
+    ECBF and a :class:`wrappers.BackupWarning` saying so. ``backup=None`` is the paper's bare ECBF. Every barrier
+    of ``certificates`` is checked along the backup trajectories, predicted with ``sampled_model`` (default the
+    environment's own, ``base.sampled_model``: how it steps its plant over one control period).
+
+    Raises
+    ------
+    TypeError
+        If a backup is to be used and there is no sampled model to predict with (the message names the ways out).
+    """
+    if backup is None:
+        return None
+    if isinstance(backup, str):
+        if backup != "auto":
+            raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
+        backup = getattr(base, "backup", None)
+        if backup is None:
+            warnings.warn(f"{type(base).__name__} reveals no backup controller: the filter is the bare ECBF, with no "
+                          "guarantee under bounded inputs (give backup= a safe_envs.backup.BackupController, or "
+                          "backup=None to say the bare ECBF is meant)", BackupWarning, stacklevel=3)
+            return None
+    if sampled_model is None:
+        sampled_model = getattr(base, "sampled_model", None)
+    if sampled_model is None:
+        raise TypeError(f"a backup certificate predicts with the environment's integrator: {type(base).__name__} "
+                        "has no 'sampled_model'; give sampled_model= a safe_envs.SampledModel (for example "
+                        "SampledModel('rk4', dt=0.05) for a control period of 0.05 s), or backup=None for the "
+                        "bare ECBF")
+    if not isinstance(sampled_model, SampledModel):
+        raise TypeError(f"sampled_model must be a safe_envs.SampledModel; got {type(sampled_model).__name__}")
+    return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
+                             horizon=horizon, margin=margin)
+
+
+class StateReader:
+    """The true state x [state units] a filter works from, read from an environment each control period.
+
+    Parameters
+    ----------
+    base : gymnasium.Env
+        The unwrapped environment.
+    n_states : int
+        The model's state dimension n.
+    state : callable, optional
+        ``state(base)`` -> the state, shape (n,). Default: ``base.state``.
+    checked : bool
+        Check every state read (a real, finite array of shape (n,)). Without it the default reading trusts the
+        environment (those of :mod:`safe_envs` keep their state a finite (n,) array); a ``state`` function is
+        always checked.
+
+    Raises
+    ------
+    TypeError
+        If ``state`` is neither None nor callable.
+    """
+
+    def __init__(self, base, n_states: int, state: Callable | None = None, checked: bool = True):
+        if state is not None and not callable(state):
+            raise TypeError(f"state must be a function of env.unwrapped returning its state; got "
+                            f"{type(state).__name__}")
+        self.base, self.n_states, self.function = base, int(n_states), state
+        self.checked = checked or state is not None
+        self._source = "env.unwrapped.state" if state is None else "state(env.unwrapped)"
+
+    def __call__(self) -> np.ndarray:
+        """The current state.
+
+        Raises
+        ------
+        TypeError
+            With the default reading, if the environment has no ``state`` attribute (the message says to give
+            ``state=``).
+        ValueError
+            If a checked state is not a real, finite array of shape (n,).
+        """
+        if self.function is None:
+            try:
+                state = self.base.state
+            except AttributeError as error:
+                raise TypeError(f"{type(self.base).__name__} has no 'state' attribute (it may appear only after "
+                                "reset): give the filter state=, a function of env.unwrapped returning the "
+                                f"({self.n_states},) state") from error
+            if not self.checked:
+                return state
+        else:
+            state = self.function(self.base)
+        return self.validated(state)
+
+    def validated(self, state) -> np.ndarray:
+        """``state`` as a float array, or a ValueError naming where it came from and what was expected."""
+        try:
+            array = np.asarray(state, dtype=float)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{self._source} must give a real array of shape ({self.n_states},); got "
+                             f"{state!r}") from error
+        if array.shape != (self.n_states,):
+            raise ValueError(f"{self._source} must give shape ({self.n_states},), one entry per state of the "
+                             f"model; got shape {array.shape}")
+        if not all(map(math.isfinite, array.tolist())):
+            raise ValueError(f"{self._source} must give a finite state; got {array} (the filter passes no NaN on)")
+        return array
+
+    def initial(self) -> np.ndarray | None:
+        """The state now, or None when the environment has none yet (before its first reset, the default reading
+        or the ``state`` function raising AttributeError)."""
+        if self.function is None and not hasattr(self.base, "state"):
+            return None
+        try:
+            return np.asarray(self(), dtype=float)
+        except AttributeError:
+            return None
