@@ -314,6 +314,45 @@ def test_vector_wrapper_filters_with_a_given_model():
     np.testing.assert_array_equal(safe.filter(actions)[1].u_safe, report.u_safe)
 
 
+def pendulum_model():
+    """Pendulum-v1's continuous model with the angle limit 0.25 rad (examples/pendulum_angle_limit.py)."""
+    import sympy
+
+    from safe_envs import ControlAffinePlant
+
+    theta, omega = sympy.symbols("theta omega", real=True)
+    return ControlAffinePlant("Pendulum", (theta, omega), sympy.Matrix([omega, 15 * sympy.sin(theta)]),
+                              sympy.Matrix([0, 3]), 0.25 - theta)
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_vector_wrapper_filters_environments_without_a_plant_given_one(mode):
+    """Pendulum-v1 reveals no plant: refused with both ways out named; with plant= the batched filter gives the
+    single wrapper's actions at the sub-environments' states (read from env.unwrapped.state, in the workers for
+    async)."""
+    envs = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode=mode)
+    try:
+        with pytest.raises(TypeError, match="sub-environment 0 reveals no 'plant'; give the model as plant=.*or use"):
+            ECBFSafetyVectorWrapper(envs, poles=[-4.0, -4.4])
+        settings = dict(plant=pendulum_model(), barrier=[None, lambda x: 0.25 + x[0]], poles=[[-4.0, -4.4]] * 2,
+                        backup=None)
+        safe = ECBFSafetyVectorWrapper(envs, **settings)
+        safe.reset(seed=0, options={"x_init": 0.1, "y_init": 0.5})
+        single = ECBFSafetyWrapper(gym.make("Pendulum-v1"), **settings)
+        single.reset(seed=0, options={"x_init": 0.1, "y_init": 0.5})
+        push = np.full((2, 1), 2.0)
+        for _ in range(20):
+            states = safe.states()
+            u_safe, _ = safe.filter(push)
+            for x, u in zip(states, u_safe):
+                single.unwrapped.state = x
+                np.testing.assert_allclose(single.filter(push[0])[0], u, rtol=0, atol=1e-12)
+            safe.step(push.astype(np.float32))
+        assert (np.abs(safe.states()[:, 0]) <= 0.25).all() and (u_safe < 2.0).all()  # the filter acted
+    finally:
+        envs.close()
+
+
 def test_vector_wrapper_rejects_vector_envs_it_cannot_read_states_from():
     """In-process and worker-process vector envs are supported (tests/test_portability.py); others are refused."""
 

@@ -70,7 +70,8 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
         raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
     margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
     if len(margins) != len(barriers):
-        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, {len(margins)} margins")
+        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, "
+                         f"{len(margins)} margins")
     certificates = []
     for index, (entry, barrier_poles, barrier_margin) in enumerate(zip(barriers, poles_list, margins)):
         name = "the environment's barrier" if entry is None else f"barrier {index}"

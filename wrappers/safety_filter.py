@@ -138,7 +138,8 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(env.action_space, gym.spaces.Box):
             raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
-            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
+            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got "
+                             f"{on_corollary2_failure!r}")
         env_plant = getattr(base, "plant", None)
         self.plant = filter_plant(plant, env_plant, env.action_space, owner="ECBFSafetyWrapper")
         # An environment revealing its plant keeps a finite state of the plant's shape: read as it is, on the hot

@@ -73,19 +73,21 @@ class WorkerSubEnvs:
         The wrapper's name, for error messages.
     num_envs : int
         How many sub-environments there are.
+    has_attr : callable
+        ``has_attr(name)`` -> whether the workers' environments have ``name`` (a bool, or one per sub-environment):
+        asking ``get_attr`` for a missing attribute closes Gymnasium's ``AsyncVectorEnv`` and ends a
+        stable-baselines3 worker.
     """
 
-    def __init__(self, get_attr: Callable, owner: str, num_envs: int):
-        self._get_attr = get_attr
+    def __init__(self, get_attr: Callable, owner: str, num_envs: int, has_attr: Callable):
+        self._get_attr, self._has_attr = get_attr, has_attr
         self._owner = owner
         self.num_envs = int(num_envs)
+        self._has_state = False
 
     def _all_or_none(self, name: str) -> list | None:
         """Every worker's ``name``, or None when a worker's environment has no such attribute."""
-        try:
-            return self._get_attr(name)
-        except AttributeError:
-            return None
+        return self._get_attr(name) if bool(np.all(self._has_attr(name))) else None
 
     def snapshots(self) -> list:
         """Each worker's plant and state (None where it has none), as objects with ``plant``, ``state`` and
@@ -100,10 +102,11 @@ class WorkerSubEnvs:
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units], fetched from the workers."""
-        states = self._all_or_none("state")
-        if states is None:
-            raise TypeError(f"{self._owner}: a worker's environment has no 'state' attribute: {NO_STATE_HELP}")
-        return np.array(states, dtype=float)
+        if not self._has_state:  # asked until the workers have one (some environments only after reset)
+            if self._all_or_none("state") is None:
+                raise TypeError(f"{self._owner}: a worker's environment has no 'state' attribute: {NO_STATE_HELP}")
+            self._has_state = True
+        return np.array(self._get_attr("state"), dtype=float)  # one round trip per step
 
 
 def gymnasium_sub_envs(vector_env: gym.vector.VectorEnv, owner: str):
@@ -111,7 +114,8 @@ def gymnasium_sub_envs(vector_env: gym.vector.VectorEnv, owner: str):
     if isinstance(vector_env, gym.vector.SyncVectorEnv):
         return InProcessSubEnvs(vector_env.envs)
     if isinstance(vector_env, gym.vector.AsyncVectorEnv):
-        return WorkerSubEnvs(vector_env.get_attr, owner, vector_env.num_envs)
+        return WorkerSubEnvs(vector_env.get_attr, owner, vector_env.num_envs,
+                             lambda name: vector_env.call("has_wrapper_attr", name))
     raise TypeError(f"{owner} supports gymnasium.vector.SyncVectorEnv and AsyncVectorEnv (gym.make_vec(..., "
                     f"vectorization_mode='sync' or 'async')); got {type(vector_env).__name__}")
 
@@ -123,5 +127,5 @@ def sb3_sub_envs(venv, owner: str):
     if isinstance(venv, DummyVecEnv):
         return InProcessSubEnvs(venv.envs)
     if isinstance(venv, SubprocVecEnv):
-        return WorkerSubEnvs(venv.get_attr, owner, venv.num_envs)
+        return WorkerSubEnvs(venv.get_attr, owner, venv.num_envs, venv.has_attr)
     raise TypeError(f"{owner} supports stable_baselines3 DummyVecEnv and SubprocVecEnv; got {type(venv).__name__}")

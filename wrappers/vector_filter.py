@@ -325,7 +325,7 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
     env_plants = [getattr(base, "plant", None) for base in bases]
     if plant is None and any(other is None for other in env_plants):
         raise TypeError(f"{owner} needs a model of the sub-environments and none was given: "
-                        f"{type(bases[env_plants.index(None)]).__name__} reveals no 'plant'; give the model as "
+                        f"sub-environment {env_plants.index(None)} reveals no 'plant'; give the model as "
                         "plant= (a safe_envs.ControlAffinePlant; env.unwrapped.state is read as its state, see "
                         "docs/custom_plant.md), or use environments that reveal their plant (safe_envs.PlantEnv)")
     env_plant = env_plants[0]
