@@ -109,6 +109,10 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     >>> from safe_envs import CartSpringParams, cart_spring_plant
     >>> model = cart_spring_plant(CartSpringParams(masses=(0.8, 0.8, 0.8)))
     >>> robust = ECBFSafetyWrapper(env, poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8], plant=model, margin=0.15)
+
+    On an environment that reveals no plant, with the model given (examples/pendulum_angle_limit.py builds it):
+
+    >>> safe = ECBFSafetyWrapper(gym.make("Pendulum-v1"), plant=pendulum_plant(), poles=[-4.0, -4.4], backup=None)
     """
 
     def __init__(
