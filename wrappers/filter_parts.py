@@ -8,6 +8,7 @@ certificate whichever of them filters it.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable
@@ -249,6 +250,13 @@ class StateReader:
         else:
             state = self.function(self.base)
         return self.validated(state)
+
+    def reader(self) -> Callable[[], np.ndarray]:
+        """The cheapest callable that reads the state as this reader does: an unchecked default reading is the
+        attribute itself (a PlantEnv always has its state), without the Python call of :meth:`__call__`."""
+        if self.function is None and not self.checked:
+            return functools.partial(getattr, self.base, "state")
+        return self
 
     def validated(self, state) -> np.ndarray:
         """``state`` as a float array, or a ValueError naming where it came from and what was expected."""

@@ -148,8 +148,9 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.plant = filter_plant(plant, env_plant, env.action_space, owner="ECBFSafetyWrapper")
         # An environment revealing its plant keeps a finite state of the plant's shape: read as it is, on the hot
         # path; anything else is checked at every read.
-        self._read_state = StateReader(base, self.plant.n_states, state, checked=env_plant is None)
-        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=self._read_state.initial(),
+        reader = StateReader(base, self.plant.n_states, state, checked=env_plant is None)
+        self._read_state = reader.reader()
+        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=reader.initial(),
                                            initial_box=initial_box)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self.on_corollary2_failure = on_corollary2_failure
