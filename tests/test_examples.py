@@ -55,6 +55,21 @@ def test_own_environment_certified_filter_holds_where_the_unfiltered_and_the_bar
     assert double_integrator.push_at_the_wall(safe) <= 0.8 - 1e-4  # the certificate's margin
 
 
+def test_pendulum_model_is_the_environments_dynamics(pendulum):
+    """The model written from the source against Pendulum-v1 itself: one step over a tiny dt is x + dt (f + g u)
+    to O(dt^2), at states and torques across the range."""
+    plant = pendulum.pendulum_plant()
+    env = gym.make("Pendulum-v1").unwrapped
+    env.reset(seed=0)
+    env.dt = 1e-6
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x, u = np.array([rng.uniform(-np.pi, np.pi), rng.uniform(-5.0, 5.0)]), np.array([rng.uniform(-2.0, 2.0)])
+        env.state = x.copy()
+        env.step(u)
+        np.testing.assert_allclose((env.state - x) / env.dt, plant.dynamics(x, u), rtol=1e-5, atol=1e-4)
+
+
 def test_pendulum_holds_its_angle_limit_under_a_push_at_the_torque_limit(pendulum):
     rows = pendulum.measure(scales=(4.0,), margins=(0.0, 1e-6), seeds=range(2), steps=200)
     by_key = {(row["filter"], row["integrator"], row["margin"]): row for row in rows}
