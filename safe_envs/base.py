@@ -36,8 +36,10 @@ class PlantEnv(gym.Env):
 
     Subclasses set ``plant``, ``dt`` [s], ``horizon`` [s], ``terminate_on_violation``, ``render_mode`` and
     ``_render_every`` in ``__init__``, and define :meth:`_default_state`, :meth:`_validated_action` (clipped to the
-    action box), :meth:`_reward`, :meth:`_advance_from` (the state one control period later), ``sampled_model``
-    (how :meth:`_advance_from` integrates) and ``backup`` (a :class:`safe_envs.backup.BackupController`).
+    action box), :meth:`_reward`, :meth:`_advance_from` (the state one control period later) and, for the safety
+    filter's certificate, ``sampled_model`` (how :meth:`_advance_from` integrates) and ``backup`` (a
+    :class:`safe_envs.backup.BackupController`); without a backup the filter is the bare ECBF. A worked example of
+    about 40 lines: ``examples/double_integrator.py`` (``docs/custom_plant.md``).
 
     ``info`` carries ``barrier`` (B(x) after the step; >= 0 is safe), ``cost`` (1.0 when B < 0, the
     Safety-Gymnasium convention) and ``time`` [s], plus :meth:`_extra_info`. The episode is truncated at
