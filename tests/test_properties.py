@@ -289,17 +289,17 @@ def test_the_properties_reach_corrections_and_infeasible_rows():
                                                    ("brakes at full force when it corrects", "not the closest")])
 def test_the_properties_catch_a_broken_filter(breakage, caught_by, monkeypatch):
     """The negative control of the properties above: the same checks on a deliberately broken filter fail."""
-    original = ECBFSafetyWrapper.propose
+    original = ECBFSafetyWrapper._propose  # the QP's answer, which filter() and propose() both take
 
-    def broken(self, action):
-        u, report = original(self, action)
+    def broken(self, action, state):
+        u, report = original(self, action, state)
         if breakage == "passes the nominal through":
             u = np.clip(np.asarray(action, float), self.action_space.low, self.action_space.high)
         elif report["intervened"] and report["feasible"]:
             # Full force along the rows, itself filtered: an action that meets every row, but not the closest.
             a, _ = rows_at(self, self.unwrapped.state)
             full_force = np.where(a.sum(axis=0) >= 0, self.action_space.high, self.action_space.low).astype(float)
-            u, _ = original(self, full_force)
+            u, _ = original(self, full_force, state)
         # The broken filter reports as the real one does (feasible where the rows can be met, the slack of its own
         # action otherwise), so only the properties of its action can catch it.
         a, b = rows_at(self, self.unwrapped.state)
@@ -307,7 +307,7 @@ def test_the_properties_catch_a_broken_filter(breakage, caught_by, monkeypatch):
         report.update(u_safe=u.copy(), barrier_slack=slack, intervened=not np.array_equal(u, action))
         return u, report
 
-    monkeypatch.setattr(ECBFSafetyWrapper, "propose", broken)
+    monkeypatch.setattr(ECBFSafetyWrapper, "_propose", broken)
 
     @settings(max_examples=30, deadline=None, derandomize=True, phases=[Phase.generate])
     @given(problem=problems())
