@@ -1,0 +1,265 @@
+"""Tests written from the mutants of the filter's core that the suite let survive (scripts/mutation_score.py).
+
+Each test pins a behaviour that a surviving mutant changed and no other test checked; the mutant it was written
+against is named in its docstring (mutmut's names, ``docs/reliability.md``).
+"""
+
+import math
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sympy
+
+import safe_envs  # noqa: F401  (registers the environments)
+from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
+import wrappers.certificate as certificate_module
+from wrappers.certificate import BackupWarning, _cache_directory, _Printer
+from wrappers.ecbf import ExponentialCBF
+
+CART_POLES = (-0.12 * np.arange(10, 16)).tolist()  # the paper's p_b (Sec. IV.A)
+# A state the backup certifies at which a full push is refused and a full brake is not (found by bisection on the
+# speed: at 0.3717 m/s the push is certified, at 0.375 m/s not even the state is).
+EDGE = np.array([2.4, 2.6, 2.7, 0.372, 0.372, 0.372])
+
+
+def cart_filter(**kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=kwargs.pop("poles", CART_POLES), **kwargs)
+
+
+# -- the wrapper ---------------------------------------------------------------------------------------------------
+
+
+def test_reset_passes_the_seed_to_the_environment():
+    """``ECBFSafetyWrapper.reset__mutmut_2``: ``reset(seed=None)`` instead of the caller's seed."""
+    safe, draws = cart_filter(backup=None), []
+    for seed in (11, 11, 12):
+        safe.reset(seed=seed)
+        draws.append(safe.unwrapped.np_random.random(4))
+    reference = gym.make("CartSpring-v0")
+    reference.reset(seed=11)
+    np.testing.assert_array_equal(draws[0], reference.unwrapped.np_random.random(4))
+    np.testing.assert_array_equal(draws[0], draws[1])
+    assert not np.array_equal(draws[0], draws[2])  # the seed is what makes them equal
+
+
+def test_certified_without_a_backup_is_membership_of_the_safe_set():
+    """``ECBFSafetyWrapper.certified__mutmut_10``: with ``backup=None`` the answer is B(x) >= 0 for each barrier."""
+    safe = cart_filter(backup=None)
+    safe.reset(seed=0)
+    limit = 63 / 20  # CartSpring-v0: B = 3.15 - x3
+    assert safe.certified() and safe.certified(np.array([0.0, 0.0, limit, 0, 0, 0]))
+    assert not safe.certified(np.array([0.0, 0.0, limit + 1e-6, 0, 0, 0]))
+    two = cart_filter(backup=None, barrier=[None, lambda x: 1.0 + x[0]], poles=[CART_POLES, [-1.0, -1.1]])
+    assert two.certified(np.array([0.0, 0.0, 3.0, 0, 0, 0]))
+    assert not two.certified(np.array([-1.01, 0.0, 3.0, 0, 0, 0]))  # the second barrier alone fails
+
+
+def test_several_barriers_report_each_value_at_the_filtered_state():
+    """``ECBFSafetyWrapper.propose__mutmut_91``: ``info["barriers"]`` of the several-barrier path left empty."""
+    safe = cart_filter(backup=None, barrier=[None, lambda x: 2.0 - x[0] ** 2], poles=[CART_POLES, [-1.0, -1.1]])
+    state = np.array([0.3, 0.5, 0.7, 0.1, 0.2, 0.3])
+    safe.reset(options={"state": state})
+    _, _, _, _, info = safe.step(np.array([1.0]))
+    np.testing.assert_allclose(info["safety_filter"]["barriers"], [3.15 - 0.7, 2.0 - 0.3**2], rtol=1e-12)
+
+
+def test_feasibility_report_counts_the_states_where_the_bound_cannot_meet_the_row():
+    """``ECBFSafetyWrapper.feasibility_report__mutmut_10``: the bounds passed on wrongly (no test called it).
+
+    For one input the row a u >= b is feasible in |u| <= 5 N exactly when 5 |a| >= b: checked independently at
+    the worst state, and a box at rest far from the limit has no infeasible state."""
+    safe = cart_filter(backup=None)
+    near = safe.feasibility_report([-0.5] * 3 + [-0.3] * 3, [2.5, 2.8, 3.0] + [0.3] * 3, n_samples=150)
+    assert 0 < near.n_infeasible <= near.n_safe and near.fraction_infeasible == near.n_infeasible / near.n_safe
+    row = safe.certificates[0].row(near.worst_state)
+    assert 5.0 * np.abs(row.a).sum() < row.b
+    np.testing.assert_allclose(near.worst_violation, row.b - 5.0 * np.abs(row.a).sum(), rtol=1e-6)
+    far = safe.feasibility_report([-0.5] * 3 + [-0.05] * 3, [0.5] * 3 + [0.05] * 3, n_samples=50)
+    assert far.n_safe > 0 and far.n_infeasible == 0
+
+
+# -- the ECBF ------------------------------------------------------------------------------------------------------
+
+
+def test_corollary2_message_lists_each_failing_output():
+    """``ExponentialCBF.check_initial_state__mutmut_19``: the failing outputs joined wrongly in the message.
+
+    At rest with the three carts together (no spring force) every L_f^k B, k >= 1, vanishes, so by eq. (41)
+    y_i = p_1 ... p_i B with p_i = -poles[i-1]: by hand, y_0 = -0.05, y_1 = -0.06, y_2 = -0.0792 for x3 = 3.2 m."""
+    plant = gym.make("CartSpring-v0").unwrapped.plant
+    ecbf = ExponentialCBF(plant, plant.barrier, CART_POLES)
+    with pytest.raises(ValueError, match=r": y_0 = -0\.05, y_1 = -0\.06, y_2 = -0\.0792, y_3 = -0\.114, "):
+        ecbf.check_initial_state(np.array([3.2, 3.2, 3.2, 0.0, 0.0, 0.0]), on_failure="raise")
+
+
+def test_an_output_exactly_at_minus_the_tolerance_is_not_a_failure():
+    """``ExponentialCBF.corollary2_failures__mutmut_5``: ``<=`` for ``<``; the docstring says *below* -tolerance.
+
+    B = -x3 at rest at x3 = 0.5 m: y_0 = -0.5 exactly and y_1 = 1.2 y_0 = -0.6 (eq. 41, B' = 0 at rest)."""
+    plant = gym.make("CartSpring-v0").unwrapped.plant
+    ecbf = ExponentialCBF(plant, -plant.state_symbols[2], CART_POLES)
+    x0 = np.array([0.5, 0.5, 0.5, 0.0, 0.0, 0.0])
+    assert ecbf.outputs(x0)[0] == -0.5
+    failures = ecbf.corollary2_failures(x0, tolerance=0.5)
+    assert 0 not in failures and 1 in failures
+
+
+# -- the QP --------------------------------------------------------------------------------------------------------
+
+
+def test_integer_data_give_the_float_answer():
+    """``SafetyQP._projection__mutmut_18``: the target kept as integers, so a safe integer target came back as an
+    integer array."""
+    qp = SafetyQP(1, 1, u_min=[-5.0], u_max=[5.0])
+    for target, b in ((np.array([1]), np.array([0])), (np.array([-3]), np.array([1]))):
+        result = qp.solve(np.eye(1, dtype=int), target, hard_a=np.array([[2]]), hard_b=b)
+        reference = qp.solve(np.eye(1), target.astype(float), hard_a=np.array([[2.0]]), hard_b=b.astype(float))
+        assert result.u.dtype == np.float64
+        np.testing.assert_array_equal(result.u, reference.u)
+        assert result.status == reference.status
+
+
+def test_a_bound_beyond_the_box_gives_one_least_violating_input_however_far():
+    """``SafetyQP.solve__mutmut_116``: the normalised bound clipped to reach + 2 instead of reach + 1.
+
+    solve() clips a bound that the box can never meet to just outside the row's reach, so the relaxed problem is
+    the same for every such bound (with a_2 = 1e-7 the penalty leaves u_2 inside the box, where it would move
+    with the bound by 2 a_2 per unit otherwise); the violation is still reported in the row's own units."""
+    qp = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0], closed_form=False)
+    a = np.array([[1.0, 1e-7]])
+    answers = [qp.solve(np.eye(2), np.array([0.2, -0.3]), hard_a=a, hard_b=np.array([b])) for b in (2.5, 60.0)]
+    np.testing.assert_array_equal(answers[0].u, answers[1].u)
+    assert -0.3 < answers[0].u[1] < 1.0 and abs(answers[0].u[0] - 1.0) < 1e-9  # u_2 moved by the penalty, in the box
+    for b, answer in zip((2.5, 60.0), answers):
+        assert answer.status == "relaxed" and not answer.feasible
+        np.testing.assert_allclose(answer.hard_slack, b - a @ answer.u, rtol=1e-12)
+
+
+def test_batch_projection_keeps_an_inert_row_infeasible_beside_a_relaxed_one():
+    """``project_onto_halfspace_box__mutmut_225``: the relaxed rows' feasibility overwrote that of a row with no
+    input direction (0 . u >= 1 holds for no u) in the same batch."""
+    batch = project_onto_halfspace_box(np.zeros((3, 2)), np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 0.0]]),
+                                       np.array([1.0, 5.0, 0.5]), np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    np.testing.assert_array_equal(batch.feasible, [False, False, True])
+    np.testing.assert_allclose(batch.slack, [1.0, 3.0, 0.0])
+    np.testing.assert_allclose(batch.u[1:], [[1.0, 1.0], [0.5, 0.0]])
+    for k in range(3):  # each problem alone, through SafetyQP
+        alone = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0]).solve(
+            np.eye(2), np.zeros(2), hard_a=batch_rows(k)[0], hard_b=batch_rows(k)[1])
+        assert alone.feasible == batch.feasible[k]
+
+
+def batch_rows(k):
+    rows = [([0.0, 0.0], 1.0), ([1.0, 1.0], 5.0), ([1.0, 0.0], 0.5)]
+    return np.array([rows[k][0]]), np.array([rows[k][1]])
+
+
+# -- the certificate -----------------------------------------------------------------------------------------------
+
+
+def test_printer_writes_code_that_evaluates_to_the_expression():
+    """``_Printer._print_Infinity__mutmut_1`` (and its siblings): the generated source for min, max and the
+    infinities, evaluated, against sympy's own value."""
+    x, y, z = sympy.symbols("x y z", real=True)
+    printer = _Printer({"fully_qualified_modules": True, "inline": True})
+    values = {x: 0.5, y: -2.0, z: 3.0}
+    for expression in (sympy.oo, -sympy.oo, sympy.Max(x, y), sympy.Min(x, y, z), sympy.Max(x, sympy.Min(y, z))):
+        code = printer.doprint(expression)
+        value = eval(code, {"math": math}, {str(s): v for s, v in values.items()})  # noqa: S307 (our own printer)
+        assert value == float(expression.subs(values)), code
+    assert printer.doprint(sympy.oo) == "math.inf" and printer.doprint(-sympy.oo) == "-math.inf"
+
+
+def test_cache_directory_is_the_configured_one(tmp_path, monkeypatch):
+    """``_cache_directory__mutmut_19``: an existing cache directory refused, so a fresh temporary one was used."""
+    existing = tmp_path / "cache"
+    existing.mkdir()
+    monkeypatch.setenv("ECBF_CACHE_DIR", str(existing))
+    assert _cache_directory() == str(existing)
+    monkeypatch.setenv("ECBF_CACHE_DIR", str(tmp_path / "new" / "cache"))
+    assert _cache_directory() == str(tmp_path / "new" / "cache") and (tmp_path / "new" / "cache").is_dir()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("ECBF_CACHE_DIR", str(blocker / "cache"))  # cannot be created: a temporary one instead
+    fallback = _cache_directory()
+    assert fallback != str(blocker / "cache") and Path(fallback).is_dir()
+
+
+def test_a_generated_module_loads_from_disk_as_it_compiled(monkeypatch):
+    """``_compiled_module__mutmut_33`` (and its siblings): the kernels of a certificate are imported once per
+    process and kept; this imports them afresh from the cache directory (the in-process table emptied), as a new
+    process does, and checks the new module against the kept one."""
+    certificate = cart_filter().backup_certificate
+    kept = certificate._kernel
+    monkeypatch.setattr(certificate_module, "_MODULES", {})
+    fresh = certificate_module._compiled_module(certificate._source())
+    assert fresh is not kept and certificate_module._MODULES == {fresh.__name__.removeprefix("_ecbf_certificate_"):
+                                                                  fresh}
+    for state in (np.zeros(6), EDGE, np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])):
+        args = (certificate.margins, certificate.max_steps, certificate._centre, certificate._half,
+                certificate._fraction)
+        assert fresh.certify_state(state, *args)[:2] == kept.certify_state(state, *args)[:2]
+
+
+def test_the_certificate_refuses_a_push_at_the_edge_and_accepts_a_brake():
+    """The state ``EDGE`` the next tests use: certified, a full push refused, a full brake accepted."""
+    certificate = cart_filter().backup_certificate
+    assert certificate.reset(EDGE)
+    assert certificate.decide(EDGE, np.array([-5.0])).certified
+    decision = certificate.decide(EDGE, np.array([5.0]))
+    assert decision.backup and decision.certified and decision.u[0] < 5.0
+
+
+class _NanLaw:
+    """A compiled kernel whose backup action is NaN (the rollouts and the rest are the kernel's)."""
+
+    def __init__(self, kernel):
+        self._kernel = kernel
+
+    def __getattr__(self, name):
+        return getattr(self._kernel, name)
+
+    @staticmethod
+    def saturated_law(*_):
+        return np.array([np.nan])
+
+
+def test_a_non_finite_backup_action_is_reported_uncertified_as_a_bool():
+    """``BackupCertificate.decide__mutmut_79``: ``certified=None`` (not a bool) when the backup action is NaN; it
+    ends up in ``info["safety_filter"]["certified"]``."""
+    certificate = cart_filter().backup_certificate
+    certificate._kernel = _NanLaw(certificate._kernel)
+    assert certificate.reset(EDGE)
+    with pytest.warns(BackupWarning, match="not finite"):
+        decision = certificate.decide(EDGE, np.array([5.0]))  # refused (see above): the backup would act
+    assert decision.certified is False and decision.backup is False and decision.backup_invalid is True
+    np.testing.assert_array_equal(decision.u, [5.0])  # the proposal, the one finite action left
+
+
+def test_decide_batch_is_decide_for_each_environment():
+    """``BackupCertificate.decide_batch__mutmut_*`` (no test of the core reached it): the batch against
+    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused."""
+    certificate = cart_filter().backup_certificate
+    far = np.array([2.2, 2.3, 2.4, 0.1, 0.1, 0.1])
+    fast = np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])  # not certified, whatever the action
+    states = np.array([far, EDGE, EDGE, fast, EDGE])
+    proposals = np.array([[5.0], [5.0], [5.0], [0.0], [-5.0]])
+    has_plan = np.array([True, True, False, True, False])
+    anchors = np.array([certificate.plan(x)[1] for x in states])
+    u, backup, certified, invalid, new_anchors, new_plan = certificate.decide_batch(states, proposals, anchors,
+                                                                                    has_plan)
+    for k in range(len(states)):
+        certificate._anchor = anchors[k].copy() if has_plan[k] else None
+        one = certificate.decide(states[k], proposals[k].copy())
+        np.testing.assert_array_equal(u[k], one.u)
+        assert (backup[k], certified[k], invalid[k]) == (one.backup, one.certified, one.backup_invalid)
+        assert new_plan[k] == certificate.has_plan
+        if certificate.has_plan:
+            np.testing.assert_array_equal(new_anchors[k], certificate._anchor)
+    np.testing.assert_array_equal(backup, [False, True, False, True, False])  # the cases are the intended ones
+    np.testing.assert_array_equal(certified, [True, True, False, True, True])
