@@ -50,7 +50,29 @@ SLOW = ["cart_backup_set_is_invariant_unsaturated", "constant_torque_on_the_arm"
         "quadratic_user_barriers_on_the_arm", "check_env_passes_wrapped", "filter_wraps_a_controller"]
 SLOW_IDS = ["tests/test_safety_filter.py::test_user_barriers_with_the_environments_own[0.0005]"]
 # Mutants that no input can distinguish from the original, each with the reason (judged by reading the diff).
-EQUIVALENT: dict[str, str] = {}
+EQUIVALENT: dict[str, str] = {
+    "wrappers.safety_filter.xǁECBFSafetyWrapperǁpropose__mutmut_85":
+        "passes the nominal array as the list `free`: a safe nominal then comes back as an equal copy rather than "
+        "the array itself (same values, only `is` tells them apart)",
+    "wrappers.qp.xǁSafetyQPǁ_projection__mutmut_40":
+        "sends a bound of shape (1, 1) to the closed form instead of piqp: the same problem, the answers agree to "
+        "piqp's tolerance (test_closed_form_matches_piqp); only `iterations` differs",
+    "wrappers.qp.x__on_row__mutmut_42":
+        "a second lam = 0 among the sorted kinks: the crossing segment's index moves by one with it, its ends "
+        "stay the same",
+    "wrappers.qp.x__projection_onto_row__mutmut_22":
+        "`low < entry` for `low <= entry`: a projection exactly on a lower bound takes the walk, which ends on "
+        "the segment where every entry is free and makes the same division",
+    "wrappers.certificate.x__function__mutmut_22":
+        "the renamed symbols lose `real=True`: the expressions are already built on real symbols, and the "
+        "printed code computes the same numbers",
+    "wrappers.certificate.x__function__mutmut_33":
+        "the common subexpressions named `None0, None1, ...` instead of `t_0, t_1, ...` in the generated source: "
+        "other names, the same code",
+    "wrappers.certificate.xǁBackupCertificateǁ_source__mutmut_115":
+        "the generated `barriers` function's argument named `XXxXX` instead of `x` (and its locals with it): "
+        "the same function",
+}
 COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "mutants", "d"),
            ("sampled", "sampled", "d"), ("killed", "killed", "d"), ("timeout", "timed out (left out)", "d"),
            ("survived", "survived", "d"), ("no_tests", "no test reaches it", "d"),

@@ -18,6 +18,7 @@ from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
 import wrappers.certificate as certificate_module
 from wrappers.certificate import BackupWarning, _cache_directory, _Printer
 from wrappers.ecbf import ExponentialCBF
+from wrappers.lie_derivatives import lie_derivatives
 
 CART_POLES = (-0.12 * np.arange(10, 16)).tolist()  # the paper's p_b (Sec. IV.A)
 # A state the backup certifies at which a full push is refused and a full brake is not (found by bisection on the
@@ -81,6 +82,31 @@ def test_feasibility_report_counts_the_states_where_the_bound_cannot_meet_the_ro
     np.testing.assert_allclose(near.worst_violation, row.b - 5.0 * np.abs(row.a).sum(), rtol=1e-6)
     far = safe.feasibility_report([-0.5] * 3 + [-0.05] * 3, [0.5] * 3 + [0.05] * 3, n_samples=50)
     assert far.n_safe > 0 and far.n_infeasible == 0
+
+
+def test_the_output_metric_is_the_closest_action_in_the_output_on_the_arm():
+    """``_output_chains__mutmut_7``: ``metric="output"`` silently filtered in the input metric (the cart, with one
+    input, cannot tell the two apart).
+
+    KKT of min ||A(x) (u - u_nom)||^2 s.t. a . u >= b with the row active and no bound: a . u = b and
+    A^T A (u - u_nom) = lam a with lam > 0; A(x) is built here from the outputs' Lie derivatives. The input
+    metric's answer (u - u_nom parallel to a) is another point, so the check has power."""
+    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=[-5.0, -5.5, -6.0, -10.0], metric="output",
+                             backup=None)
+    state = np.array([0.3, 0.2, 0.3, 0.2, 1.5, 1.0, 1.5, 1.0])  # falling toward the height limit
+    safe.reset(options={"state": state})
+    nominal = np.array([-50.0, -50.0])
+    u, report = safe.propose(nominal)
+    assert report["status"] == "solved" and np.all(np.abs(u) < 600.0)
+    row = safe.certificates[0].row(state)
+    decoupling = np.array([lie_derivatives(safe.plant, y)(state)[2] for y in safe.plant.output])
+    np.testing.assert_allclose(row.a @ u, row.b, rtol=1e-9)
+    gradient = decoupling.T @ decoupling @ (u - nominal)
+    multiplier = gradient @ row.a / (row.a @ row.a)
+    assert multiplier > 0
+    np.testing.assert_allclose(gradient, multiplier * row.a, rtol=1e-7)
+    input_answer = nominal + (row.b - row.a @ nominal) / (row.a @ row.a) * row.a
+    assert np.linalg.norm(u - input_answer) > 1.0
 
 
 # -- the ECBF ------------------------------------------------------------------------------------------------------
@@ -204,6 +230,13 @@ def test_a_generated_module_loads_from_disk_as_it_compiled(monkeypatch):
         args = (certificate.margins, certificate.max_steps, certificate._centre, certificate._half,
                 certificate._fraction)
         assert fresh.certify_state(state, *args)[:2] == kept.certify_state(state, *args)[:2]
+
+
+def test_a_backup_horizon_that_is_not_a_positive_time_is_named():
+    """``BackupCertificate.__init____mutmut_36``: the error raised without its message."""
+    for horizon in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"horizon must be a positive finite time \[s\]; got"):
+            cart_filter(backup_horizon=horizon)
 
 
 def test_the_certificate_refuses_a_push_at_the_edge_and_accepts_a_brake():
