@@ -91,9 +91,10 @@ def test_the_output_metric_is_the_closest_action_in_the_output_on_the_arm():
     KKT of min ||A(x) (u - u_nom)||^2 s.t. a . u >= b with the row active and no bound: a . u = b and
     A^T A (u - u_nom) = lam a with lam > 0; A(x) is built here from the outputs' Lie derivatives. The input
     metric's answer (u - u_nom parallel to a) is another point, so the check has power."""
+    # Corollary 2 fails at this fast start (y_1 < 0), which is beside the point here: the metric is.
     safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=[-5.0, -5.5, -6.0, -10.0], metric="output",
-                             backup=None)
-    state = np.array([0.3, 0.2, 0.3, 0.2, 1.5, 1.0, 1.5, 1.0])  # falling toward the height limit
+                             backup=None, on_corollary2_failure="ignore")
+    state = np.array([1.2, 0.3, 1.2, 0.3, -1.5, -1.0, -1.5, -1.0])  # 0.57 m above the limit, falling toward it
     safe.reset(options={"state": state})
     nominal = np.array([-50.0, -50.0])
     u, report = safe.propose(nominal)
