@@ -69,6 +69,14 @@ def test_several_barriers_report_each_value_at_the_filtered_state():
     np.testing.assert_allclose(info["safety_filter"]["barriers"], [3.15 - 0.7, 2.0 - 0.3**2], rtol=1e-12)
 
 
+@pytest.mark.parametrize("poles", [None, [[-1.0, -1.1], [-1.0]]], ids=["default poles", "given poles"])
+def test_a_barrier_without_relative_degree_is_named(poles):
+    """``build_barriers__mutmut_70`` and ``_73``: with default poles the error about a barrier that no input
+    moves lost the barrier's name (it said ``h``); it must name it, as with given poles."""
+    with pytest.raises(ValueError, match=r"^barrier 1 = 2 has no relative degree"):
+        cart_filter(backup=None, barrier=[lambda x: 1.0 + x[0], lambda x: sympy.Integer(2)], poles=poles)
+
+
 def test_feasibility_report_counts_the_states_where_the_bound_cannot_meet_the_row():
     """``ECBFSafetyWrapper.feasibility_report__mutmut_10``: the bounds passed on wrongly (no test called it).
 
