@@ -72,6 +72,11 @@ EQUIVALENT: dict[str, str] = {
     "wrappers.certificate.xǁBackupCertificateǁ_source__mutmut_115":
         "the generated `barriers` function's argument named `XXxXX` instead of `x` (and its locals with it): "
         "the same function",
+    "wrappers.safety_filter.xǁECBFSafetyWrapperǁ__init____mutmut_11":
+        "records `barrier=None` for the spec, which the constructor overwrites two lines later with the "
+        "recorded barriers",
+    "wrappers.ecbf.xǁExponentialCBFǁ__init____mutmut_38":
+        "`np.asarray(..., dtype=None)` of python-control's gains, which are already a float array",
 }
 COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "mutants", "d"),
            ("sampled", "sampled", "d"), ("killed", "killed", "d"), ("timeout", "timed out (left out)", "d"),

@@ -35,6 +35,30 @@ def cart_filter(**kwargs):
 # -- the wrapper ---------------------------------------------------------------------------------------------------
 
 
+def test_the_spec_rebuilds_the_filter_with_its_arguments():
+    """``ECBFSafetyWrapper.__init____mutmut_18``: ``backup_horizon`` not recorded, so ``gym.make(safe.spec)``
+    built a filter with the default 12 s horizon."""
+    safe = cart_filter(backup_horizon=5.0, certificate_margin=2e-4)
+    rebuilt = gym.make(safe.spec)
+    assert isinstance(rebuilt, ECBFSafetyWrapper)
+    assert rebuilt.backup_certificate.horizon == 5.0 != cart_filter().backup_certificate.horizon
+    np.testing.assert_array_equal(rebuilt.backup_certificate.margins, [2e-4])
+
+
+class _NoPlant(gym.Env):
+    """An environment that does not reveal a plant."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+
+def test_an_environment_without_a_plant_is_told_what_to_use():
+    """``ECBFSafetyWrapper.__init____mutmut_53``: the advice of the error garbled."""
+    with pytest.raises(TypeError, match=r"_NoPlant has no 'plant' and 'state' attributes \(use an environment from "
+                                        r"safe_envs, or give yours a ControlAffinePlant\)$"):
+        ECBFSafetyWrapper(_NoPlant(), poles=CART_POLES)
+
+
 def test_reset_passes_the_seed_to_the_environment():
     """``ECBFSafetyWrapper.reset__mutmut_2``: ``reset(seed=None)`` instead of the caller's seed."""
     safe, draws = cart_filter(backup=None), []
