@@ -77,6 +77,8 @@ EQUIVALENT: dict[str, str] = {
         "recorded barriers",
     "wrappers.ecbf.xǁExponentialCBFǁ__init____mutmut_38":
         "`np.asarray(..., dtype=None)` of python-control's gains, which are already a float array",
+    "wrappers.ecbf.xǁExponentialCBFǁ__init____mutmut_75":
+        "the output-coefficient loop from i = 0: that pass adds the last row, still all zeros, to the first",
     "wrappers.ecbf.xǁExponentialCBFǁ__init____mutmut_40":
         "`np.asarray(...)` without `dtype=float` of python-control's gains, which are already a float array",
 }
