@@ -85,7 +85,8 @@ EQUIVALENT: dict[str, str] = {
 COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "mutants", "d"),
            ("sampled", "sampled", "d"), ("killed", "killed", "d"), ("timeout", "timed out (left out)", "d"),
            ("survived", "survived", "d"), ("no_tests", "no test reaches it", "d"),
-           ("equivalent", "equivalent", "d"), ("score", "killed share", ".2f"), ("ci", "95 % CI", "s")]
+           ("equivalent", "equivalent", "d"), ("score", "killed share", ".2f"), ("ci", "95 % CI", "s"),
+           ("raw", "share, equivalents as survivors", ".2f")]
 
 
 def _mutmut_config(tests) -> str:
@@ -171,7 +172,8 @@ def summarise(label: str, generated: dict, sample: dict, status: dict) -> list[d
         count = {s: sum(status[n] == s for n in counted) for s in ("killed", "timeout", "survived", "no tests")}
         trials = len(counted) - count["timeout"]
         score, interval = _share(count["killed"], trials)
-        rows.append({"label": label, "module": module, "sampled": len(names), "killed": count["killed"],
+        raw = count["killed"] / (len(names) - sum(status[n] == "timeout" for n in names) or float("nan"))
+        rows.append({"label": label, "module": module, "sampled": len(names), "killed": count["killed"], "raw": raw,
                      "timeout": count["timeout"], "survived": count["survived"], "no_tests": count["no tests"],
                      "equivalent": len(names) - len(counted), "other": trials - count["killed"] - count["survived"]
                      - count["no tests"], "score": score, "ci": interval,

@@ -14,8 +14,8 @@ import pytest
 import sympy
 
 import safe_envs  # noqa: F401  (registers the environments)
-from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
 import wrappers.certificate as certificate_module
+from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
 from wrappers.certificate import BackupWarning, _cache_directory, _Printer
 from wrappers.ecbf import ExponentialCBF
 from wrappers.lie_derivatives import lie_derivatives
@@ -41,7 +41,7 @@ def test_the_spec_rebuilds_the_filter_with_its_arguments():
     safe = cart_filter(backup_horizon=5.0, certificate_margin=2e-4)
     rebuilt = gym.make(safe.spec)
     assert isinstance(rebuilt, ECBFSafetyWrapper)
-    assert rebuilt.backup_certificate.horizon == 5.0 != cart_filter().backup_certificate.horizon
+    assert rebuilt.backup_certificate.horizon == 5.0 != safe.unwrapped.backup.horizon  # not the default
     np.testing.assert_array_equal(rebuilt.backup_certificate.margins, [2e-4])
 
 
@@ -202,20 +202,16 @@ def test_a_bound_beyond_the_box_gives_one_least_violating_input_however_far():
 def test_batch_projection_keeps_an_inert_row_infeasible_beside_a_relaxed_one():
     """``project_onto_halfspace_box__mutmut_225``: the relaxed rows' feasibility overwrote that of a row with no
     input direction (0 . u >= 1 holds for no u) in the same batch."""
-    batch = project_onto_halfspace_box(np.zeros((3, 2)), np.array([[0.0, 0.0], [1.0, 1.0], [1.0, 0.0]]),
-                                       np.array([1.0, 5.0, 0.5]), np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    rows = [([0.0, 0.0], 1.0), ([1.0, 1.0], 5.0), ([1.0, 0.0], 0.5)]
+    a, b = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    batch = project_onto_halfspace_box(np.zeros((3, 2)), a, b, np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
     np.testing.assert_array_equal(batch.feasible, [False, False, True])
     np.testing.assert_allclose(batch.slack, [1.0, 3.0, 0.0])
     np.testing.assert_allclose(batch.u[1:], [[1.0, 1.0], [0.5, 0.0]])
     for k in range(3):  # each problem alone, through SafetyQP
-        alone = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0]).solve(
-            np.eye(2), np.zeros(2), hard_a=batch_rows(k)[0], hard_b=batch_rows(k)[1])
+        alone = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0]).solve(np.eye(2), np.zeros(2), hard_a=a[k:k + 1],
+                                                                            hard_b=b[k:k + 1])
         assert alone.feasible == batch.feasible[k]
-
-
-def batch_rows(k):
-    rows = [([0.0, 0.0], 1.0), ([1.0, 1.0], 5.0), ([1.0, 0.0], 0.5)]
-    return np.array([rows[k][0]]), np.array([rows[k][1]])
 
 
 # -- the certificate -----------------------------------------------------------------------------------------------
@@ -308,7 +304,7 @@ def test_a_non_finite_backup_action_is_reported_uncertified_as_a_bool():
 
 
 def test_decide_batch_is_decide_for_each_environment():
-    """``BackupCertificate.decide_batch__mutmut_*`` (no test of the core reached it): the batch against
+    """``BackupCertificate.decide_batch__mutmut_*`` (only the batched filter's tests reach it): the batch against
     :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused."""
     certificate = cart_filter().backup_certificate
     far = np.array([2.2, 2.3, 2.4, 0.1, 0.1, 0.1])
