@@ -1,19 +1,21 @@
 """The suite's power on the filter's core: the share of mutants of its four modules that the fast tests kill.
 
-    python scripts/mutation_score.py --label after                       # 30 mutants a module, seed 0
-    python scripts/mutation_score.py --label before --tests tests/test_qp.py tests/test_ecbf.py ...
-    python scripts/mutation_score.py --label after --write-docs docs/reliability.md
+    python scripts/mutation_score.py --label before --tests tests/test_qp.py tests/test_ecbf.py \
+        tests/test_lie_derivatives.py tests/test_safety_filter.py tests/test_certificate.py
+    python scripts/mutation_score.py --label after --rerun-survivors-of before --write-docs docs/reliability.md
+    python scripts/mutation_score.py --label fresh --per-module 50 --seed 1     # a new sample, all of TESTS
 
 mutmut (the ``mutation`` extra) mutates ``wrappers/qp.py``, ``ecbf.py``, ``safety_filter.py`` and
 ``certificate.py`` (an operator, a constant, a comparison, a call's argument at a time) in a scratch copy of the
 packages and the chosen test files under ``--workdir`` (default ``results/mutation``, git-ignored), so nothing in
 the working tree changes. mutmut runs for each mutant only the tests that reach the mutated function, with ``-x``.
 All mutants of a module are generated; a seeded random sample of ``--per-module`` of them is run (the same names
-for the same source and seed, so a ``before`` and an ``after`` run test the same mutants). A mutant is killed when
-a test fails or it times out; the share killed gets a Clopper-Pearson 95 % interval (``scipy.stats.binomtest``).
-Mutants judged equivalent (no input can tell them from the original) are listed in ``EQUIVALENT`` with the
-reason, and left out of the share. Each run is stored under its ``--label`` in ``docs/mutation_score.json``; the
-docs table shows every stored run. The surviving mutants' diffs go to ``<workdir>/<label>/survivors.txt``.
+for the same source and seed). ``--rerun-survivors-of LABEL`` takes a stored run's sample and reruns only what it
+did not kill. The share killed gets a Clopper-Pearson 95 % interval (``scipy.stats.binomtest``); timed-out
+mutants are left out of it, and so are those judged equivalent (no input can tell them from the original), listed
+in ``EQUIVALENT`` with the reason; the last column counts those as survivors instead. Each run is stored under its
+``--label`` in ``docs/mutation_score.json``; the docs table shows every stored run. The surviving mutants' diffs go
+to ``<workdir>/<label>/survivors.txt``.
 
 The generated numba kernels of mutated certificates are compiled into ``<workdir>/numba-cache``
 (``ECBF_CACHE_DIR``), seeded from ``~/.cache/ecbf-safe-control``, so the user's cache holds no mutant's kernel.
