@@ -305,7 +305,8 @@ def test_a_non_finite_backup_action_is_reported_uncertified_as_a_bool():
 
 def test_decide_batch_is_decide_for_each_environment():
     """``BackupCertificate.decide_batch__mutmut_*`` (only the batched filter's tests reach it): the batch against
-    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused."""
+    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused; and
+    ``decide_batch__mutmut_9``: integer proposals kept as integers."""
     certificate = cart_filter().backup_certificate
     far = np.array([2.2, 2.3, 2.4, 0.1, 0.1, 0.1])
     fast = np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])  # not certified, whatever the action
@@ -325,3 +326,7 @@ def test_decide_batch_is_decide_for_each_environment():
             np.testing.assert_array_equal(new_anchors[k], certificate._anchor)
     np.testing.assert_array_equal(backup, [False, True, False, True, False])  # the cases are the intended ones
     np.testing.assert_array_equal(certified, [True, True, False, True, True])
+    # Integer proposals (a discrete policy's): the same floats, the backup's actions not truncated to integers.
+    from_integers = certificate.decide_batch(states, proposals.astype(int), anchors, has_plan)
+    assert from_integers[0].dtype == np.float64
+    np.testing.assert_array_equal(from_integers[0], u)
