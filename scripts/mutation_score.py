@@ -74,6 +74,10 @@ EQUIVALENT: dict[str, str] = {
     "wrappers.certificate.xǁBackupCertificateǁ_source__mutmut_115":
         "the generated `barriers` function's argument named `XXxXX` instead of `x` (and its locals with it): "
         "the same function",
+    "wrappers.certificate.x__step_source__mutmut_71":
+        "the generated `dynamics` function's input argument named `U` instead of `u`: the same function",
+    "wrappers.certificate.xǁBackupCertificateǁ_source__mutmut_101":
+        "the generated `anchors` function's argument named `XXxXX` instead of `x`: the same function",
     "wrappers.safety_filter.xǁECBFSafetyWrapperǁ__init____mutmut_11":
         "records `barrier=None` for the spec, which the constructor overwrites two lines later with the "
         "recorded barriers",

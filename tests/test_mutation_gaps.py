@@ -16,8 +16,8 @@ import sympy
 import safe_envs  # noqa: F401  (registers the environments)
 import wrappers.certificate as certificate_module
 from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
-from wrappers.certificate import BackupWarning, _cache_directory, _Printer
-from wrappers.ecbf import ExponentialCBF
+from wrappers.certificate import BackupCertificate, BackupWarning, _cache_directory, _Printer
+from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import lie_derivatives
 
 CART_POLES = (-0.12 * np.arange(10, 16)).tolist()  # the paper's p_b (Sec. IV.A)
@@ -156,6 +156,15 @@ def test_corollary2_message_lists_each_failing_output():
         ecbf.check_initial_state(np.array([3.2, 3.2, 3.2, 0.0, 0.0, 0.0]), on_failure="raise")
 
 
+def test_the_corollary2_warning_points_at_the_callers_reset():
+    """``ExponentialCBF.check_initial_state__mutmut_36`` (found in the fresh sample): the warning's stacklevel
+    dropped, so it named a line inside the wrappers instead of the user's ``reset`` call."""
+    safe = cart_filter(backup=None)
+    with pytest.warns(Corollary2Warning) as record:
+        safe.reset(options={"state": np.array([3.2, 3.2, 3.2, 0.0, 0.0, 0.0])})
+    assert record[0].filename == __file__
+
+
 def test_an_output_exactly_at_minus_the_tolerance_is_not_a_failure():
     """``ExponentialCBF.corollary2_failures__mutmut_5``: ``<=`` for ``<``; the docstring says *below* -tolerance.
 
@@ -259,6 +268,21 @@ def test_a_generated_module_loads_from_disk_as_it_compiled(monkeypatch):
         args = (certificate.margins, certificate.max_steps, certificate._centre, certificate._half,
                 certificate._fraction)
         assert fresh.certify_state(state, *args)[:2] == kept.certify_state(state, *args)[:2]
+
+
+def test_the_backup_action_is_saturated_into_asymmetric_bounds():
+    """``BackupCertificate.__init____mutmut_65`` (found in the fresh sample): the saturation's centre
+    (u_min + u_max) / 3, which only symmetric bounds (centre 0) hide. With bounds [-1, 5] N the compiled backup
+    action must stay within them and reach near both ends over states far from rest."""
+    base = gym.make("CartSpring-v0").unwrapped
+    certificate = BackupCertificate(base.plant, base.sampled_model, base.backup, [base.plant.barrier], [-1.0], [5.0])
+    rng = np.random.default_rng(0)
+    actions = []
+    for x in rng.normal(scale=2.0, size=(200, 6)):
+        _, anchor = certificate.plan(x)
+        actions.append(certificate._kernel.saturated_law(x, anchor, certificate._centre, certificate._half,
+                                                          certificate._fraction)[0])
+    assert -1.0 <= min(actions) < -0.9 and 4.5 < max(actions) <= 5.0
 
 
 def test_a_backup_horizon_that_is_not_a_positive_time_is_named():
