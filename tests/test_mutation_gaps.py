@@ -53,9 +53,11 @@ class _NoPlant(gym.Env):
 
 
 def test_an_environment_without_a_plant_is_told_what_to_use():
-    """``ECBFSafetyWrapper.__init____mutmut_53``: the advice of the error garbled."""
-    with pytest.raises(TypeError, match=r"_NoPlant has no 'plant' and 'state' attributes \(use an environment from "
-                                        r"safe_envs, or give yours a ControlAffinePlant\)$"):
+    """``ECBFSafetyWrapper.__init____mutmut_53``: the advice of the error garbled. It names both ways out, in full."""
+    with pytest.raises(TypeError, match=r"give the filter your model as plant= \(a safe_envs.ControlAffinePlant, with "
+                                        r"state= when env.unwrapped has no 'state'; see docs/custom_plant.md\), or use "
+                                        r"an environment that reveals its plant as env.unwrapped.plant \(a "
+                                        r"safe_envs.PlantEnv\)$"):
         ECBFSafetyWrapper(_NoPlant(), poles=CART_POLES)
 
 
