@@ -402,10 +402,36 @@ def test_bad_constructor_values():
         SafetyQP(1, 0, 1, soft_weights=[0.0])
 
 
-def test_non_finite_rows_raise():
-    qp = SafetyQP(1, 1)
-    with pytest.raises(FloatingPointError, match=r"hard rows are not finite"):
-        qp.solve([[1.0]], [0.0], [[np.nan]], [0.0])
+@pytest.mark.parametrize("closed_form", [True, False], ids=["closed_form", "piqp"])
+@pytest.mark.parametrize("a, b, expected", [
+    ([[np.nan]], [0.0], 2.0),  # no input direction: set aside, the nominal (inside the box) stays
+    ([[np.inf]], [1.0], 2.0),
+    ([[1.0]], [np.nan], 5.0),  # a direction, an unknown bound: as far along a as the box allows
+    ([[-2.0]], [np.inf], -5.0),
+], ids=["a_nan", "a_inf", "b_nan", "b_inf"])
+def test_non_finite_hard_row_is_an_infeasible_row(closed_form, a, b, expected):
+    """A hard (ECBF) row that is not finite never raises: the least-violating input, flagged, finite, bounded."""
+    qp = SafetyQP(1, 1, u_min=[-5.0], u_max=[5.0], closed_form=closed_form)
+    result = qp.solve(np.eye(1), [2.0], a, b, cost_minimiser=[2.0])
+    assert result.u[0] == pytest.approx(expected, abs=1e-8)  # piqp's relaxed answer is not polished
+    assert not result.feasible and result.status == "non-finite" and result.hard_slack.tolist() == [np.inf]
+    holds = qp.solve(np.eye(1), [2.0], [[1.0]], [-np.inf], cost_minimiser=[2.0])  # met by every input
+    assert holds.feasible and holds.status == "unconstrained" and holds.u.tolist() == [2.0]
+
+
+def test_a_non_finite_row_leaves_the_other_rows_enforced():
+    qp = SafetyQP(2, 2, u_min=[-1.0, -1.0], u_max=[1.0, 1.0])
+    result = qp.solve(np.eye(2), [0.5, 0.5], [[1.0, 0.0], [np.nan, 1.0]], [0.8, 0.0])
+    np.testing.assert_allclose(result.u, [0.8, 0.5], atol=1e-9)  # the projection onto the finite row
+    assert not result.feasible and result.status == "non-finite"
+    assert result.hard_slack[0] == pytest.approx(0.0, abs=1e-9) and result.hard_slack[1] == np.inf
+
+
+def test_non_finite_soft_rows_raise():
+    """A CLF row (soft) that is not finite is the controller's error, not a state the filter meets: it raises."""
+    qp = SafetyQP(1, 0, 1)
+    with pytest.raises(FloatingPointError, match=r"soft rows are not finite"):
+        qp.solve([[1.0]], [0.0], soft_a=[[np.nan]], soft_b=[0.0])
 
 
 def test_non_finite_target_raises():
@@ -524,8 +550,7 @@ def test_closed_form_used_only_for_its_case(monkeypatch):
     assert not calls
     qp.solve(2.0 * np.eye(2), [-1.0, 1.0], [[1.0, 1.0]], [1.0])  # another metric: piqp
     assert calls
-    with pytest.raises(FloatingPointError, match=r"hard rows are not finite"):
-        qp.solve(np.eye(2), [0.0, 0.0], [[np.nan, 1.0]], [0.0])
+    assert qp.solve(np.eye(2), [0.0, 0.0], [[np.nan, 1.0]], [0.0]).status == "non-finite"  # the general path's
     with pytest.raises(ValueError, match=r"hard rows must be an array of shape \(1, 2\)"):
         qp.solve(np.eye(2), [0.0, 0.0], [[1.0, 1.0, 1.0]], [0.0])
 

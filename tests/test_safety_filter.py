@@ -5,6 +5,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import sympy
 from gymnasium.utils.env_checker import check_env
 
 import safe_envs  # noqa: F401
@@ -368,6 +369,37 @@ def test_non_finite_nominal_is_filtered_from_zero(paper_poles, action):
     assert report["nominal_invalid"] and report["feasible"] and np.isfinite(u_safe).all() and u_safe[0] < 0
     row = safe.certificates[0].row(safe.unwrapped.state)
     assert row.a @ u_safe >= row.b - 1e-7
+
+
+def half_defined_barrier(x):
+    """Cart 1 below 1 m, with a term whose derivatives are not real where x2 < -1 m: there the ECBF row's input
+    entry (-1 / m_1) is finite and its bound NaN."""
+    return 1.0 - x[0] - 0.01 * sympy.sqrt(x[1] + 1.0)
+
+
+def test_non_finite_row_is_handled_as_an_infeasible_one():
+    """A rollout through states where the row is not finite goes on: there the least-violating action (full
+    braking, along the row's finite input entry), flagged; where the row is finite again, the usual filter."""
+    env = gym.make("CartSpring-v0", horizon=1.0)
+    safe = ECBFSafetyWrapper(env, barrier=half_defined_barrier, poles=[-2.0, -2.5], backup=None,
+                             on_corollary2_failure="ignore")
+    start = np.array([0.0, -1.5, 0.0, 0.0, 0.0, 0.0])  # the springs pull cart 2 back past -1 m within the second
+    safe.reset(options={"state": start})
+    statuses, actions = [], []
+    for step in range(200):
+        nominal = np.array([np.nan if step == 0 else 3.0])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # the NaN nominal's warning
+            _, _, _, _, info = safe.step(nominal)
+        report = info["safety_filter"]
+        statuses.append(report["status"])
+        actions.append(report["u_safe"][0])
+        if report["status"] == "non-finite":
+            assert not report["feasible"] and report["intervened"] and report["barrier_slack"][0] == np.inf
+            assert report["u_safe"][0] == pytest.approx(-5.0, abs=1e-7)  # a = -1 / m_1 < 0: brake fully
+    assert np.isfinite(actions).all() and np.isfinite(safe.unwrapped.state).all()
+    assert statuses[0] == "non-finite" and statuses[-1] != "non-finite"
+    assert safe.unwrapped.state[1] > -1.0
 
 
 def test_wrong_shape_names_the_expected_shape(paper_poles):

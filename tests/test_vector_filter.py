@@ -10,6 +10,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import sympy
 
 from safe_envs import CartSpringParams, cart_spring_plant
 from wrappers import (
@@ -219,6 +220,21 @@ def test_batch_falls_back_to_piqp_for_the_output_metric():
     actions = rng.uniform(-600.0, 600.0, (20, 2))
     assert_same_as_single("ElasticTwoLink-v0", states, actions, poles=PAPER_POLES["ElasticTwoLink-v0"],
                           metric="output")
+
+
+def test_batch_takes_non_finite_rows_as_infeasible_as_the_single_wrapper():
+    """Cart 1 below 1 m with a term not real where x2 < -1 m: at half the states the row's bound is NaN. Those get
+    the single wrapper's answer (the least-violating action, flagged), the others the closed form's."""
+    rng = np.random.default_rng(7)
+    states = random_states("CartSpring-v0", 12, rng)
+    states[::2, 1] = -1.5
+    actions = rng.uniform(-10.0, 10.0, (12, 1))
+    report = assert_same_as_single("CartSpring-v0", states, actions, poles=[-2.0, -2.5], backup=None,
+                                   barrier=lambda x: 1.0 - x[0] - 0.01 * sympy.sqrt(x[1] + 1.0))
+    assert (report.status[::2] == "non-finite").all() and not report.feasible[::2].any()
+    assert "non-finite" not in set(report.status[1::2]) and np.isfinite(report.u_safe).all()
+    # Along the finite input entry, -1 / m_1: full braking (piqp's relaxed answer, to its tolerance).
+    np.testing.assert_allclose(report.u_safe[::2], -5.0, atol=1e-7)
 
 
 # -- the Gymnasium vector wrapper ----------------------------------------------------------------------------------

@@ -64,7 +64,8 @@ class QPResult(NamedTuple):
         Whether all hard rows hold within the bounds.
     status : str
         ``"unconstrained"`` (the cost's minimiser already met every row: no solve), ``"solved"``,
-        ``"relaxed"`` (hard rows infeasible; least-violating input), or ``"fallback: <piqp status>"``.
+        ``"relaxed"`` (hard rows infeasible; least-violating input), ``"non-finite"`` (a hard row was not finite
+        at this state: handled as an infeasible row, see :meth:`SafetyQP.solve`) or ``"fallback: <piqp status>"``.
     iterations : int
         piqp iterations (0 when no solve was needed).
     """
@@ -168,7 +169,12 @@ class SafetyQP:
         cost_target : ndarray, shape (k,)
             v.
         hard_a, hard_b : ndarray, shapes (n_hard, m) and (n_hard,)
-            The rows A_hard u >= b_hard.
+            The rows A_hard u >= b_hard. A row that is not finite (a barrier's derivatives undefined or overflowing
+            at this state) is handled as an infeasible one, never raised: with a finite a and an infinite or NaN b
+            it is taken as unreachable (the least-violating input pushes along a as far as the bounds allow); with
+            a non-finite entry in a it gives no input direction and is set aside, as a row whose input gain
+            vanishes is. Either way the result is flagged ``feasible=False``, ``status="non-finite"``, with an
+            infinite ``hard_slack`` for that row. (b = -inf with a finite a holds for every input.)
         soft_a, soft_b : ndarray, shapes (n_soft, m) and (n_soft,)
             The rows A_soft u + d >= b_soft.
         cost_minimiser : ndarray, shape (m,), optional
@@ -189,8 +195,15 @@ class SafetyQP:
             )
         if not (np.isfinite(cost_matrix).all() and np.isfinite(cost_target).all()):
             raise ValueError(f"cost_matrix and cost_target must be finite; got {cost_matrix} and {cost_target}")
-        hard_a_raw, hard_b_raw = self._rows(hard_a, hard_b, self.n_hard, "hard")
+        hard_a_raw, hard_b_raw = self._rows(hard_a, hard_b, self.n_hard, "hard", finite=False)
         soft_a, soft_b = self._rows(soft_a, soft_b, self.n_soft, "soft")
+        # A non-finite hard row never reaches piqp: one without a finite input direction becomes a row with none
+        # (set aside below), a NaN bound an unreachable one (+inf, clipped below to just past the box's reach).
+        no_direction = ~np.isfinite(hard_a_raw).all(axis=1)
+        non_finite = no_direction | np.isnan(hard_b_raw) | (hard_b_raw == np.inf)
+        if non_finite.any():
+            hard_a_raw = np.where(no_direction[:, None], 0.0, hard_a_raw)
+            hard_b_raw = np.where(no_direction, -np.inf, np.where(np.isnan(hard_b_raw), np.inf, hard_b_raw))
         # Scaling, none of which changes the solution (piqp's own equilibration is not enough when the rows and the
         # cost span twelve orders of magnitude, as on the elastic arm):
         # - hard rows to unit norm; a row whose input gain vanishes at this state (L_g L_f^{r-1} B = 0, at a
@@ -206,7 +219,7 @@ class SafetyQP:
         hard_b = np.where(inert, -1.0, hard_b_raw / safe_norms)
         reach_low, reach_high = self._reach(hard_a)
         hard_b = np.clip(hard_b, reach_low - 1.0, reach_high + 1.0)
-        self._hard_rows = hard_a_raw, hard_b_raw, bool((inert & (hard_b_raw > 0)).any())
+        self._hard_rows = hard_a_raw, hard_b_raw, bool((inert & (hard_b_raw > 0)).any()), non_finite
         soft_norms = np.maximum(np.linalg.norm(soft_a, axis=1), _ROW_SCALE_FLOOR)
         soft_a, soft_b = soft_a / soft_norms[:, None], soft_b / soft_norms
         self._soft_norms = soft_norms
@@ -364,15 +377,19 @@ class SafetyQP:
 
     def _result(self, u, soft_slack, feasible, status, iterations) -> QPResult:
         """Package a solution, with the hard rows' violations in their own (unscaled) units."""
-        hard_a, hard_b, inert_violated = self._hard_rows
-        feasible = bool(feasible and not inert_violated)
+        hard_a, hard_b, inert_violated, non_finite = self._hard_rows
+        feasible = bool(feasible and not inert_violated and not non_finite.any())
+        if feasible:  # every row met to the solver's tolerance: a rounding-level residue is not a violation
+            hard_slack = np.zeros(self.n_hard)
+        else:
+            with np.errstate(invalid="ignore"):  # inf - inf where an unreachable row ignores an unbounded input
+                hard_slack = np.where(non_finite, np.inf, self._violation(hard_a, hard_b, u))
         return QPResult(
             u=u,
             soft_slack=np.asarray(soft_slack, dtype=float) * self._soft_norms,
-            # Feasible means every row met to the solver's tolerance: a rounding-level residue is not a violation.
-            hard_slack=np.zeros(self.n_hard) if feasible else self._violation(hard_a, hard_b, u),
+            hard_slack=hard_slack,
             feasible=feasible,
-            status=status,
+            status="non-finite" if non_finite.any() else status,
             iterations=iterations,
         )
 
@@ -386,7 +403,7 @@ class SafetyQP:
         status = solver.solve()
         return status, np.array(solver.result.x, dtype=float), int(solver.result.info.iter)
 
-    def _rows(self, a, b, count, kind):
+    def _rows(self, a, b, count, kind, finite=True):
         m = self.n_inputs
         if count == 0:
             return np.zeros((0, m)), np.zeros(0)
@@ -401,7 +418,7 @@ class SafetyQP:
                 f"{kind} rows must be an array of shape ({count}, {m}) and a vector of shape ({count},); got "
                 f"{None if a is None else a.shape} and {None if b is None else b.shape}"
             )
-        if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        if finite and not (np.isfinite(a).all() and np.isfinite(b).all()):
             raise FloatingPointError(f"{kind} rows are not finite at this state: a = {a}, b = {b}")
         return a, b
 

@@ -215,8 +215,12 @@ class BatchSafetyFilter:
         ValueError
             If ``states`` does not have shape (N, n) or ``actions`` shape (N, m) (a flat (N,) is accepted when
             m = 1).
-        FloatingPointError
-            If an ECBF row is not finite at some state (the environments are named).
+
+        Notes
+        -----
+        An ECBF row that is not finite at some state is handled there as :class:`wrappers.SafetyQP` handles it
+        (an infeasible row: the least-violating action, ``feasible=False``, ``status="non-finite"``), as in the
+        single wrapper; the other states are filtered as usual.
         """
         states = np.asarray(states, dtype=float)
         if states.ndim != 2 or states.shape[1] != self.plant.n_states:
@@ -241,15 +245,21 @@ class BatchSafetyFilter:
         rows = [certificate.rows(states) for certificate in self.certificates]
         a = np.stack([row.a for row in rows], axis=1)  # (N, n_barriers, m)
         b = np.stack([row.b for row in rows], axis=1)  # (N, n_barriers)
-        broken = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
-        if broken.any():
-            raise FloatingPointError(
-                f"the ECBF rows are not finite at the states of environments {np.flatnonzero(broken).tolist()}"
-            )
         if self.closed_form:
-            solution = project_onto_halfspace_box(reference, a[:, 0], b[:, 0], self.u_min, self.u_max,
+            # The closed form is for finite rows; a state whose row is not finite goes to SafetyQP, which takes
+            # it as an infeasible row (the single wrapper does the same).
+            broken = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
+            solution = project_onto_halfspace_box(reference, np.where(broken[:, None], 0.0, a[:, 0]),
+                                                  np.where(broken, -1.0, b[:, 0]), self.u_min, self.u_max,
                                                   relaxation_penalty=self._qp.relaxation_penalty)
             u_safe, feasible, status, slack = solution.u, solution.feasible, solution.status, solution.slack[:, None]
+            if broken.any():
+                identity = np.eye(self.plant.n_inputs)
+                for k in np.flatnonzero(broken):
+                    result = self._qp.solve(identity, reference[k], hard_a=a[k], hard_b=b[k],
+                                            cost_minimiser=reference[k])
+                    u_safe[k], feasible[k], status[k], slack[k] = (result.u, result.feasible, result.status,
+                                                                   result.hard_slack)
         else:
             u_safe, feasible, status, slack = self._solve_each(states, reference, a, b)
         backup = certified = backup_invalid = None
