@@ -1,5 +1,6 @@
 """Exponential CBFs (paper Sec. III.B): gains by pole placement, the row a u >= b, the outputs y_i, Corollary 2."""
 
+import itertools
 import warnings
 
 import numpy as np
@@ -101,15 +102,28 @@ def test_gains_are_characteristic_polynomial(case):
     r = 2 * len(masses)
     assert cbf.relative_degree == r
     np.testing.assert_array_equal(cbf.poles, np.asarray(poles, dtype=float))
-    # prod (s - pole_i) = s^r + c_1 s^{r-1} + ... + c_r, and the last row of F - G K is -[k_1 ... k_r]: K = c reversed.
-    coefficients = np.poly(poles)
-    np.testing.assert_allclose(cbf.gains, coefficients[1:][::-1], rtol=1e-9)
+    # prod (s - pole_i) = s^r + c_1 s^{r-1} + ... + c_r with c_j = e_j(-poles), the elementary symmetric sums
+    # (Vieta, summed here over subsets, not by np.poly, which the code uses); the last row of F - G K is
+    # -[k_1 ... k_r]: K = c reversed.
+    p = -np.asarray(poles, dtype=float)
+    vieta = [sum(np.prod(subset) for subset in itertools.combinations(p, j)) for j in range(1, r + 1)]
+    np.testing.assert_allclose(cbf.gains, vieta[::-1], rtol=1e-9)
     f_b, g_b = chain_of_integrators(r)
     closed = f_b - g_b @ cbf.gains[None, :]
-    np.testing.assert_allclose(np.poly(closed), coefficients, rtol=1e-9)
-    if len(np.unique(poles)) == len(poles):
-        np.testing.assert_allclose(np.sort(np.linalg.eigvals(closed).real), np.sort(poles), rtol=1e-6)
-        assert np.max(np.abs(np.linalg.eigvals(closed).imag)) < 1e-6
+    # det(sI - (F - G K)) = prod (s - pole_i) at r + 1 points determines the monic polynomial of degree r: the
+    # eigenvalues are the poles with their multiplicities, repeated ones included.
+    for s_point in np.linspace(-1.0, 1.0, r + 1) + 0.3j:
+        expected = np.prod(s_point - np.asarray(poles))
+        assert np.linalg.det(s_point * np.eye(r) - closed) == pytest.approx(expected, rel=1e-8)
+    # And the computed eigenvalues, each pole with its multiplicity k: a root of multiplicity k moves by about
+    # (eps |F - G K|)^(1/k) in floating point (0.004 for -1 six times, 0.03 for -1.5 eight times).
+    eigenvalues = np.linalg.eigvals(closed)
+    scale = np.finfo(float).eps * max(1.0, np.abs(closed).max())
+    for pole in np.unique(poles):
+        multiplicity = int(np.sum(np.asarray(poles) == pole))
+        nearest = np.sort(np.abs(eigenvalues - pole))[:multiplicity]
+        tolerance = 1e-6 * abs(pole) if multiplicity == 1 else 10.0 * scale ** (1.0 / multiplicity)
+        assert nearest.max() <= tolerance, (pole, nearest)
 
 
 def test_chain_of_integrators():

@@ -12,7 +12,11 @@ from gymnasium.utils.env_checker import check_env
 import safe_envs  # noqa: F401
 from safe_envs import CartSpringEnv, ElasticTwoLinkEnv, rendering
 
-pytest.importorskip("pygame")
+try:
+    import pygame  # noqa: F401
+except ImportError:  # the render extra: the tests that draw are skipped, the one for its absence still runs
+    pygame = None
+needs_pygame = pytest.mark.skipif(pygame is None, reason="pygame (the render extra) is not installed")
 
 ENV_IDS = ["CartSpring-v0", "ElasticTwoLink-v0"]
 
@@ -49,6 +53,7 @@ def red_columns(row):
     return np.flatnonzero([is_limit_red(p) for p in row])
 
 
+@needs_pygame
 @pytest.mark.parametrize("env_id, shape", [("CartSpring-v0", (220, 800, 3)), ("ElasticTwoLink-v0", (500, 500, 3))])
 def test_rgb_array_shape_and_dtype(env_id, shape):
     env = make(env_id, render_mode="rgb_array")
@@ -59,6 +64,7 @@ def test_rgb_array_shape_and_dtype(env_id, shape):
     env.close()
 
 
+@needs_pygame
 def test_cart_image_changes_with_state():
     env = make("CartSpring-v0", render_mode="rgb_array")
     env.reset(seed=0)
@@ -71,6 +77,7 @@ def test_cart_image_changes_with_state():
     np.testing.assert_array_equal(env.render(), at_rest)
 
 
+@needs_pygame
 def test_arm_image_changes_with_state():
     env = make("ElasticTwoLink-v0", render_mode="rgb_array")
     env.reset(options={"state": arm_state(-np.pi, 0.0)})
@@ -82,6 +89,7 @@ def test_arm_image_changes_with_state():
     assert not np.array_equal(bent, env.render())  # the motor angles are drawn too
 
 
+@needs_pygame
 def test_cart_force_arrow_follows_last_action():
     env = make("CartSpring-v0", render_mode="rgb_array")
     env.reset(seed=0)
@@ -99,6 +107,7 @@ def test_cart_force_arrow_follows_last_action():
     np.testing.assert_array_equal(env.last_action, [0.0])
 
 
+@needs_pygame
 @pytest.mark.parametrize("x3_max", [2.0, 5.0])
 def test_cart_limit_line_position(x3_max):
     env = make("CartSpring-v0", render_mode="rgb_array", x3_max=x3_max, x3_target=min(1.5, x3_max - 0.5))
@@ -114,6 +123,7 @@ def test_cart_limit_line_position(x3_max):
     assert 0 <= layout.x_to_px(-1.0) and layout.x_to_px(x3_max + 1.0) <= layout.width
 
 
+@needs_pygame
 def test_cart_limit_line_moves_with_x3_max():
     found = []
     for x3_max in (2.0, 5.0):
@@ -124,6 +134,7 @@ def test_cart_limit_line_moves_with_x3_max():
     assert found[1] > found[0] + 20
 
 
+@needs_pygame
 @pytest.mark.parametrize("n_carts", [1, 2, 5])
 def test_cart_any_number_of_carts(n_carts):
     env = make("CartSpring-v0", render_mode="rgb_array", masses=(1.0,) * n_carts)
@@ -132,6 +143,7 @@ def test_cart_any_number_of_carts(n_carts):
     assert env.render().shape == (220, 800, 3)
 
 
+@needs_pygame
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.4])
 def test_arm_forbidden_region_is_visible(p2y_min):
     env = make("ElasticTwoLink-v0", render_mode="rgb_array", p2y_min=p2y_min)
@@ -145,6 +157,7 @@ def test_arm_forbidden_region_is_visible(p2y_min):
     assert rows.size > 0 and abs(rows.mean() - row) <= 2.0
 
 
+@needs_pygame
 def test_arm_end_effector_drawn_where_the_env_says():
     env = make("ElasticTwoLink-v0", render_mode="rgb_array")
     env.reset(options={"state": arm_state(-2.5, 1.0)})
@@ -153,6 +166,7 @@ def test_arm_end_effector_drawn_where_the_env_says():
     np.testing.assert_array_equal(frame[row, col], rendering.END_EFFECTOR_BLUE)
 
 
+@needs_pygame
 @pytest.mark.parametrize("env_id, every", [("CartSpring-v0", 4), ("ElasticTwoLink-v0", 40)])
 def test_human_mode_headless(headless, env_id, every):
     import pygame
@@ -175,6 +189,7 @@ def test_human_mode_headless(headless, env_id, every):
     env.close()  # closing twice is harmless
 
 
+@needs_pygame
 def test_human_mode_draws_the_last_step_of_an_episode(headless):
     env = make("CartSpring-v0", render_mode="human", horizon=0.015)  # 3 steps, fewer than a frame
     calls = []
@@ -212,6 +227,7 @@ def test_render_without_mode_warns_and_returns_none(env_id):
     env.close()
 
 
+@needs_pygame
 @pytest.mark.parametrize("env_id", ENV_IDS)
 @pytest.mark.parametrize("mode", [None, "rgb_array", "human"])
 def test_check_env_passes_with_rendering(headless, env_id, mode):
@@ -221,6 +237,7 @@ def test_check_env_passes_with_rendering(headless, env_id, mode):
         check_env(make(env_id, render_mode=mode))
 
 
+@needs_pygame
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_render_after_close_reopens(env_id):
     env = make(env_id, render_mode="rgb_array")

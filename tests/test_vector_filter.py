@@ -108,7 +108,8 @@ def test_projection_matches_safety_qp(n_inputs, seed):
     rng = np.random.default_rng(seed)
     reference, a, b, low, high = random_instances(rng, n_inputs, 150)
     batch = project_onto_halfspace_box(reference, a, b, low, high)
-    qp = SafetyQP(n_inputs, n_hard=1, u_min=low, u_max=high)
+    # piqp, not SafetyQP's own closed form for this case (which shares the code under test): an independent solver.
+    qp = SafetyQP(n_inputs, n_hard=1, u_min=low, u_max=high, closed_form=False)
     scale = max(np.abs(low).max(), np.abs(high).max())
     seen = set()
     for k in range(len(b)):
@@ -261,28 +262,38 @@ def test_vector_wrapper_matches_single_wrapper_at_its_states(env_id):
     np.testing.assert_array_equal(report.u_safe, expected.u_safe)
 
 
-def test_random_policy_rollout_of_eight_cart_springs_is_safe():
-    envs = sync_envs(num_envs=8, horizon=3.0)
+def pushes(rng, count):
+    """Nominal forces [N] that mostly push toward the limit, often beyond the 5 N box. Unfiltered (clipped to the
+    box), x3 first passes 3.15 m after about 3.3 s: the 4 s episodes below breach without the filter."""
+    return rng.uniform(0.0, 10.0, (count, 1))
+
+
+def test_pushes_on_four_cart_springs_are_safe_and_breach_unfiltered():
+    envs = sync_envs(num_envs=4, horizon=4.0)
     safe = ECBFSafetyVectorWrapper(envs, poles=PAPER_POLES["CartSpring-v0"])
-    safe.action_space.seed(0)
+    raw = sync_envs(num_envs=4, horizon=4.0)  # the negative control: the same actions without the filter
+    rng = np.random.default_rng(0)
     obs, _ = safe.reset(seed=0)
-    assert obs.shape == (8, 6)
-    interventions = 0
+    raw.reset(seed=0)
+    assert obs.shape == (4, 6)
+    interventions, unfiltered_cost = 0, 0.0
     for _ in range(envs.unwrapped.envs[0].unwrapped.n_steps + 5):  # past the truncation: autoreset included
-        actions = safe.action_space.sample() * 3.0  # beyond the box too
+        actions = pushes(rng, 4)
         with warnings.catch_warnings():
             warnings.simplefilter("error", Corollary2Warning)  # checked at the autoreset, and at rest it holds
             obs, rewards, terminations, truncations, info = safe.step(actions)
         report = info["safety_filter"]
         assert info["_safety_filter"].all() and report["_u_safe"].all()
-        assert report["u_safe"].shape == (8, 1) and report["intervened"].dtype == bool
+        assert report["u_safe"].shape == (4, 1) and report["intervened"].dtype == bool
         assert np.all(np.abs(report["u_safe"]) <= 5.0)
         assert not np.any(info["cost"][info["_cost"]])
         unchanged = report["status"] == "unconstrained"
         np.testing.assert_array_equal(report["u_safe"][unchanged], actions[unchanged])  # bit for bit
         interventions += int(report["intervened"].sum())
+        raw_info = raw.step(np.clip(actions, -5.0, 5.0))[4]
+        unfiltered_cost += float(np.sum(raw_info["cost"][raw_info["_cost"]]))
     assert interventions > 0
-    assert report["feasible"].all()
+    assert unfiltered_cost > 0
 
 
 def test_vector_wrapper_nan_and_wrong_shape():
@@ -347,13 +358,15 @@ def test_sb3_vec_env_wrapper_is_safe_and_reports_per_env():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.env_util import make_vec_env
 
-    venv = ECBFSafetyVecEnv(make_vec_env("CartSpring-v0", n_envs=4, env_kwargs={"horizon": 2.0}),
+    venv = ECBFSafetyVecEnv(make_vec_env("CartSpring-v0", n_envs=4, env_kwargs={"horizon": 4.0}),
                             poles=PAPER_POLES["CartSpring-v0"])
+    raw = make_vec_env("CartSpring-v0", n_envs=4, env_kwargs={"horizon": 4.0})  # the negative control
     venv.reset()
+    raw.reset()
     rng = np.random.default_rng(5)
-    intervened = 0
-    for _ in range(450):  # past the 400-step horizon: SB3's automatic reset included
-        actions = rng.uniform(-10.0, 10.0, (4, 1)).astype(np.float32)
+    intervened, unfiltered_cost = 0, 0.0
+    for _ in range(850):  # past the 800-step horizon: SB3's automatic reset included
+        actions = pushes(rng, 4).astype(np.float32)
         _, _, _, infos = venv.step(actions)
         assert len(infos) == 4
         for info in infos:
@@ -362,7 +375,23 @@ def test_sb3_vec_env_wrapper_is_safe_and_reports_per_env():
             assert isinstance(report["feasible"], bool) and isinstance(report["status"], str)
             assert report["u_safe"].shape == (1,) and abs(report["u_safe"][0]) <= 5.0
             intervened += report["intervened"]
+        unfiltered_cost += sum(info["cost"] for info in raw.step(np.clip(actions, -5.0, 5.0))[3])
     assert intervened > 0
+    assert unfiltered_cost > 0
+
+
+def test_sb3_vec_env_wrapper_never_passes_a_nan_nominal():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = ECBFSafetyVecEnv(make_vec_env("CartSpring-v0", n_envs=3), poles=PAPER_POLES["CartSpring-v0"])
+    venv.reset()
+    actions = np.array([[1.0], [np.nan], [np.inf]], dtype=np.float32)
+    with pytest.warns(RuntimeWarning, match="not finite"):
+        _, _, _, infos = venv.step(actions)
+    assert [info["safety_filter"]["nominal_invalid"] for info in infos] == [False, True, True]
+    assert all(np.isfinite(info["safety_filter"]["u_safe"]).all() for info in infos)
+    assert infos[1]["safety_filter"]["intervened"] and np.isfinite(venv.states()).all()
 
 
 def test_importing_wrappers_does_not_import_stable_baselines3():
