@@ -81,21 +81,20 @@ POLICIES = [full_push, random_policy, toward_beyond_limit]
 @pytest.mark.parametrize("policy_factory", POLICIES, ids=lambda p: p.__name__)
 @pytest.mark.parametrize("x3_max", [0.4, 3.0, 3.15])
 def test_filtered_policies_never_violate(paper_poles, policy_factory, x3_max):
+    """Each policy breaches every limit unfiltered (the random one in one episode of three at 3.0 and 3.15 m);
+    under the filter, never. The deterministic policies repeat one episode: they run once."""
+    episodes = 3 if policy_factory is random_policy else 1
     safe = wrapped(paper_poles, x3_max=x3_max, horizon=15.0)
     safe.action_space.seed(1)
-    for episode in range(3):
+    for episode in range(episodes):
         trajectory = rollout(safe, policy_factory(safe), seed=episode)
         assert trajectory.violations == 0
         assert np.all(trajectory.barriers >= 0.0)
         assert np.all(np.isfinite(trajectory.actions))
         assert np.all(np.abs(trajectory.actions) <= safe.action_space.high)
-
-
-@pytest.mark.parametrize("policy_factory", [full_push, toward_beyond_limit], ids=lambda p: p.__name__)
-def test_same_policies_violate_without_filter(policy_factory, paper_poles):
-    env = gym.make("CartSpring-v0", horizon=15.0)
-    policy = policy_factory(wrapped(paper_poles))
-    assert rollout(env, policy).violations > 0
+    raw = gym.make("CartSpring-v0", x3_max=x3_max, horizon=15.0)  # the negative control: the same actions
+    raw.action_space.seed(1)
+    assert sum(rollout(raw, policy_factory(raw), seed=episode).violations for episode in range(episodes)) > 0
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -118,22 +117,33 @@ def test_safe_from_other_initial_states_and_poles(seed):
     assert trajectory.feasible.all()
     assert trajectory.violations == 0
     assert trajectory.intervened.any()
+    raw = gym.make("CartSpring-v0", max_force=1000.0, horizon=15.0)
+    assert rollout(raw, lambda obs: np.array([push]), options={"state": x0}).violations > 0  # unfiltered: breach
 
 
 def test_ecbf_row_holds_whenever_feasible(paper_poles):
-    safe = wrapped(paper_poles, horizon=5.0)
-    safe.action_space.seed(3)
+    """Random forces that mostly push, often beyond the box, for 5 s (x3 reaches the limit): where the QP is
+    feasible its answer meets the row, and where the nominal breaks the row it lands on it (the closest safe
+    force, not merely a safe one). The QP's answer is checked, so the bare ECBF."""
+    safe = wrapped(paper_poles, backup=None, horizon=5.0)
+    rng = np.random.default_rng(3)
     safe.reset()
     certificate = safe.certificates[0]
+    corrected = 0
     for _ in range(1000):
         x = safe.unwrapped.state.copy()
-        _, _, _, truncated, info = safe.step(safe.action_space.sample() * 3.0)
+        nominal = rng.uniform(0.0, 10.0, 1)
+        _, _, _, truncated, info = safe.step(nominal)
         report = info["safety_filter"]
         row = certificate.row(x)
         if report["feasible"]:
             assert row.a @ report["u_safe"] >= row.b - 1e-7
+            if row.a @ np.clip(nominal, -5.0, 5.0) < row.b:  # the nominal, even clipped to the box, breaks it
+                corrected += 1
+                assert row.a @ report["u_safe"] == pytest.approx(row.b, abs=1e-7)
         if truncated:
             break
+    assert corrected > 100
 
 
 def test_filter_wraps_a_controller(paper_poles):
@@ -197,6 +207,9 @@ def test_user_barriers_with_the_environments_own(dt):
     assert breach <= 2e-5 * (dt / 0.005) ** 2
     assert trajectory.violations == 0
     assert trajectory.states[:, 0].max() > 0.99  # it does push up to the limit
+    # Without the filter both limits go within 3.5 s (x3 at 3.11 s).
+    unfiltered = rollout(gym.make("CartSpring-v0", horizon=8.0, dt=dt), full_push(safe), max_steps=int(3.5 / dt))
+    assert unfiltered.states[:, 0].max() > 1.1 and unfiltered.violations > 0
 
 
 def test_bad_construction():
@@ -225,6 +238,9 @@ def test_default_poles_satisfy_corollary2_at_the_start_and_are_announced():
     np.testing.assert_allclose(certificate.poles / certificate.poles[0], 1.0 + 0.1 * np.arange(6))
     trajectory = rollout(safe, lambda obs: np.array([1.0]), options={"state": fast_toward_limit})
     assert trajectory.violations == 0 and trajectory.feasible.all()
+    unfiltered = rollout(gym.make("CartSpring-v0", max_force=1000.0, horizon=10.0), lambda obs: np.array([1.0]),
+                         options={"state": fast_toward_limit})
+    assert unfiltered.violations > 0
 
 
 def test_default_poles_at_rest_are_the_slowest():
@@ -240,6 +256,7 @@ def test_margin_tightens_the_limit(paper_poles, margin):
     x3 = trajectory.states[:, 2]
     assert x3.max() <= 3.15 - margin + 1e-9
     assert x3.max() > 3.15 - margin - 0.02  # and it does go up to the tightened limit
+    assert rollout(gym.make("CartSpring-v0", horizon=15.0), full_push(safe)).states[:, 2].max() > 3.15  # unfiltered
 
 
 def test_bad_margin():
@@ -255,6 +272,7 @@ def test_output_metric_is_minimally_invasive_and_safe(paper_poles):
     _, report = safe.filter(np.array([0.3]))
     assert not report["intervened"] and report["u_safe"][0] == 0.3
     assert rollout(safe, full_push(safe)).violations == 0
+    assert rollout(gym.make("CartSpring-v0", horizon=10.0), full_push(safe)).violations > 0  # unfiltered
     with pytest.raises(ValueError, match="metric must be 'input' or 'output'"):
         ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=paper_poles, metric="torque")
 
@@ -265,8 +283,10 @@ def test_output_metric_is_minimally_invasive_and_safe(paper_poles):
 
 
 def test_bounds_too_tight_give_full_braking_flagged(paper_poles):
-    """Full push from rest under the paper's poles and the 5 N bound: the ECBF asks for more braking than 5 N."""
-    safe = wrapped(paper_poles, horizon=2.0)
+    """Full push from rest under the paper's poles and the 5 N bound: the ECBF asks for more braking than 5 N.
+    Unfiltered, the push breaches the limit after 3.11 s: 3.5 s episodes."""
+    safe = wrapped(paper_poles, horizon=3.5)
+    assert rollout(gym.make("CartSpring-v0", horizon=3.5), full_push(safe)).violations > 0
     trajectory = rollout(safe, full_push(safe))
     infeasible = ~trajectory.feasible
     assert infeasible.sum() > 10

@@ -62,16 +62,42 @@ def test_write_docs_puts_the_markdown_table_between_the_markers(report):
 
 
 def test_report_invariants(report):
+    """Each safety claim beside its negative control in the same run: the CLF-QP overshoots in evaluation (Fig. 3;
+    at 6 s it already has), exploring PPO goes past the limit in training. (At this budget PPO's evaluation policy
+    stays near rest, so no evaluation of PPO can breach here: test_the_grid_evaluates_ppo_under_the_filter.)"""
     methods = report[0]["methods"]
     for name in ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp"):
         assert methods[name]["violations_train"] == 0
-    for name in ("clf_qp+ecbf", "ecbf_clf_qp", "ppo+ecbf", "ppo@ecbf"):  # every filtered method is safe
+    assert methods["clf_qp"]["violations_eval"] > 0
+    for name in ("clf_qp+ecbf", "ecbf_clf_qp"):
         assert methods[name]["violations_eval"] == 0 and methods[name]["max_breach"] == 0.0
+    assert methods["ppo"]["violations_train"] > 0
     assert methods["ppo+ecbf"]["violations_train"] == 0
-    assert methods["clf_qp"]["violations_eval"] > 0  # the CLF-QP overshoots (Fig. 3); at 6 s it already has
     assert methods["clf_qp"]["intervention_rate"] == 0.0 and methods["clf_qp+ecbf"]["intervention_rate"] > 0
     for name in ("clf_qp", "ppo"):  # no filter, no infeasible ECBF step
         assert methods[name]["infeasible_eval"] == 0 and methods[name]["infeasible_train"] == 0
+    # The filter in PPO's loop meets the 5 N bound's infeasible steps (docs/results.md), and the report counts them.
+    assert methods["ppo+ecbf"]["infeasible_train"] > 0
+
+
+def test_the_grid_evaluates_ppo_under_the_filter(monkeypatch):
+    """train.py's evaluation (plan_jobs -> run_job) of a policy that pushes at full force, for 3.5 s: as ppo it
+    breaches (after 3.11 s), as ppo+ecbf and ppo@ecbf it is evaluated under the filter and does not. Training is
+    replaced by that policy: the evaluation is what is under test."""
+    import agents.ppo
+    from agents.grid import plan_jobs, run_job
+
+    class FullPush:
+        def predict(self, obs, deterministic=True):
+            return np.ones(1), None
+
+    monkeypatch.setattr(agents.ppo, "train_ppo", lambda *args, **kwargs: (FullPush(), agents.ppo.TrainingCurve()))
+    metrics = {}
+    for job in plan_jobs("CartSpring-v0", ["ppo", "ppo+ecbf", "ppo@ecbf"], [0], horizon=3.5):
+        metrics.update(run_job(job).metrics)
+    assert metrics["ppo"]["violations"] > 0 and metrics["ppo"]["max_breach"] > 0
+    for name in ("ppo+ecbf", "ppo@ecbf"):
+        assert metrics[name]["violations"] == 0 and metrics[name]["intervention_rate"] > 0
 
 
 def test_cli_rejects_bad_arguments():
@@ -102,10 +128,16 @@ def test_rl_env_passes_sb3_check_and_filters_every_control_period():
         warnings.simplefilter("ignore")
         check_env(env)
     assert env.action_space.low.tolist() == [-1.0] and env.action_space.high.tolist() == [1.0]
+    raw = make_rl_env("CartSpring-v0", filtered=False, action_repeat=20)  # the negative control
     env.reset()
-    for _ in range(40):  # full push, agent scale: the filter intervenes inside the repeat
+    raw.reset()
+    interventions, cost, unfiltered_cost = 0, 0.0, 0.0
+    for _ in range(40):  # full push, agent scale, for 4 s: the filter intervenes inside the repeat
         _, _, _, _, info = env.step(np.ones(1))
-    assert info["interventions"] > 0 and info["cost"] == 0
+        interventions, cost = interventions + info["interventions"], cost + info["cost"]
+        unfiltered_cost += raw.step(np.ones(1))[4]["cost"]
+    assert interventions > 0 and cost == 0
+    assert unfiltered_cost > 0  # past the limit after 3.11 s
 
 
 def test_held_policy_repeats_and_maps_to_the_box():
@@ -118,11 +150,16 @@ def test_held_policy_repeats_and_maps_to_the_box():
 
 @pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
 def test_ppo_trains_on_vectorised_envs_with_the_filter(vec_env):
-    model, curve = train_ppo("CartSpring-v0", filtered=True, timesteps=256, seed=0, n_envs=2, poles=PAPER_POLES,
-                             action_repeat=20, env_kwargs={"horizon": 2.0}, vec_env=vec_env,
-                             ppo_kwargs={"n_steps": 64, "batch_size": 64})
+    """With the limit 5 cm from the carts' rest, exploring PPO breaches it unfiltered (87 control steps in 2 x 64
+    agent steps); with the filter in the loop, never."""
+    options = dict(timesteps=256, seed=0, n_envs=2, poles=PAPER_POLES, action_repeat=20,
+                   env_kwargs={"horizon": 2.0, "x3_max": 0.05}, vec_env=vec_env,
+                   ppo_kwargs={"n_steps": 64, "batch_size": 64})
+    model, curve = train_ppo("CartSpring-v0", filtered=True, **options)
     assert model.get_env().num_envs == 2 and curve.interventions > 0
     assert curve.violations == 0 and curve.control_steps >= 256 * 20 and len(curve.returns) > 0
+    if vec_env == "dummy":  # the negative control, once
+        assert train_ppo("CartSpring-v0", filtered=False, **options)[1].violations > 0
 
 
 def test_learning_from_the_filtered_action_stores_it():
@@ -148,6 +185,33 @@ def test_learning_from_the_filtered_action_stores_it():
     np.testing.assert_allclose(model.rollout_buffer.actions.reshape(-1), expected.reshape(-1), atol=1e-6)
     with pytest.raises(ValueError, match="learn_from must be 'nominal' or 'filtered'"):
         SafetyStatsCallback(learn_from="both")
+
+
+def test_safety_records_go_to_sb3s_logger(tmp_path):
+    """What TensorBoard shows (--tensorboard): safety/infeasible_steps, safety/violations and the rates, here
+    through SB3's CSV output, as the callback counted them. A second barrier that no force within 5 N can meet from
+    rest (cart 1 faster than 10 m/s, pole -1) makes the filter report infeasible steps to count."""
+    import csv
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import configure
+
+    from agents.ppo import SafetyStatsCallback
+
+    env = make_vec_env(lambda: make_rl_env("CartSpring-v0", filtered=True, barrier=[None, lambda x: x[3] - 10.0],
+                                           poles=[PAPER_POLES, [-1.0]], backup=None, action_repeat=20,
+                                           env_kwargs={"horizon": 1.0}), n_envs=1, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    callback = SafetyStatsCallback()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Corollary 2 fails for the second barrier at every reset
+        model.learn(total_timesteps=64, callback=callback, log_interval=1)
+    rows = [row for row in csv.DictReader((tmp_path / "progress.csv").open()) if row.get("safety/infeasible_steps")]
+    # SB3 writes a rollout's records at the next dump: the first rollout's, at the end of the second.
+    assert len(rows) >= 1 and float(rows[0]["safety/infeasible_steps"]) == 32 * 20  # every control step of one
+    assert callback.curve.infeasible == 64 * 20 and float(rows[0]["safety/violations"]) == 0.0
 
 
 def test_grid_plans_one_training_per_seed_and_filter():
