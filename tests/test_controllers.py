@@ -46,20 +46,27 @@ def test_clf_qp_matches_closed_form_along_its_trajectory():
     np.testing.assert_allclose(trajectory.actions, expected, atol=1e-6)
 
 
-def test_clf_qp_overshoots_like_fig3():
-    """The paper: max x3 = 3.27 m > 3.15 (the reference set gives 3.271), peak force about 1.35 N."""
+@pytest.fixture(scope="module")
+def clf_qp_run():
+    """The CLF-QP alone on the default CartSpring-v0 (the limit does not enter it): Fig. 3's overshoot."""
     env = gym.make("CartSpring-v0")
-    trajectory = rollout(env, CLFQP(env))
-    assert trajectory.states[:, 2].max() == pytest.approx(3.271, abs=0.002)
-    assert np.abs(trajectory.actions).max() == pytest.approx(1.35, abs=0.02)
-    assert trajectory.violations > 0
+    return rollout(env, CLFQP(env))
+
+
+def test_clf_qp_overshoots_like_fig3(clf_qp_run):
+    """The paper: max x3 = 3.27 m > 3.15 (the reference set gives 3.271), peak force about 1.35 N."""
+    assert clf_qp_run.states[:, 2].max() == pytest.approx(3.271, abs=0.002)
+    assert np.abs(clf_qp_run.actions).max() == pytest.approx(1.35, abs=0.02)
+    assert clf_qp_run.violations > 0
 
 
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
 
 
-@pytest.mark.parametrize("x3_max", [2.9, 3.0, 3.05, 3.1, 3.15, 3.25, 3.5])
-def test_ecbf_clf_qp_holds_every_limit(x3_max):
+@pytest.mark.parametrize("x3_max", [2.9, 3.0, 3.05, 3.1, 3.15, 3.25])
+def test_ecbf_clf_qp_holds_every_limit(x3_max, clf_qp_run):
+    """Every limit below the CLF-QP's 3.27 m peak, which the CLF-QP alone (the negative control) passes."""
+    assert clf_qp_run.states[:, 2].max() > x3_max
     env = gym.make("CartSpring-v0", x3_max=x3_max)
     trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES))
     assert trajectory.violations == 0
@@ -89,11 +96,13 @@ def test_ecbf_clf_qp_reference_figures():
     [np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]), np.array([-1.0, 0.5, 2.0, 0.3, 0.1, 0.2]), np.zeros(6)],
 )
 def test_ecbf_clf_qp_from_other_starts_and_masses(x0):
+    """From each start the CLF-QP alone overshoots the limit (peaks 3.18, 3.49 and 3.27 m); the ECBF-CLF-QP not."""
     env = gym.make("CartSpring-v0", masses=(1.0, 2.0, 0.5), stiffness=(2.0, 1.0), max_force=50.0)
     controller = ECBFCLFQP(env, poles=(-0.2 * np.arange(10, 16)).tolist(), on_corollary2_failure="raise")
     trajectory = rollout(env, controller, options={"state": x0})
     assert trajectory.violations == 0
     assert trajectory.feasible.all()
+    assert rollout(env, CLFQP(env), options={"state": x0}).violations > 0
 
 
 def test_ecbf_clf_qp_warns_on_corollary2_failure():

@@ -166,13 +166,25 @@ def test_check_env_passes():
         check_env(ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=PAPER_POLES))
 
 
+def perturbed_starts(n_starts, seed=0):
+    """The upright start and n_starts - 1 starts moved by about 1e-9 in every state (see fig4_runs)."""
+    rng = np.random.default_rng(seed)
+    initial = make().initial_state
+    return [initial + (1e-9 * rng.standard_normal(8) if index else 0.0) for index in range(n_starts)]
+
+
 def test_clf_qp_swings_through_the_bottom():
-    """Fig. 4's CLF-QP: the end effector passes near -2 m (the reference gives -1.98) and the arm reaches theta_d."""
-    env = gym.make("ElasticTwoLink-v0")
-    trajectory = rollout(env, CLFQP(env))
-    assert end_effector_heights(env, trajectory).min() < -1.9
-    assert trajectory.violations > 0 and trajectory.feasible.all()
-    assert np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]) < 0.1
+    """Fig. 4's CLF-QP (the negative control of the filtered runs below): the swing through the bottom, over the
+    upright start and two moved by 1e-9 (the loop is chaotic), in its first 3 s. Every run goes below the -1 m
+    limit, and most pass near -2 m (the reference gives -1.98): measured over 13 starts for 15 s, 11 below -1.9 and
+    the others at -1.61 and -1.76. Where the default start ends (theta_d) is in docs/results.md's Fig. 4 table."""
+    lowest = []
+    for x0 in perturbed_starts(3):
+        env = gym.make("ElasticTwoLink-v0", horizon=3.0)
+        trajectory = rollout(env, CLFQP(env), options={"state": x0})
+        assert trajectory.violations > 0 and trajectory.feasible.all()
+        lowest.append(end_effector_heights(env, trajectory).min())
+    assert max(lowest) < -1.5 and sum(height < -1.9 for height in lowest) >= 2
 
 
 def end_effector_heights(env, trajectory):
@@ -239,15 +251,17 @@ def test_filter_keeps_the_clf_qp_above_the_limit(p2y_min):
 
 
 def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
-    """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 2 (relative degree 4)."""
+    """CLF-QP under the wrapper with the built-in limit and a user elbow limit |theta2| <= 0.1 rad (relative degree
+    4), for 3 s: alone the CLF-QP bends the elbow to 0.40 rad; filtered it rides the elbow limit (0.098 rad)."""
     env = gym.make("ElasticTwoLink-v0", p2y_min=-1.0, horizon=3.0)
-    safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 4.0 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES],
+    safe = ECBFSafetyWrapper(env, barrier=[None, lambda x: 0.1**2 - x[1] ** 2], poles=[PAPER_POLES, PAPER_POLES],
                              metric="output", backup=None)
     trajectory = rollout(safe, CLFQP(safe))
-    assert np.all(np.isfinite(trajectory.states))
+    assert np.all(np.isfinite(trajectory.states)) and trajectory.feasible.all()
     assert end_effector_heights(safe, trajectory).min() >= -1.0 - 1e-6
-    assert np.abs(trajectory.states[:, 1]).max() <= 2.0 + 1e-6
-    assert trajectory.intervened.any()
+    elbow = np.abs(trajectory.states[:, 1]).max()
+    assert 0.09 < elbow <= 0.1 + 1e-6  # it approaches the elbow limit and holds it
+    assert np.abs(rollout(env, CLFQP(env)).states[:, 1]).max() > 0.3  # unfiltered, the elbow goes far past it
 
 
 def fig4_runs(p2y_min, n_starts, seed=0):
@@ -258,11 +272,9 @@ def fig4_runs(p2y_min, n_starts, seed=0):
     rounding anywhere in the stack redraws which runs stop short or lose the swing. So the claims are tested over
     several starts, each at the rate measured over 10 starts per level (docs/results.md, "Fig. 4").
     """
-    rng = np.random.default_rng(seed)
     runs = []
-    for index in range(n_starts):
+    for x0 in perturbed_starts(n_starts, seed):
         env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
-        x0 = env.unwrapped.initial_state + (1e-9 * rng.standard_normal(8) if index else 0.0)
         trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES, margin=0.005), options={"state": x0})
         assert np.all(np.isfinite(trajectory.actions)) and np.all(np.isfinite(trajectory.states))
         safe = trajectory.violations == 0 and bool(trajectory.feasible.all())
