@@ -215,9 +215,11 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
     assert rollout(raw, random_torques(60.0, seed)).violations > 0  # the test is not vacuous
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
-def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min):
-    """Uniform random torques over the whole +-600 N m range, new each 0.5 ms.
+def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min, seed):
+    """Uniform random torques over the whole +-600 N m range, new each 0.5 ms, over three seeds at each limit
+    (docs/reliability.md's claim; unfiltered, 726 to 2795 steps below the limit in the 4 s).
 
     On their own such torques spin the motors up faster than the ECBF, with the same bound, can take the energy out
     (the QP turns infeasible and the arm falls through). Two more barriers, |dtheta_m| <= 30 rad/s (relative degree
@@ -229,10 +231,11 @@ def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min):
     safe = ECBFSafetyWrapper(env, barrier=[None, *motor_speed_limits], poles=[FAST_POLES, [-20.0], [-20.0]],
                              margin=[0.005, 0.0, 0.0], backup=None)  # the bare ECBF's recipe
     assert [c.relative_degree for c in safe.certificates] == [4, 1, 1]
-    trajectory = rollout(safe, random_torques(600.0, 1))
+    trajectory = rollout(safe, random_torques(600.0, seed))
     assert trajectory.violations == 0 and trajectory.feasible.all()
     assert np.abs(trajectory.states[:, 6:]).max() <= 30.0 + 1e-6
-    assert rollout(gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0), random_torques(600.0, 1)).violations > 0
+    raw = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=4.0)
+    assert rollout(raw, random_torques(600.0, seed)).violations > 0
 
 
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
