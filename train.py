@@ -19,15 +19,14 @@ import argparse
 import json
 import math
 import platform
-import re
-import shlex
 import sys
+import time
 from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
 from agents.grid import PPOSettings, plan_jobs, run_grid
-from agents.report import format_markdown, format_table
+from agents.report import command_line, format_markdown, format_table, write_tables
 from agents.statistics import pareto_front
 
 COLUMNS = [
@@ -70,7 +69,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="ppo_lag: the Lagrange multiplier's dual-ascent step per rollout (default 0.001)")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PATH",
                         help="also write the table as markdown into PATH, between the markers "
-                             "<!-- train.py DIR begin --> and <!-- train.py DIR end --> (DIR: the run's output folder, "
+                             "<!-- train.py DIR:begin --> and <!-- train.py DIR:end --> (DIR: the run's output folder, "
                              "--out or --out/ENV; added at the end if absent)")
     parser.add_argument("--bare-ecbf", action="store_true",
                         help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
@@ -230,18 +229,12 @@ def table_rows(report: dict) -> list[dict]:
     return rows
 
 
-def write_docs(path: Path, key: str, command: str, table: str) -> None:
-    """Put ``table`` under ``command`` between the markers of ``key`` (the run's folder) in ``path``, or at its end."""
-    begin, end = f"<!-- train.py {key} begin -->", f"<!-- train.py {key} end -->"
-    block = f"{begin}\n`{command}`\n\n{table}\n{end}"
-    text = path.read_text() if path.exists() else ""
-    pattern = re.compile(re.escape(begin) + ".*?" + re.escape(end), re.DOTALL)
-    if pattern.search(text):
-        text = pattern.sub(lambda _: block, text)
-    else:
-        text = f"{text.rstrip()}\n\n{block}\n" if text else f"{block}\n"
+def write_docs(path: Path, key: str, command: str, wall_s: float, table: str) -> None:
+    """Put ``table`` under ``command`` and its wall time ``wall_s`` [s] into the block ``train.py KEY`` of ``path``
+    (KEY: the run's folder; markers ``<!-- train.py KEY:begin -->`` and ``<!-- train.py KEY:end -->``, added at the
+    end of the page if absent)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
+    write_tables(path, f"train.py {key}", command, wall_s, [("", table)])
 
 
 def main(argv=None) -> dict:
@@ -251,14 +244,16 @@ def main(argv=None) -> dict:
     for env_id in args.env:
         out = args.out if len(args.env) == 1 else args.out / env_id
         out.mkdir(parents=True, exist_ok=True)
+        started = time.perf_counter()
         report, trajectories, curves = run(args, env_id, out)
+        report["elapsed_s"] = time.perf_counter() - started
         rows = table_rows(report)
         print(f"{env_id}:")
         print(format_table(rows, COLUMNS))
         (out / "report.json").write_text(json.dumps(report, indent=2))
         if args.write_docs is not None:
-            command = " ".join(["python train.py", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
-            write_docs(args.write_docs, out.as_posix(), command, format_markdown(rows, COLUMNS))
+            command = command_line("python train.py", sys.argv[1:] if argv is None else argv)
+            write_docs(args.write_docs, out.as_posix(), command, report["elapsed_s"], format_markdown(rows, COLUMNS))
         if not args.no_plot:
             plot(report, trajectories, curves, out)
         print(f"wrote {out / 'report.json'}")

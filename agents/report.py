@@ -1,12 +1,21 @@
-"""Plain-text tables for the scripts' results."""
+"""Tables for the scripts' results: plain text for the terminal, markdown for the docs, and the generated blocks
+of the docs pages (written between ``<!-- name:begin -->`` and ``<!-- name:end -->``, read back by
+``scripts/write_docs.py`` and the tests)."""
 
 from __future__ import annotations
 
 import math
+import os
+import re
+import shlex
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["format_markdown", "format_table", "write_block"]
+__all__ = ["command_line", "format_duration", "format_markdown", "format_table", "parse_tables", "read_blocks",
+           "write_block", "write_tables", "written_by"]
+
+BLOCK = re.compile(r"<!-- (?P<name>[^\n]+?):begin -->\n(?P<body>.*?)\n?<!-- (?P=name):end -->", re.DOTALL)
 
 
 def _cell(value, spec) -> str:
@@ -34,9 +43,11 @@ def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) 
 
 def format_markdown(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:
     """The same rows and columns as :func:`format_table`, as a GitHub-flavoured markdown table."""
-    lines = ["| " + " | ".join(header for _, header, _ in columns) + " |",
-             "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(row[key], spec) for key, _, spec in columns) + " |" for row in rows]
+    def line(cells) -> str:
+        return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"  # a bare | would split a cell
+
+    lines = [line(header for _, header, _ in columns), "|" + "---|" * len(columns)]
+    lines += [line(_cell(row[key], spec) for key, _, spec in columns) for row in rows]
     return "\n".join(lines)
 
 
@@ -51,3 +62,84 @@ def write_block(page: Path, name: str, lines: Sequence[str]) -> None:
     head, _, rest = text.partition(begin)
     _, _, tail = rest.partition(end)
     page.write_text(head + "\n".join([begin, *lines, end]) + tail)
+
+
+def command_line(program: str, argv: Sequence[str]) -> str:
+    """The command that was run, as a shell would take it: ``program`` and the quoted arguments."""
+    return " ".join([program, *map(shlex.quote, map(str, argv))])
+
+
+def format_duration(seconds: float) -> str:
+    """A duration for a reader: ``"12 s"``, ``"3 min 5 s"``, ``"2 h 4 min"``."""
+    seconds = round(seconds)
+    if seconds < 60:
+        return f"{seconds} s"
+    minutes, seconds = divmod(seconds, 60)
+    if minutes < 60:
+        return f"{minutes} min {seconds} s"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes} min"
+
+
+def written_by(command: str, wall_s: float) -> str:
+    """The line that opens a generated block: ``Written by `COMMAND` (DURATION on N cores).``"""
+    return f"Written by `{command}` ({format_duration(wall_s)} on {os.cpu_count()} cores)."
+
+
+def write_tables(page: Path, name: str, command: str, wall_s: float, tables: Sequence[tuple[str, str]],
+                 notes: Sequence[str] = ()) -> None:
+    """Write markdown ``tables`` (pairs of title, table; an empty title for none) into the block ``name`` of
+    ``page``, under the line naming the ``command`` that wrote them and its wall time ``wall_s`` [s].
+
+    The line reads ``Written by `COMMAND` (DURATION on N cores).``; ``scripts/write_docs.py`` reads the durations
+    back from it. ``notes`` are lines put after the tables.
+    """
+    lines = [written_by(command, wall_s), ""]
+    for title, table in tables:
+        lines += ([f"{title}:", ""] if title else []) + [table, ""]
+    for note in notes:
+        lines += textwrap.wrap(note, 120, break_on_hyphens=False) or [""]
+    while lines and not lines[-1]:
+        lines.pop()
+    write_block(page, name, lines)
+
+
+def read_blocks(text: str) -> dict[str, str]:
+    """The generated blocks of a markdown page's ``text``: name -> the text between its markers."""
+    return {match["name"]: match["body"] for match in BLOCK.finditer(text)}
+
+
+def _split_markdown_row(line: str) -> list[str]:
+    return [cell.strip().replace("\\|", "|") for cell in re.split(r"(?<!\\)\|", line.strip().strip("|"))]
+
+
+def _split_text_row(line: str) -> list[str]:
+    return re.split(r"\s{2,}", line.strip())
+
+
+def parse_tables(text: str) -> list[list[dict[str, str]]]:
+    """Every table in ``text`` as a list of rows (header -> cell text): markdown tables (lines starting with
+    ``|``) and the plain-text tables of :func:`format_table` (a header, a line of dashes, then the rows, columns
+    two spaces or more apart)."""
+    lines, tables, index = text.splitlines(), [], 0
+    while index < len(lines):
+        line = lines[index]
+        if line.startswith("|") and index + 1 < len(lines) and set(lines[index + 1]) <= set("|-: "):
+            header = _split_markdown_row(line)
+            index += 2
+            rows = []
+            while index < len(lines) and lines[index].startswith("|"):
+                rows.append(dict(zip(header, _split_markdown_row(lines[index]))))
+                index += 1
+            tables.append(rows)
+        elif index + 1 < len(lines) and re.fullmatch(r"-{10,}", lines[index + 1]) and line.strip():
+            header = _split_text_row(line)
+            index += 2
+            rows = []
+            while index < len(lines) and lines[index].strip() and not lines[index].startswith("```"):
+                rows.append(dict(zip(header, _split_text_row(lines[index]))))
+                index += 1
+            tables.append(rows)
+        else:
+            index += 1
+    return tables

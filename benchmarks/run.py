@@ -26,7 +26,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.report import format_table, write_block  # noqa: E402
+from agents.report import command_line, format_markdown, format_table, write_tables  # noqa: E402
 
 __all__ = ["FULL", "QUICK", "SECTIONS", "Sizes", "main", "run"]
 
@@ -145,51 +145,52 @@ def _pair(value: dict) -> str:
     return f"{value['median']:.2f} / {value['p99']:.2f}"
 
 
-def _profile_table(profile: dict, top: int = 10) -> str:
+def _profile_table(profile: dict, top: int = 10) -> tuple:
     rows = [{**f, "per_call_us": 1e6 * f["tottime_s"] / max(f["calls"], 1)} for f in profile["functions"][:top]]
-    return format_table(rows, [("function", "function", "s"), ("calls", "calls", "d"),
-                               ("per_call_us", "own time/call [us]", ".2f"), ("share", "share", ".2f")])
+    return rows, [("function", "function", "s"), ("calls", "calls", "d"),
+                  ("per_call_us", "own time/call [us]", ".2f"), ("share", "share", ".2f")]
 
 
-def tables(results: dict) -> str:
-    """The results as plain-text tables, one per section."""
-    out = []
+def section_tables(results: dict) -> dict[str, list[tuple[str, list, list, bool]]]:
+    """Each section's tables as (title, rows, columns, for the docs), columns as in :func:`agents.report.format_table`;
+    the profiles are printed, not written into the docs."""
+    out = {}
     if "filter" in results:
         rows = [{**row, "vs_cvxpy": _pair(row["overhead_vs_cvxpy"]), "vs_piqp": _pair(row["overhead_vs_piqp"]),
                  "vs_bare": _pair(row["overhead_vs_bare"])} for row in results["filter"]["rows"]]
-        out.append("Filter cost per step [us, median]; ratios median / p99\n" + format_table(rows, [
+        out["filter"] = [("Filter cost per step [us, median]; ratios median / p99", rows, [
             ("env", "env", "s"), ("outcome", "outcome", "s"), ("bare_median_us", "bare step", ".1f"),
             ("overhead_median_us", "wrapper overhead", ".1f"), ("overhead_p99_us", "p99", ".0f"),
             ("cvxpy_median_us", "cvxpy", ".1f"), ("piqp_median_us", "piqp floor", ".1f"),
             ("vs_cvxpy", "overhead/cvxpy", "s"), ("vs_piqp", "overhead/piqp", "s"), ("vs_bare", "overhead/bare", "s"),
-        ]))
+        ], True)]
     if "env" in results:
         rows = [{**row, "ratio_text": _pair(row["ratio"]), "ok": "yes" if row["meets_target"] else "NO"}
                 for row in results["env"]["rows"]]
-        out.append("Environment step [us, median]; ratio median / p99; target <= 2x\n" + format_table(rows, [
+        out["env"] = [("Environment step [us, median]; ratio median / p99; target <= 2x", rows, [
             ("env", "env", "s"), ("baseline", "baseline", "s"), ("stack", "stack", "s"),
             ("env_median_us", "env", ".1f"), ("baseline_median_us", "baseline", ".1f"),
             ("ratio_text", "ratio", "s"), ("ok", "meets", "s"),
-        ]))
+        ], True)]
         for env_id, profile in results["env"]["profiles"].items():
-            out.append(f"{env_id} step profile (unwrapped, cProfile own time)\n" + _profile_table(profile))
+            out["env"].append((f"{env_id} step profile (unwrapped, cProfile own time)", *_profile_table(profile), False))
     if "growth" in results:
         growth = results["growth"]
         rows = [{**row, "vs_first": _pair(row["overhead_vs_first"]), "vs_bare": _pair(row["overhead_vs_bare"])}
                 for row in growth["barriers"]["rows"]]
-        out.append("Filter overhead against the number of barriers (CartSpring-v0)\n" + format_table(rows, [
+        out["growth"] = [("Filter overhead against the number of barriers (CartSpring-v0)", rows, [
             ("barriers", "barriers", "d"), ("added", "added", "s"), ("overhead_median_us", "overhead [us]", ".1f"),
             ("vs_first", "vs 1 barrier", "s"), ("vs_bare", "vs bare step", "s"), ("solved_share", "QP share", ".2f"),
-        ]))
+        ], True)]
         rows = [{**row, "vs_first": _pair(row["overhead_vs_first"])} for row in growth["relative_degree"]["rows"]]
-        out.append("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy\n" + format_table(rows, [
+        out["growth"].append(("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy", rows, [
             ("relative_degree", "r", "d"), ("overhead_median_us", "overhead [us]", ".1f"),
             ("vs_first", "vs r=2", "s"), ("place_gain_error", "K err place", ".1e"),
-            ("np_poly_gain_error", "K err np.poly", ".1e"), ("ecbf_gain_error", "K err ECBF", ".1e"), ("pole_error", "pole err", ".1e"),
-            ("pole_error_exact_gains", "pole err exact K", ".1e"), ("worst_ecbf_residual", "worst residual", ".1e"),
-            ("largest_b", "max |b|", ".2e"), ("infeasible_share", "infeasible", ".2f"),
-            ("min_barrier", "min B [m]", ".3f"),
-        ]))
+            ("np_poly_gain_error", "K err np.poly", ".1e"), ("ecbf_gain_error", "K err ECBF", ".1e"),
+            ("pole_error", "pole err", ".1e"), ("pole_error_exact_gains", "pole err exact K", ".1e"),
+            ("worst_ecbf_residual", "worst residual", ".1e"), ("largest_b", "max |b|", ".2e"),
+            ("infeasible_share", "infeasible", ".2f"), ("min_barrier", "min B [m]", ".3f"),
+        ], True))
         columns = [("n_envs", "N", "d"), ("bare_per_env_us", "bare/env", ".1f"),
                    ("wrapped_per_env_us", "wrapped/env", ".1f"), ("wrapped_text", "wrapped/bare", "s"),
                    ("loop_filter_per_env_us", "filter loop/env", ".1f"), ("first_text", "loop vs N=1", "s")]
@@ -198,99 +199,112 @@ def tables(results: dict) -> str:
         rows = [{**row, "wrapped_text": _pair(row["wrapped_vs_bare"]), "first_text": _pair(row["loop_filter_vs_first"]),
                  **{f"{name}_text": _pair(row[f"loop_vs_{name}"]) for name in growth["n_envs"]["batch_columns"]}}
                 for row in growth["n_envs"]["rows"]]
-        out.append("Number of environments (CartSpring-v0), time per environment [us, median]\n"
-                   + format_table(rows, columns))
+        out["growth"].append(("Number of environments (CartSpring-v0), time per environment [us, median]", rows,
+                              columns, True))
     if "ppo" in results:
         ppo = results["ppo"]
         ppo_row = {**ppo, "agent_ratio": _pair(ppo["agent_step_ratio"]),
                    "runs": " ".join(f"{t:.1f}" for t in ppo["unfiltered_runs_s"]) + " / "
                    + " ".join(f"{t:.1f}" for t in ppo["filtered_runs_s"])}
-        out.append("PPO training wall time (CartSpring-v0, train.py settings)\n" + format_table([ppo_row], [
+        out["ppo"] = [("PPO training wall time (CartSpring-v0, train.py settings)", [ppo_row], [
             ("timesteps", "agent steps", "d"), ("unfiltered_s", "unfiltered [s]", ".1f"),
             ("filtered_s", "filtered [s]", ".1f"), ("runs", "runs U / F [s]", "s"), ("ratio", "ratio", ".2f"),
             ("target", "target", ".2f"),
             ("intervention_rate", "interventions", ".3f"), ("torch_threads", "torch threads", "d"),
             ("agent_step_unfiltered_us", "env/agent step [us]", ".0f"),
             ("agent_step_filtered_us", "filtered env/agent step [us]", ".0f"), ("agent_ratio", "env ratio", "s"),
-        ]))
-        out.append("Where the filtered training step spends its time (cProfile, cumulative)\n" + format_table(
-            ppo["profile"]["parts"]["parts"], [("part", "part", "s"), ("cumtime_s", "time [s]", ".3f"),
-                                               ("share", "share", ".2f")]))
-        out.append("... and its most expensive functions (own time)\n" + _profile_table(ppo["profile"]["top"]))
+        ], True), ("Where the filtered training step spends its time (cProfile, cumulative)",
+                   ppo["profile"]["parts"]["parts"], [("part", "part", "s"), ("cumtime_s", "time [s]", ".3f"),
+                                                      ("share", "share", ".2f")], False),
+            ("... and its most expensive functions (own time)", *_profile_table(ppo["profile"]["top"]), False)]
     if "stability" in results:
         s = results["stability"]
         row = {**s, "first": s["first_tenth"]["median_us"], "last": s["last_tenth"]["median_us"],
                "ratio_text": _pair(s["last_vs_first"]), "rss_mb": s["rss_growth_bytes"] / 2**20}
-        out.append("Long filtered run (CartSpring-v0, random policy)\n" + format_table([row], [
+        out["stability"] = [("Long filtered run (CartSpring-v0, random policy)", [row], [
             ("n_steps", "steps", "d"), ("first", "first tenth [us]", ".1f"), ("last", "last tenth [us]", ".1f"),
             ("ratio_text", "last/first", "s"), ("rss_mb", "RSS growth [MiB]", ".2f"),
             ("rss_growth_per_step_bytes", "RSS B/step", ".3f"), ("traced_steps", "traced steps", "d"),
             ("traced_growth_per_step_bytes", "traced B/step", ".3f"),
-        ]))
+        ], True)]
     if "certificate" in results:
-        out.extend(certificate_tables(results["certificate"]))
+        out["certificate"] = certificate_tables(results["certificate"])
     if "portability" in results:
-        out.extend(portability_tables(results["portability"]))
-    return "\n\n".join(out)
+        out["portability"] = portability_tables(results["portability"])
+    return out
 
 
-def certificate_tables(certificate: dict) -> list[str]:
+def tables(results: dict) -> str:
+    """The results as plain-text tables, one per section."""
+    return "\n\n".join(f"{title}\n{format_table(rows, columns)}" for section in section_tables(results).values()
+                        for title, rows, columns, _ in section)
+
+
+def certificate_tables(certificate: dict) -> list[tuple]:
     """The certificate section's tables: certified step over the bare ECBF's step, batching, first use."""
     rows = [{**row, "certified_us": row["certified"]["mean_us"], "bare_us": row["bare"]["mean_us"],
              "p99_us": row["certified"]["p99_us"]} for row in certificate["policies"]]
     steps = ("The certified filter's step against the bare ECBF's (default wrapper vs backup=None, CPU time per "
-             "step, mean)\n" + format_table(rows, [
+             "step, mean)", rows, [
                  ("env", "environment", "s"), ("policy", "policy", "s"), ("takeover_rate", "takeovers", ".3f"),
                  ("bare_us", "bare [us]", ".1f"), ("certified_us", "certified [us]", ".1f"),
-                 ("p99_us", "certified p99 [us]", ".0f"), ("ratio_mean", "ratio", ".2f")]))
+                 ("p99_us", "certified p99 [us]", ".0f"), ("ratio_mean", "ratio", ".2f")], True)
     batch = [{**row, "batched_us": 1e6 * row["batched_per_env_s"], "single_us": 1e6 * row["single_filter_s"],
               "unfiltered_us": 1e6 * row["unfiltered_per_env_s"]} for row in certificate["batch"]]
-    batched = ("Certified, batched: filter cost per environment against the single certified wrapper's\n" + format_table(
-        batch, [("env", "environment", "s"), ("n_envs", "N", "d"), ("unfiltered_us", "unfiltered [us/env]", ".1f"),
-                ("batched_us", "batched step [us/env]", ".1f"), ("single_us", "single filter [us]", ".1f"),
-                ("ratio_to_single", "filter cost ratio", ".3f")]))
+    batched = ("Certified, batched: filter cost per environment against the single certified wrapper's", batch, [
+        ("env", "environment", "s"), ("n_envs", "N", "d"), ("unfiltered_us", "unfiltered [us/env]", ".1f"),
+        ("batched_us", "batched step [us/env]", ".1f"), ("single_us", "single filter [us]", ".1f"),
+        ("ratio_to_single", "filter cost ratio", ".3f")], True)
     compile_row = [{"cold": certificate["compile"]["cold cache"], "warm": certificate["compile"]["warm cache"]}]
-    first = ("First use in a fresh process: the default certified wrappers built and reset [s]\n" + format_table(
-        compile_row, [("cold", "empty cache (compiles)", ".1f"), ("warm", "numba's cache on disk", ".1f")]))
-    rollout = ("One step of the backup rollout [us]: the environment's numpy integrator against the numba one\n"
-               + format_table(certificate["rollout_step"], [
+    first = ("First use in a fresh process: the default certified wrappers built and reset [s]", compile_row,
+             [("cold", "empty cache (compiles)", ".1f"), ("warm", "numba's cache on disk", ".1f")], True)
+    rollout = ("One step of the backup rollout [us]: the environment's numpy integrator against the numba one",
+               certificate["rollout_step"], [
                    ("env", "environment", "s"), ("numpy_us", "numpy (transition)", ".2f"),
                    ("compiled_call_us", "numba, one call", ".2f"), ("in_rollout_us", "numba, in the rollout", ".3f"),
-                   ("speedup", "speed-up", ".0f")]))
+                   ("speedup", "speed-up", ".0f")], True)
     return [steps, batched, first, rollout]
 
 
-def portability_tables(portability: dict) -> list[str]:
-    """The portability section's three tables (also written into docs/portability.md)."""
+def portability_tables(portability: dict) -> list[tuple]:
+    """The portability section's three tables (written into docs/portability.md)."""
     rows = [{**row, "vs_bare": _pair(row["filtered_vs_bare"])} for row in portability["placement"]["rows"]]
     placement = ("Filter placement on vector envs (CartSpring-v0, forces over [-8, 8] N), wall time per environment "
-                 "[us, median]\n" + format_table(rows, [
+                 "[us, median]", rows, [
                      ("n_envs", "N", "d"), ("mode", "vector env", "s"), ("placement", "filter", "s"),
                      ("bare_per_env_us", "unfiltered", ".1f"), ("filtered_per_env_us", "filtered", ".1f"),
                      ("filtered_p99_us", "p99", ".0f"), ("filter_per_env_us", "filter cost", ".1f"),
                      ("vs_bare", "filtered/unfiltered", "s"), ("filter_vs_sync", "cost vs sync", ".2f"),
-                 ]))
+                 ], True)
     imports = (f"Import time in a fresh process [s, median of {portability['imports']['repeats']}]; ratio to "
-               f"{portability['imports']['baseline']}\n" + format_table(portability["imports"]["rows"], [
+               f"{portability['imports']['baseline']}", portability["imports"]["rows"], [
                    ("module", "import", "s"), ("median_s", "median [s]", ".3f"), ("max_s", "max [s]", ".3f"),
-                   ("vs_baseline", "ratio", ".2f")]))
-    unpickle = ("Loading a pickled filtered environment in a fresh process [s]; ratio to building it there\n"
-                + format_table(portability["unpickle"]["rows"], [
+                   ("vs_baseline", "ratio", ".2f")], True)
+    unpickle = ("Loading a pickled filtered environment in a fresh process [s]; ratio to building it there",
+                portability["unpickle"]["rows"], [
                     ("env", "env", "s"), ("pickle_bytes", "bytes", "d"), ("first_load_s", "first load", ".4f"),
                     ("second_load_s", "second load", ".4f"), ("build_s", "build", ".3f"),
-                    ("first_vs_build", "first/build", ".3f"), ("second_vs_build", "second/build", ".4f")]))
+                    ("first_vs_build", "first/build", ".3f"), ("second_vs_build", "second/build", ".4f")], True)
     return [placement, imports, unpickle]
 
 
-def write_certificate_docs(page: Path, command: str, results: dict) -> None:
-    """The certificate section's tables between the ``certificate-cost`` markers of ``page``."""
+DOC_BLOCKS = {"certificate": "certificate-cost"}  # a section's block name in the docs; otherwise benchmarks-SECTION
+
+
+def write_docs(page: Path, command: str, results: dict) -> list[str]:
+    """Each section's tables, as markdown, into ``page``'s block for it (``benchmarks-SECTION``; the certificate's
+    ``certificate-cost``), under the command and the machine; returns the blocks' names."""
     machine = results["machine"]
-    lines = [f"Written by `{command}` ({results['wall_s'] / 60:.0f} min; {machine['nproc']} cores, load average "
-             f"{(machine.get('load_average_end') or [float('nan')])[0]:.1f} at the end).", ""]
-    for table in certificate_tables(results["certificate"]):
-        title, _, body = table.partition("\n")
-        lines += [f"{title}:", "", "```", body, "```", ""]
-    write_block(page, "certificate-cost", lines)
+    load = (machine.get("load_average_end") or [float("nan")])[0]
+    names = []
+    for section, section_list in section_tables(results).items():
+        name = DOC_BLOCKS.get(section, f"benchmarks-{section}")
+        write_tables(page, name, command, results["wall_s"],
+                     [(title, format_markdown(rows, columns)) for title, rows, columns, docs in section_list if docs],
+                     notes=[f"{machine['cpu']}, Python {machine['python']}; load average {load:.1f} at the end. "
+                            "Read the ratios: each is against a baseline timed in the same process."])
+        names.append(name)
+    return names
 
 
 def _finite_or_null(value):
@@ -310,13 +324,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=None, help="write DIR/benchmarks.json")
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="sections to run")
     parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
-                        help="write the certificate section's tables between PAGE's certificate-cost markers")
+                        help="write each section's tables, as markdown, into PAGE's block for it "
+                             "(benchmarks-SECTION; the certificate's: certificate-cost)")
     args = parser.parse_args(argv)
     results = run(QUICK if args.quick else FULL, args.sections)
-    results["command"] = " ".join(["python -m benchmarks", *(argv if argv is not None else sys.argv[1:])])
+    results["command"] = command_line("python -m benchmarks", sys.argv[1:] if argv is None else argv)
     print(tables(results))
-    if args.write_docs is not None and "certificate" in results:
-        write_certificate_docs(args.write_docs, results["command"], results)
+    if args.write_docs is not None:
+        write_docs(args.write_docs, results["command"], results)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / "benchmarks.json"

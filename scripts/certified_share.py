@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.report import format_table, write_block
+from agents.report import command_line, format_markdown, format_table, write_tables
 from wrappers import ECBFSafetyWrapper
 
 COLUMNS = [("env", "environment", "s"), ("speed", "speeds within", ".2f"), ("inside", "states inside", "d"),
@@ -62,8 +62,7 @@ def run(env_ids, n_samples: int, speeds: dict, seed: int = 0) -> list[dict]:
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
     """The table between the ``certified-share`` markers of the page ``path``."""
-    write_block(path, "certified-share", [f"Written by `{command}` ({wall_s:.0f} s on 2 cores).", "", "```",
-                                          format_table(rows, COLUMNS), "```"])
+    write_tables(path, "certified-share", command, wall_s, [("", format_markdown(rows, COLUMNS))])
 
 
 def main(argv=None) -> list[dict]:
@@ -82,8 +81,7 @@ def main(argv=None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "certified_share.json").write_text(json.dumps(rows, indent=2))
     if args.write_docs:
-        given = sys.argv[1:] if argv is None else argv
-        write_docs(args.write_docs, "python scripts/certified_share.py" + (f" {' '.join(given)}" if given else ""),
+        write_docs(args.write_docs, command_line("python scripts/certified_share.py", sys.argv[1:] if argv is None else argv),
                    rows, time.perf_counter() - began)
     return rows
 

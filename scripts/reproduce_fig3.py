@@ -2,15 +2,19 @@
 
     python scripts/reproduce_fig3.py                      # limits 3.00 3.05 3.10 3.15, writes results/fig3/
     python scripts/reproduce_fig3.py --limits 3.1 3.2 --out /tmp/fig3
+    python scripts/reproduce_fig3.py --write-docs docs/results.md   # also the table of docs/results.md
 
 Prints a table (peak x3, peak |u|, settling, violations per run), writes it as ``fig3.json`` and saves
-``fig3_cart_spring.png`` (cart positions and force against time, as in the paper's figure).
+``fig3_cart_spring.png`` (cart positions and force against time, as in the paper's figure); ``--write-docs PAGE``
+writes the same rows as a markdown table into PAGE's ``fig3`` block.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -18,7 +22,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
-from agents.report import format_table
+from agents.report import command_line, format_markdown, format_table, write_tables
 
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()  # p_b = -0.12 [10 11 12 13 14 15] (Sec. IV.A)
 
@@ -64,13 +68,24 @@ def run(limits, poles, band: float, **env_kwargs):
     return rows, runs
 
 
+COLUMNS = [
+    ("controller", "controller", "s"), ("x3_max", "x3_max [m]", ".3f"), ("peak_x3", "peak x3 [m]", ".4f"),
+    ("peak_abs_u", "peak |u| [N]", ".3f"), ("final_x3", "final x3 [m]", ".4f"),
+    ("settling_s", "settled by [s]", ".2f"), ("violation_steps", "steps beyond", "d"),
+    ("min_barrier", "min B [m]", ".3g"),
+]
+
+
 def print_table(rows) -> None:
-    print(format_table(rows, [
-        ("controller", "controller", "s"), ("x3_max", "x3_max [m]", ".3f"), ("peak_x3", "peak x3 [m]", ".4f"),
-        ("peak_abs_u", "peak |u| [N]", ".3f"), ("final_x3", "final x3 [m]", ".4f"),
-        ("settling_s", "settled by [s]", ".2f"), ("violation_steps", "steps beyond", "d"),
-        ("min_barrier", "min B [m]", ".3g"),
-    ]))
+    print(format_table(rows, COLUMNS))
+
+
+def write_docs(page: Path, command: str, wall_s: float, rows, band: float, horizon: float) -> None:
+    """The table, as markdown, into ``page``'s ``fig3`` block under ``command``."""
+    write_tables(page, "fig3", command, wall_s, [("", format_markdown(rows, COLUMNS))], notes=[
+        f"The CLF-QP ignores the limit and is scored against x3_max = 3.15 m. `settled by`: the last time x3 is "
+            f"more than {band:g} m from the target (`-`: still outside at {horizon:g} s); `final x3`: x3 at "
+            f"{horizon:g} s; `min B`: the lowest barrier x3_max - x3."])
 
 
 def plot(runs, path: Path, x3_target: float) -> None:
@@ -118,6 +133,9 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--horizon", type=float, default=30.0, help="episode length [s] (default 30)")
     parser.add_argument("--out", type=Path, default=Path("results/fig3"), help="output folder")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="also write the table as markdown into PAGE's fig3 block")
+    started = time.perf_counter()
     args = parser.parse_args(argv)
 
     rows, runs = run(args.limits, args.poles, args.band, horizon=args.horizon)
@@ -127,6 +145,9 @@ def main(argv=None) -> list[dict]:
     if not args.no_plot:
         plot(runs, args.out / "fig3_cart_spring.png", x3_target=3.0)
         print(f"saved {args.out / 'fig3_cart_spring.png'}")
+    if args.write_docs is not None:
+        write_docs(args.write_docs, command_line("python scripts/reproduce_fig3.py", sys.argv[1:] if argv is None else argv),
+                   time.perf_counter() - started, rows, args.band, args.horizon)
     return rows
 
 

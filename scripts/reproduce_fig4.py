@@ -4,6 +4,7 @@
     python scripts/reproduce_fig4.py --limits -1 -0.9 -0.8 -0.75 -0.7 -0.65 -0.6 -0.55 -0.5    # the sweep
     python scripts/reproduce_fig4.py --limits -0.9 --horizon 5
     python scripts/reproduce_fig4.py --perturbed-starts 10   # also 9 starts moved by about 1e-9 per limit
+    python scripts/reproduce_fig4.py --perturbed-starts 10 --write-docs docs/results.md   # the tables of the docs
 
 The closed loop is chaotic: a start moved by 1e-9 (or any change of rounding) can change which runs reach theta_d.
 ``--perturbed-starts N`` measures how often each outcome occurs over N starts per limit (the default start and
@@ -11,13 +12,16 @@ N - 1 moved by ``--perturbation`` times a standard normal in every state; seeded
 
 The arm swings from theta = [-pi, 0] to theta_d = [pi, 0] through the bottom; the ECBF keeps the end effector
 above p2y_min. Prints a table (lowest p2y, peak torques, final angle error per run), writes ``fig4.json`` and saves
-``fig4_elastic_two_link.png`` (link angles, torques, and the end-effector path with the forbidden region).
+``fig4_elastic_two_link.png`` (link angles, torques, and the end-effector path with the forbidden region);
+``--write-docs PAGE`` writes the same rows as markdown tables into PAGE's ``fig4`` and ``fig4-starts`` blocks.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -25,7 +29,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
-from agents.report import format_table
+from agents.report import command_line, format_markdown, format_table, write_tables
 
 PAPER_POLES = [-5.0, -5.5, -6.0, -10.0]  # p_b = -[5 5.5 6 10] (Sec. IV.B)
 
@@ -92,6 +96,39 @@ def perturbed_starts(limits, poles, n_starts: int, perturbation: float, margin=0
     return table
 
 
+COLUMNS = [
+    ("controller", "controller", "s"), ("p2y_min", "p2y_min [m]", ".2f"),
+    ("lowest_p2y", "lowest p2y [m]", ".4f"), ("peak_tau1", "peak |tau1| [N m]", ".1f"),
+    ("peak_tau2", "peak |tau2| [N m]", ".1f"), ("final_theta1", "final th1", ".3f"),
+    ("final_theta2", "final th2", ".3f"), ("final_angle_error", "|th - th_d| [rad]", ".3f"),
+    ("violation_steps", "steps below", "d"), ("infeasible_steps", "infeasible", "d"),
+]
+START_COLUMNS = [
+    ("p2y_min", "p2y_min [m]", ".2f"), ("starts", "starts", "d"), ("safe", "safe", "d"),
+    ("safe_and_reached", "safe, within 0.25 rad of th_d", "d"),
+    ("median_room", "median lowest p2y - p2y_min [m]", ".4f"), ("errors", "|th - th_d| at the end [rad]", "s"),
+]
+
+
+def start_rows(table) -> list[dict]:
+    """The perturbed starts' summary rows, the final angle errors as text."""
+    return [{**row, "errors": " ".join(map(str, row["final_errors"]))} for row in table]
+
+
+def write_docs(page: Path, command: str, wall_s: float, report: dict) -> None:
+    """The tables, as markdown, into ``page``'s ``fig4`` block (and ``fig4-starts`` with perturbed starts)."""
+    write_tables(page, "fig4", command, wall_s, [("", format_markdown(report["runs"], COLUMNS))], notes=[
+        f"The CLF-QP ignores the limit and is scored against the first. Margin {report['margin']:g} m; `infeasible`: "
+        "steps where the ECBF row could not be met and the least-violating action was applied."])
+    if "perturbed_starts" in report:
+        ensemble = report["perturbed_starts"]
+        write_tables(page, "fig4-starts", command, wall_s, [("", format_markdown(start_rows(ensemble["limits"]),
+                                                                                  START_COLUMNS))], notes=[
+            f"The default start and {ensemble['limits'][0]['starts'] - 1} moved by {ensemble['perturbation']:g} "
+            "times a standard normal in every state, per limit. Safe: no step below the limit and every QP "
+            "feasible."])
+
+
 def plot(runs, path: Path) -> None:
     import matplotlib
 
@@ -151,16 +188,13 @@ def main(argv=None) -> list[dict]:
                         help="scale of the moved starts' offset, in every state's units (default 1e-9)")
     parser.add_argument("--out", type=Path, default=Path("results/fig4"), help="output folder")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNG")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="also write the tables as markdown into PAGE's fig4 and fig4-starts blocks")
+    started = time.perf_counter()
     args = parser.parse_args(argv)
 
     rows, runs = run(args.limits, args.poles, args.margin, args.slack_weight, horizon=args.horizon, dt=args.dt)
-    print(format_table(rows, [
-        ("controller", "controller", "s"), ("p2y_min", "p2y_min [m]", ".2f"),
-        ("lowest_p2y", "lowest p2y [m]", ".4f"), ("peak_tau1", "peak |tau1| [N m]", ".1f"),
-        ("peak_tau2", "peak |tau2| [N m]", ".1f"), ("final_theta1", "final th1", ".3f"),
-        ("final_theta2", "final th2", ".3f"), ("final_angle_error", "|th - th_d| [rad]", ".3f"),
-        ("violation_steps", "steps below", "d"), ("infeasible_steps", "infeasible", "d"),
-    ]))
+    print(format_table(rows, COLUMNS))
     report = {"poles": args.poles, "margin": args.margin, "slack_weight": args.slack_weight, "runs": rows}
     if args.perturbed_starts:
         if args.perturbed_starts < 1:
@@ -168,17 +202,16 @@ def main(argv=None) -> list[dict]:
         table = perturbed_starts(args.limits, args.poles, args.perturbed_starts, args.perturbation, args.margin,
                                  args.slack_weight, horizon=args.horizon, dt=args.dt)
         print(f"\nECBF-CLF-QP from {args.perturbed_starts} starts per limit (moved by {args.perturbation:g}):")
-        print(format_table([{**row, "errors": " ".join(map(str, row["final_errors"]))} for row in table], [
-            ("p2y_min", "p2y_min [m]", ".2f"), ("starts", "starts", "d"), ("safe", "safe", "d"),
-            ("safe_and_reached", "safe, within 0.25 rad of th_d", "d"),
-            ("median_room", "median lowest p2y - p2y_min [m]", ".4f"), ("errors", "|th - th_d| at the end [rad]", "s"),
-        ]))
+        print(format_table(start_rows(table), START_COLUMNS))
         report["perturbed_starts"] = {"perturbation": args.perturbation, "limits": table}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "fig4.json").write_text(json.dumps(report, indent=2))
     if not args.no_plot:
         plot(runs, args.out / "fig4_elastic_two_link.png")
         print(f"saved {args.out / 'fig4_elastic_two_link.png'}")
+    if args.write_docs is not None:
+        write_docs(args.write_docs, command_line("python scripts/reproduce_fig4.py", sys.argv[1:] if argv is None else argv),
+                   time.perf_counter() - started, report)
     return rows
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.adversaries import battery, worst_sequence
-from agents.report import format_table, write_block
+from agents.report import command_line, format_markdown, format_table, write_block, written_by
 from safe_envs.plant import zoh_matrices
 from wrappers import ECBFSafetyWrapper
 
@@ -171,13 +171,13 @@ SUMMARY_COLUMNS = [
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
     """The battery's tables between the ``battery`` markers of the page ``path``."""
     write_block(path, "battery", [
-        f"Written by `{command}` ({wall_s / 60:.0f} min on 2 cores).",
+        written_by(command, wall_s),
         "",
-        "```", format_table(summary(rows), SUMMARY_COLUMNS), "```",
+        format_markdown(summary(rows), SUMMARY_COLUMNS),
         "",
         "<details><summary>Every episode</summary>",
         "",
-        "```", format_table(rows, COLUMNS), "```",
+        format_markdown(rows, COLUMNS),
         "",
         "</details>",
     ])
@@ -203,8 +203,7 @@ def main(argv=None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "battery.json").write_text(json.dumps({"rows": rows, "summary": summary(rows)}, indent=2))
     if args.write_docs:
-        given = sys.argv[1:] if argv is None else argv
-        command = "python scripts/safety_battery.py" + (f" {' '.join(given)}" if given else "")
+        command = command_line("python scripts/safety_battery.py", sys.argv[1:] if argv is None else argv)
         write_docs(args.write_docs, command, rows, wall_s)
     return rows
 

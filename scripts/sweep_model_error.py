@@ -2,6 +2,7 @@
 
     python scripts/sweep_model_error.py                                  # both environments, writes results/model_error/
     python scripts/sweep_model_error.py --env CartSpring-v0 --scales 0.8 1.2 --margins 0 0.05 --horizon 5
+    python scripts/sweep_model_error.py --write-docs docs/reliability.md   # also the table of docs/reliability.md
 
 ``ECBFSafetyWrapper(env, plant=model)`` builds its ECBF rows (eq. 36-38) from ``model``; the environment evolves
 with its defaults. For each parameter, each scale factor and each margin, the filtered aggressive policy of
@@ -13,19 +14,21 @@ runs one episode at the default control period. Parameters scaled:
   inertias, uniform rods, follow the masses).
 
 Prints a table (largest breach at the control instants, steps beyond the limit, infeasible steps) and writes
-``model_error.json``.
+``model_error.json``; ``--write-docs PAGE`` writes the same runs as a markdown table (a row per parameter and scale,
+a column per margin) into PAGE's ``model-error`` block (``model-error ENV`` for one environment).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.report import format_table
 from safe_envs import CartSpringParams, ElasticTwoLinkParams, cart_spring_plant, elastic_two_link_plant
-from sweep_sampling import PAPER_POLES, TABLE_COLUMNS, run_one, write_report
+from sweep_sampling import PAPER_POLES, TABLE_COLUMNS, run_one, write_docs, write_report
 
 PARAMETERS = {
     "CartSpring-v0": {"stiffness": ("stiffness",), "masses": ("masses",), "both": ("stiffness", "masses")},
@@ -82,6 +85,9 @@ def main(argv=None) -> list[dict]:
                         help="barrier margins [m] (default: 0 and 0.01 on CartSpring, 0, 0.005 and 0.01 on the arm)")
     parser.add_argument("--horizon", type=float, default=15.0, help="episode length [s] (default 15)")
     parser.add_argument("--out", type=Path, default=Path("results/model_error"), help="output folder")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="also write the table as markdown into PAGE's model-error block")
+    started = time.perf_counter()
     args = parser.parse_args(argv)
 
     parameters = {}
@@ -95,6 +101,12 @@ def main(argv=None) -> list[dict]:
     rows = run(args.env, parameters, args.scales, margins, args.horizon)
     print_table(rows)
     write_report(args.out, "model_error.json", args.env, args.horizon, rows)
+    if args.write_docs is not None:
+        write_docs(args.write_docs, "model-error", argv, "python scripts/sweep_model_error.py",
+                   time.perf_counter() - started, rows, ("parameter", "scale"),
+                   [("parameter", "model parameter", "s"), ("scale", "model / true", ".2f")],
+                   f"{args.horizon:g} s episodes at the default control period; the filter's model has the "
+                   "parameter scaled, the environment keeps the true one.")
     return rows
 
 

@@ -2,6 +2,7 @@
 
     python scripts/sweep_sampling.py                                   # both environments, writes results/sampling/
     python scripts/sweep_sampling.py --env CartSpring-v0 --dts 0.005 0.05 --margins 0 0.01 --horizon 5
+    python scripts/sweep_sampling.py --write-docs docs/reliability.md   # also the table of docs/reliability.md
 
 The ECBF (eq. 36-38) is a continuous-time condition; the wrapper enforces it at the control instants and holds the
 input in between, so the state can cross the limit between two instants. Policies, each filtered by the bare
@@ -12,7 +13,9 @@ input in between, so the state can cross the limit between two instants. Policie
   recipe of docs/reliability.md); RK4 substeps keep the integration step at 0.5 ms or less whatever the control period.
 
 Prints a table (largest breach beyond the limit at the control instants and, on the linear CartSpring-v0, between
-them too, at tenths of the period; steps beyond it; infeasible QP steps) and writes ``sampling.json``.
+them too, at tenths of the period; steps beyond it; infeasible QP steps) and writes ``sampling.json``;
+``--write-docs PAGE`` writes the same runs as a markdown table (a row per control period, a column per margin) into
+PAGE's ``sampling`` block (``sampling ENV`` for one environment).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -29,7 +33,7 @@ import scipy.linalg
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, rollout
-from agents.report import format_table
+from agents.report import command_line, format_markdown, format_table, write_tables
 from wrappers import ECBFSafetyWrapper
 
 PAPER_POLES = {
@@ -135,6 +139,42 @@ def print_table(rows) -> None:
                               *TABLE_COLUMNS]))
 
 
+def breach_text(row: dict) -> str:
+    """One run as a table cell: the largest breach [m] at the control instants, the steps beyond the limit in
+    brackets, the breach between instants where it is larger, and the infeasible steps."""
+    text = f"{row['max_breach']:.3g}" + (f" ({row['violation_steps']})" if row["violation_steps"] else "")
+    between = row.get("max_breach_between", float("nan"))
+    if math.isfinite(between) and between > row["max_breach"]:
+        text += f"; {between:.3g} between instants"
+    return text + (f"; {row['infeasible_steps']} infeasible" if row["infeasible_steps"] else "")
+
+
+def pivot_markdown(rows, keys, key_columns) -> str:
+    """``rows`` as a markdown table: a row per value of ``keys`` (in the order met), a column per margin, each cell
+    :func:`breach_text` of its run; ``key_columns`` are the (key, header, format) columns that name a row."""
+    margins = sorted({row["margin"] for row in rows})
+    table = {}
+    for row in rows:
+        entry = table.setdefault(tuple(row[key] for key in keys), {key: row[key] for key in keys})
+        entry[f"margin {row['margin']:g}"] = breach_text(row)
+    columns = [*key_columns, *((f"margin {m:g}", f"margin {1000 * m:g} mm", "s") for m in margins)]
+    return format_markdown([{**{c[0]: "" for c in columns}, **entry} for entry in table.values()], columns)
+
+
+def write_docs(page: Path, name: str, argv, program: str, wall_s: float, rows, keys, key_columns,
+               note: str) -> None:
+    """The runs of each environment as a pivot table (:func:`pivot_markdown`) in ``page``'s block ``name`` (``name
+    ENV`` when the runs are of one environment alone, so that one command per environment keeps its own block)."""
+    envs = list(dict.fromkeys(row["env"] for row in rows))
+    name = name if len(envs) > 1 else f"{name} {envs[0]}"
+    tables = [(env, pivot_markdown([row for row in rows if row["env"] == env], keys, key_columns)) for env in envs]
+    write_tables(page, name, command_line(program, sys.argv[1:] if argv is None else argv), wall_s, tables,
+                 notes=["Each cell: the largest breach [m] at the control instants (0: none), in brackets the "
+                        "control steps that ended beyond the limit, then where they occur the breach between "
+                        "instants (CartSpring-v0, exact, at tenths of a period) and the steps whose QP was "
+                        "infeasible. " + note])
+
+
 def write_report(out: Path, filename: str, env_ids, horizon: float, rows) -> None:
     """Write the runs, the poles and the horizon [s] as JSON in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -154,6 +194,9 @@ def main(argv=None) -> list[dict]:
                         help="barrier margins [m] (default: 0 and 0.01 on CartSpring, 0 and 0.005 on the arm)")
     parser.add_argument("--horizon", type=float, default=15.0, help="episode length [s] (default 15)")
     parser.add_argument("--out", type=Path, default=Path("results/sampling"), help="output folder")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="also write the table as markdown into PAGE's sampling block")
+    started = time.perf_counter()
     args = parser.parse_args(argv)
 
     dts = {env_id: args.dts for env_id in args.env} if args.dts else {}
@@ -161,6 +204,10 @@ def main(argv=None) -> list[dict]:
     rows = run(args.env, dts, margins, args.horizon)
     print_table(rows)
     write_report(args.out, "sampling.json", args.env, args.horizon, rows)
+    if args.write_docs is not None:
+        write_docs(args.write_docs, "sampling", argv, "python scripts/sweep_sampling.py", time.perf_counter() - started,
+                   rows, ("dt", "substeps"), [("dt", "control period [s]", ".4g"), ("substeps", "RK4 substeps", "d")],
+                   f"{args.horizon:g} s episodes, the paper's poles.")
     return rows
 
 

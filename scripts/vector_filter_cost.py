@@ -2,24 +2,30 @@
 
     python scripts/vector_filter_cost.py                          # 1 16 256 1024 envs, both environments
     python scripts/vector_filter_cost.py --n-envs 1 64 --repeats 20
+    python scripts/vector_filter_cost.py --write-docs docs/performance.md   # also the table of docs/performance.md
 
 For each environment id the states are the reset state perturbed at random and the nominal actions uniform over
 twice the action box (so that a good share of them needs filtering). Prints, per number of environments, the
 median wall time of one ``ECBFSafetyVectorWrapper.filter`` call divided by the number of environments, next to that
 of one ``ECBFSafetyWrapper.filter`` call (the single wrapper, piqp) timed alternately with it, and their ratio.
-Stepping the environments is not timed.
+Stepping the environments is not timed. Writes the rows to ``vector_filter_cost.json`` in ``--out``;
+``--write-docs PAGE`` writes the same rows as a markdown table into PAGE's ``vector-filter-cost`` block.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
+from agents.report import command_line, format_markdown, write_tables
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 
 PAPER_POLES = {
@@ -61,21 +67,40 @@ def paired_costs(env_id: str, n_envs: int, repeats: int, rng) -> tuple[float, fl
     return float(np.median(batched_times)), float(np.median(single_times))
 
 
-def main() -> None:
+COLUMNS = [("env", "environment", "s"), ("n_envs", "environments", "d"), ("batched_us", "batched [us/env]", ".2f"),
+           ("single_us", "single wrapper [us]", ".2f"), ("ratio", "ratio", ".3f")]
+
+
+def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n-envs", type=int, nargs="+", default=[1, 16, 256, 1024])
     parser.add_argument("--repeats", type=int, default=50, help="filter calls timed per configuration")
     parser.add_argument("--env-ids", nargs="+", default=list(PAPER_POLES))
-    args = parser.parse_args()
+    parser.add_argument("--out", type=Path, default=Path("results/vector_filter_cost"), help="output folder")
+    parser.add_argument("--write-docs", type=Path, default=None, metavar="PAGE",
+                        help="also write the table as markdown into PAGE's vector-filter-cost block")
+    started = time.perf_counter()
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(0)
     warnings.simplefilter("ignore")  # perturbed states may fail Corollary 2 or the QP: only time is measured here
-    print("| env | n_envs | batched [us/env] | single wrapper [us/env] | ratio |")
-    print("|---|---:|---:|---:|---:|")
+    rows = []
     for env_id in args.env_ids:
         for n_envs in args.n_envs:
             repeats = max(5, args.repeats * 16 // max(n_envs, 16))
             batched, single = paired_costs(env_id, n_envs, repeats, rng)
-            print(f"| {env_id} | {n_envs} | {1e6 * batched:.2f} | {1e6 * single:.2f} | {batched / single:.3f} |")
+            rows.append({"env": env_id, "n_envs": n_envs, "repeats": repeats, "batched_us": 1e6 * batched,
+                         "single_us": 1e6 * single, "ratio": batched / single})
+            print(format_markdown(rows[-1:], COLUMNS).splitlines()[-1], flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "vector_filter_cost.json").write_text(json.dumps(rows, indent=2))
+    if args.write_docs is not None:
+        write_tables(args.write_docs, "vector-filter-cost",
+                     command_line("python scripts/vector_filter_cost.py", sys.argv[1:] if argv is None else argv),
+                     time.perf_counter() - started, [("", format_markdown(rows, COLUMNS))], notes=[
+                         "Medians over the timed calls; ratio: the batched filter's cost per environment over the "
+                         "single wrapper's per call, timed alternately on the same states."])
+    return rows
+
 
 if __name__ == "__main__":
     main()
