@@ -144,7 +144,7 @@ def breach_text(row: dict) -> str:
     brackets, the breach between instants where it is larger, and the infeasible steps."""
     text = f"{row['max_breach']:.3g}" + (f" ({row['violation_steps']})" if row["violation_steps"] else "")
     between = row.get("max_breach_between", float("nan"))
-    if math.isfinite(between) and between > row["max_breach"]:
+    if math.isfinite(between) and f"{between:.3g}" != f"{row['max_breach']:.3g}":  # larger at the printed digits
         text += f"; {between:.3g} between instants"
     return text + (f"; {row['infeasible_steps']} infeasible" if row["infeasible_steps"] else "")
 

@@ -15,6 +15,7 @@ pytest.importorskip("stable_baselines3")
 import safe_envs  # noqa: E402,F401
 from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy  # noqa: E402
 from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
+from agents.report import format_duration  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
@@ -27,8 +28,8 @@ KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("train")
     # A page whose table train.py replaces between its markers, keeping the prose around it.
-    (out / "page.md").write_text(f"# Results\n\n<!-- train.py {out.as_posix()} begin -->\nold\n"
-                                 f"<!-- train.py {out.as_posix()} end -->\n\nProse after.\n")
+    (out / "page.md").write_text(f"# Results\n\n<!-- train.py {out.as_posix()}:begin -->\nold\n"
+                                 f"<!-- train.py {out.as_posix()}:end -->\n\nProse after.\n")
     completed = subprocess.run(
         [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--seed", "0", "1", "--horizon", "6",
          "--no-progress", "--out", str(out), "--write-docs", str(out / "page.md")],
@@ -55,8 +56,10 @@ def test_report_has_every_method_and_metric(report):
 def test_write_docs_puts_the_markdown_table_between_the_markers(report):
     data, out = report
     page = (out / "page.md").read_text()
-    assert page.startswith(f"# Results\n\n<!-- train.py {out.as_posix()} begin -->\n`python train.py --timesteps 256")
-    assert page.endswith(f"<!-- train.py {out.as_posix()} end -->\n\nProse after.\n") and "old" not in page
+    assert page.startswith(f"# Results\n\n<!-- train.py {out.as_posix()}:begin -->\n"
+                           "Written by `python train.py --timesteps 256")
+    assert page.endswith(f"<!-- train.py {out.as_posix()}:end -->\n\nProse after.\n") and "old" not in page
+    assert f"({format_duration(data['elapsed_s'])} on " in page  # the run's own wall time, from report.json
     row = next(line for line in page.splitlines() if line.startswith("| ppo+ecbf |"))
     assert row.split(" | ")[1] == f"{data['methods']['ppo+ecbf']['return_mean']:.2f}"  # the report's numbers
 
