@@ -3,12 +3,15 @@
     python -m benchmarks                      # the full run (3 to 15 minutes on a shared 2-core machine)
     python -m benchmarks --quick --out DIR    # a short version; DIR/benchmarks.json
     python benchmarks/run.py --sections filter env
+    python -m benchmarks --sections filter env growth ppo stability --write-docs docs/performance.md
 
 Sections: ``filter`` (filter cost per step against cvxpy and piqp), ``env`` (environment step against Gymnasium's
 classic control), ``growth`` (barriers, relative degree, number of environments), ``ppo`` (training wall time with
 and without the filter), ``stability`` (a long filtered run's time and memory) and ``portability`` (the
 filter on Sync and Async vector envs, unpickling a filtered environment, import times). Every figure is a ratio to a
-baseline measured in the same process; times are medians and 99th percentiles.
+baseline measured in the same process; times are medians and 99th percentiles. ``--write-docs PAGE`` writes each
+section's tables as markdown into PAGE's block for it (``benchmarks-SECTION``; the certificate's:
+``certificate-cost``), from the same numbers as ``benchmarks.json``.
 """
 
 from __future__ import annotations
@@ -173,7 +176,8 @@ def section_tables(results: dict) -> dict[str, list[tuple[str, list, list, bool]
             ("ratio_text", "ratio", "s"), ("ok", "meets", "s"),
         ], True)]
         for env_id, profile in results["env"]["profiles"].items():
-            out["env"].append((f"{env_id} step profile (unwrapped, cProfile own time)", *_profile_table(profile), False))
+            out["env"].append((f"{env_id} step profile (unwrapped, cProfile own time)", *_profile_table(profile),
+                               False))
     if "growth" in results:
         growth = results["growth"]
         rows = [{**row, "vs_first": _pair(row["overhead_vs_first"]), "vs_bare": _pair(row["overhead_vs_bare"])}

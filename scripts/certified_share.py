@@ -81,8 +81,8 @@ def main(argv=None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "certified_share.json").write_text(json.dumps(rows, indent=2))
     if args.write_docs:
-        write_docs(args.write_docs, command_line("python scripts/certified_share.py", sys.argv[1:] if argv is None else argv),
-                   rows, time.perf_counter() - began)
+        command = command_line("python scripts/certified_share.py", sys.argv[1:] if argv is None else argv)
+        write_docs(args.write_docs, command, rows, time.perf_counter() - began)
     return rows
 
 

@@ -146,8 +146,8 @@ def main(argv=None) -> list[dict]:
         plot(runs, args.out / "fig3_cart_spring.png", x3_target=3.0)
         print(f"saved {args.out / 'fig3_cart_spring.png'}")
     if args.write_docs is not None:
-        write_docs(args.write_docs, command_line("python scripts/reproduce_fig3.py", sys.argv[1:] if argv is None else argv),
-                   time.perf_counter() - started, rows, args.band, args.horizon)
+        command = command_line("python scripts/reproduce_fig3.py", sys.argv[1:] if argv is None else argv)
+        write_docs(args.write_docs, command, time.perf_counter() - started, rows, args.band, args.horizon)
     return rows
 
 

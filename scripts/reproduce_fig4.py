@@ -210,8 +210,8 @@ def main(argv=None) -> list[dict]:
         plot(runs, args.out / "fig4_elastic_two_link.png")
         print(f"saved {args.out / 'fig4_elastic_two_link.png'}")
     if args.write_docs is not None:
-        write_docs(args.write_docs, command_line("python scripts/reproduce_fig4.py", sys.argv[1:] if argv is None else argv),
-                   time.perf_counter() - started, report)
+        command = command_line("python scripts/reproduce_fig4.py", sys.argv[1:] if argv is None else argv)
+        write_docs(args.write_docs, command, time.perf_counter() - started, report)
     return rows
 
 

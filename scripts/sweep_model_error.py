@@ -15,7 +15,7 @@ runs one episode at the default control period. Parameters scaled:
 
 Prints a table (largest breach at the control instants, steps beyond the limit, infeasible steps) and writes
 ``model_error.json``; ``--write-docs PAGE`` writes the same runs as a markdown table (a row per parameter and scale,
-a column per margin) into PAGE's ``model-error`` block (``model-error ENV`` for one environment).
+a column per margin) into PAGE's ``model-error`` block (``model-error ENV`` for one environment, then the ``--parameters`` given).
 """
 
 from __future__ import annotations
@@ -106,7 +106,7 @@ def main(argv=None) -> list[dict]:
                    time.perf_counter() - started, rows, ("parameter", "scale"),
                    [("parameter", "model parameter", "s"), ("scale", "model / true", ".2f")],
                    f"{args.horizon:g} s episodes at the default control period; the filter's model has the "
-                   "parameter scaled, the environment keeps the true one.")
+                   "parameter scaled, the environment keeps the true one.", qualifier=" ".join(args.parameters or ()))
     return rows
 
 

@@ -162,11 +162,12 @@ def pivot_markdown(rows, keys, key_columns) -> str:
 
 
 def write_docs(page: Path, name: str, argv, program: str, wall_s: float, rows, keys, key_columns,
-               note: str) -> None:
+               note: str, qualifier: str = "") -> None:
     """The runs of each environment as a pivot table (:func:`pivot_markdown`) in ``page``'s block ``name`` (``name
-    ENV`` when the runs are of one environment alone, so that one command per environment keeps its own block)."""
+    ENV`` when the runs are of one environment alone, then `` qualifier`` if given, so that one command per
+    environment, or per subset of a sweep, keeps its own block)."""
     envs = list(dict.fromkeys(row["env"] for row in rows))
-    name = name if len(envs) > 1 else f"{name} {envs[0]}"
+    name = (name if len(envs) > 1 else f"{name} {envs[0]}") + (f" {qualifier}" if qualifier else "")
     tables = [(env, pivot_markdown([row for row in rows if row["env"] == env], keys, key_columns)) for env in envs]
     write_tables(page, name, command_line(program, sys.argv[1:] if argv is None else argv), wall_s, tables,
                  notes=["Each cell: the largest breach [m] at the control instants (0: none), in brackets the "

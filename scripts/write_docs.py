@@ -33,7 +33,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from agents.report import (command_line, format_duration, format_markdown, parse_tables, read_blocks,  # noqa: E402
-                           write_block, write_tables)
+                           write_block)
 
 PAGE = "{page}"  # in a writer's arguments: the page it writes
 OUT = "{out}"  # in a quick writer's arguments: a scratch folder for its JSON
@@ -81,10 +81,14 @@ WRITERS = (
             "--write-docs", PAGE),
            ("scripts/sweep_model_error.py", "--env", "CartSpring-v0", "--parameters", "stiffness", "--scales", "1.0",
             "1.2", "--margins", "0", "--horizon", "0.2", "--out", OUT, "--write-docs", PAGE)),
-    Writer("model-error-arm", "docs/reliability.md", ("model-error ElasticTwoLink-v0",),
-           ("scripts/sweep_model_error.py", "--env", "ElasticTwoLink-v0", "--write-docs", PAGE),
-           ("scripts/sweep_model_error.py", "--env", "ElasticTwoLink-v0", "--parameters", "stiffness", "--scales",
-            "1.2", "--margins", "0", "--horizon", "0.05", "--out", OUT, "--write-docs", PAGE)),
+    *(Writer(f"model-error-arm-{parameter.replace('_', '-')}", "docs/reliability.md",
+             (f"model-error ElasticTwoLink-v0 {parameter}",),
+             ("scripts/sweep_model_error.py", "--env", "ElasticTwoLink-v0", "--parameters", parameter,
+              *(() if parameter == "stiffness" else ("--scales", "0.8", "0.9", "1.1", "1.2")),
+              "--out", f"results/model_error_{parameter}", "--write-docs", PAGE),
+             ("scripts/sweep_model_error.py", "--env", "ElasticTwoLink-v0", "--parameters", parameter, "--scales",
+              "1.2", "--margins", "0", "--horizon", "0.05", "--out", OUT, "--write-docs", PAGE))
+      for parameter in ("stiffness", "motor_inertia", "link_masses")),  # one process each: they run side by side
     Writer("battery", "docs/safety.md", ("battery",),
            ("scripts/safety_battery.py", "--random-starts", "2", "--search", "6", "--write-docs", PAGE),
            ("scripts/safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "1",
@@ -136,6 +140,8 @@ DURATION = re.compile(r"(?:(\d+) h )?(?:(\d+) min ?)?(?:(\d+) s)?")
 
 def duration_of(text: str) -> float:
     """The duration [s] in a block's first line: ``(... 3 min 5 s ...)``, or the sum the train.py blocks give."""
+    if not text.strip():
+        raise LookupError("an empty block: its writer has not written it")
     first = text.lstrip().splitlines()[0]
     after = first.rsplit("`", 1)[-1]  # past the command, which may hold numbers
     for match in DURATION.finditer(after):
@@ -147,7 +153,8 @@ def duration_of(text: str) -> float:
 
 def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path) -> float:
     """Run one writer as its own process, from the repository root; returns its wall time [s]."""
-    argv = writer.command(root / writer.page, quick, scratch / writer.name)
+    page = writer.page if root == ROOT else root / writer.page  # the command as written above the tables
+    argv = writer.command(page, quick, scratch / writer.name)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     print(f"[write_docs] {writer.name}: python {' '.join(argv)}", flush=True)
     started = time.perf_counter()
@@ -157,7 +164,11 @@ def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path) -> float:
 
 
 def _cells(root: Path, page: str, name: str, table: int = 0) -> list[dict]:
-    return parse_tables(block(root, page, name))[table]
+    """The rows of table number ``table`` of a block (a LookupError when it has not so many)."""
+    tables = parse_tables(block(root, page, name))
+    if len(tables) <= table:
+        raise LookupError(f"{page}'s block {name!r} has no table {table}: run its writer")
+    return tables[table]
 
 
 def lr_summary(root: Path) -> list[str]:
@@ -187,7 +198,8 @@ def readme_headline(root: Path) -> list[str]:
     rl = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}",
            "train": r["viol. train/seed"], "eval": r["viol. eval"]}
           for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison")]
-    battery = [{"env": r["environment"], "filter": r["filter"], "breached": f"{r['episodes breached']} / {r['episodes']}",
+    battery = [{"env": r["environment"], "filter": r["filter"],
+                "breached": f"{r['episodes breached']} / {r['episodes']}",
                 "lowest": r["lowest barrier"]} for r in _cells(root, safety, "battery")]
     ratios = {}
     for r in _cells(root, safety, "certificate-cost"):
@@ -209,7 +221,8 @@ def readme_headline(root: Path) -> list[str]:
                  spread(v) + f" ({env})" for env, v in ratios.items()),
               "page": "[safety.md](docs/safety.md#what-the-certificate-costs)"},
              {"what": "batched filter at 256 environments / single wrapper, per environment", "value": ", ".join(
-                 f"{r['ratio']} ({r['environment']})" for r in vector), "page": "[performance.md](docs/performance.md)"}]
+                 f"{r['ratio']} ({r['environment']})" for r in vector),
+              "page": "[performance.md](docs/performance.md)"}]
     starts = _cells(root, results, "fig4-starts")
     total_safe = sum(int(r["safe"]) for r in starts)
     total = sum(int(r["starts"]) for r in starts)
@@ -252,7 +265,8 @@ def listing(root: Path) -> list[str]:
     rows = []
     for writer in WRITERS:
         seconds = duration_of(block(root, writer.page, writer.blocks[0]))
-        rows.append({"name": writer.name, "page": writer.page, "command": f"`{command_line('python', writer.command(writer.page))}`",
+        command = command_line("python", writer.command(writer.page))
+        rows.append({"name": writer.name, "page": writer.page, "command": f"`{command}`",
                      "duration": format_duration(seconds) + (" (jobs' wall times)" if writer.rl else "")})
     return ["Written by `python scripts/write_docs.py` from the first line of each writer's blocks.", "",
             format_markdown(rows, [("name", "writer", "s"), ("page", "page", "s"), ("command", "command", "s"),

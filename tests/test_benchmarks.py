@@ -130,15 +130,16 @@ def test_write_docs_puts_each_section_in_its_block(results, tmp_path):
     page = tmp_path / "page.md"
     page.write_text("# Page\n\n<!-- benchmarks-filter:begin -->\nold\n<!-- benchmarks-filter:end -->\n\nProse.\n")
     names = bench.write_docs(page, "python -m benchmarks --tiny", {**results, "wall_s": 12.0})
-    assert names == [f"benchmarks-{s}" if s != "certificate" else "certificate-cost" for s in bench.SECTIONS
-                     if s in results]
+    assert sorted(names) == sorted(f"benchmarks-{s}" if s != "certificate" else "certificate-cost"
+                                   for s in bench.SECTIONS if s in results)
     text = page.read_text()
     assert "old" not in text and text.startswith("# Page\n\n<!-- benchmarks-filter:begin -->\nWritten by ")
     assert "<!-- benchmarks-filter:end -->\n\nProse.\n" in text
     blocks = read_blocks(text)
     assert set(names) <= set(blocks)
     for name in names:
-        assert blocks[name].startswith("Written by `python -m benchmarks --tiny` (12 s on ") and parse_tables(blocks[name])
+        assert blocks[name].startswith("Written by `python -m benchmarks --tiny` (12 s on ")
+        assert parse_tables(blocks[name])
     (filter_table,) = parse_tables(blocks["benchmarks-filter"])
     assert [row["wrapper overhead"] for row in filter_table] == [
         f"{row['overhead_median_us']:.1f}" for row in results["filter"]["rows"]]

@@ -75,7 +75,7 @@ def test_sweep_tables_are_their_json(tmp_path):
     cells = [row["margin 0 mm"] for table in tables for row in table]
     assert cells == [breach_text(run) for run in runs]
 
-    for name in ("model-error-cart", "model-error-arm"):
+    for name in ("model-error-cart", "model-error-arm-stiffness"):
         page, out = run_quick(name, tmp_path)
         blocks = written_blocks(write_docs.BY_NAME[name], page)
         runs = json.loads((out / "model_error.json").read_text())["runs"]
