@@ -233,8 +233,8 @@ def readme_headline(root: Path) -> list[str]:
         format_markdown(fig3, [("run", "controller", "s"), ("peak", "peak x3 [m]", "s"),
                                ("beyond", "steps beyond the limit", "s")]), "",
         f"**The paper's Fig. 4** ([docs/results.md](docs/results.md#the-papers-fig-4)): ElasticTwoLink-v0; the CLF-QP "
-        f"falls to p2y = {clf4['lowest p2y [m]']} m; the ECBF-CLF-QP from perturbed starts is safe in {total_safe} of "
-        f"{total} runs.", "",
+        f"falls to p2y = {clf4['lowest p2y [m]']} m; the ECBF-CLF-QP from perturbed starts is safe (no step below "
+        f"the limit and every QP feasible) in {total_safe} of {total} runs.", "",
         format_markdown(fig4, [("p2y_min", "p2y_min [m]", "s"), ("safe", "starts safe", "s"),
                                ("reached", "safe and within 0.25 rad of theta_d", "s")]), "",
         "**train.py** ([docs/rl_comparison.md](docs/rl_comparison.md)): CartSpring-v0, 5 seeds, mean and 95 % "
@@ -248,8 +248,9 @@ def readme_headline(root: Path) -> list[str]:
                                   ("breached", "episodes breached", "s"), ("lowest", "lowest barrier", "s")]), "",
         "**Speed** (ratios measured in one process each):", "",
         format_markdown(speed, [("what", "measure", "s"), ("value", "ratio", "s"), ("page", "page", "s")]), "",
-        f"Regenerating these pages' tables takes {format_duration(totals(root)[0])} on 2 cores "
-        f"(`python scripts/write_docs.py`), the train.py runs aside ({format_duration(totals(root)[1])} of jobs); "
+        f"Regenerating these pages' tables (`python scripts/write_docs.py`) took {format_duration(totals(root)[0])} "
+        f"of wall time on a shared 2-core machine, the train.py runs aside ({format_duration(totals(root)[1])} of "
+        "jobs); "
         "[docs/performance.md](docs/performance.md#regenerating-the-docs-tables) lists every writer.",
     ]
 
@@ -275,7 +276,9 @@ def listing(root: Path) -> list[str]:
             f"train.py runs (`--with-rl`): {format_duration(totals(root)[1])} of jobs' wall times, less on two Ray "
             "workers.",
             "The derived tables (the README's headline, the multiplier sweep's summary and this list) take well "
-            "under a second."]
+            "under a second. The durations are wall times on a 2-core machine shared with other work, as each "
+            "writer measured them (several ran side by side, under load averages of 6 to 14), so an idle machine "
+            "takes less."]
 
 
 DERIVED = ((LR_SUMMARY, lr_summary), ((README, "headline"), readme_headline), (LISTING, listing))
