@@ -209,7 +209,7 @@ def readme_headline(root: Path) -> list[str]:
     envs = list(dict.fromkeys(r["env"] for r in filters))
 
     def spread(values) -> str:
-        return f"{min(values):.2f}-{max(values):.2f}"
+        return f"{min(values):.3g}-{max(values):.3g}"
 
     speed = [{"what": "cvxpy (OSQP) on the same rows / the filter's overhead, median over outcomes", "value": ", ".join(
                  spread([float(r["cvxpy"]) / float(r["wrapper overhead"]) for r in filters if r["env"] == env])
