@@ -17,7 +17,7 @@ Reported: the time per closed-loop step inside one rollout call (the median of r
 first use (code generation and compilation), each also as a ratio to numba's.
 
     python -m benchmarks.rollout_compilers                       # prints the table
-    python -m benchmarks.rollout_compilers --write-docs docs/safety.md
+    python -m benchmarks.rollout_compilers --out results --write-docs docs/safety.md
 """
 
 from __future__ import annotations
@@ -329,11 +329,9 @@ def _numba_cold_version(certificate):
                 os.environ["ECBF_CACHE_DIR"] = previous
 
 
-def markdown(results: dict, command: str) -> list[str]:
-    lines = [f"Written by `{command}` ({results['steps']} closed-loop steps of the arm's backup rollout per call, the "
-             "median of repeated calls; first use: code generation and compilation of the rollout, numba's in an "
-             "empty cache):", "",
-             "| compiler | per step [us] | per step / numba | first use [s] | final state vs numba |",
+def markdown(results: dict) -> str:
+    """The table: per compiler the time per step, its ratio to numba's, the first use and the check."""
+    lines = ["| compiler | per step [us] | per step / numba | first use [s] | final state vs numba |",
              "|---|---|---|---|---|"]
     for name, entry in results["versions"].items():
         if entry is None:
@@ -342,7 +340,11 @@ def markdown(results: dict, command: str) -> list[str]:
         first = "not measured" if entry["first_use_s"] is None else f"{entry['first_use_s']:.2f}"
         lines.append(f"| {name} | {entry['per_step_us']:.2f} | {entry['per_step_over_numba']:.2f} | {first} | "
                      f"{entry['max_deviation']:.1e} |")
-    return lines
+    return "\n".join(lines)
+
+
+TITLE = ("Per closed-loop step of the arm's backup rollout (the median of repeated calls of {steps} steps) and the "
+         "first use (code generation and compilation of the rollout; numba's in an empty cache)")
 
 
 def main(argv=None) -> dict:
@@ -350,20 +352,23 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--numpy-steps", type=int, default=200)
-    parser.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    parser.add_argument("--out", type=Path, default=None, help="write DIR/rollout_compilers.json")
     parser.add_argument("--write-docs", type=Path, default=None, help="write the table into this markdown page")
     args = parser.parse_args(argv)
+    began = time.perf_counter()
     results = rollout_compilers(args.steps, args.repeats, args.numpy_steps)
-    sizes = [f"--{name.replace('_', '-')} {getattr(args, name)}" for name in ("steps", "repeats", "numpy_steps")
-             if getattr(args, name) != parser.get_default(name)]
-    lines = markdown(results, " ".join(["python -m benchmarks.rollout_compilers", *sizes]))
-    print("\n".join(lines))
+    wall = time.perf_counter() - began
+    table = markdown(results)
+    print(table)
     if args.out:
-        args.out.write_text(json.dumps(results, indent=2))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "rollout_compilers.json").write_text(json.dumps(results, indent=2))
     if args.write_docs:
-        from agents.report import write_block
+        from agents.report import command_line, write_tables
 
-        write_block(args.write_docs, "rollout-compilers", lines)
+        write_tables(args.write_docs, "rollout-compilers",
+                     command_line("python -m benchmarks.rollout_compilers", argv if argv is not None else sys.argv[1:]),
+                     wall, [(TITLE.format(steps=results["steps"]), table)])
     return results
 
 

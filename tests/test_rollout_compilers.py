@@ -20,6 +20,6 @@ def test_every_compiled_rollout_ends_where_numbas_does(tmp_path):
     for name, entry in versions.items():
         assert entry["max_deviation"] <= 1e-10, (name, entry)
         assert entry["per_step_us"] > 0
-    lines = markdown(results, "python -m benchmarks.rollout_compilers --steps 40")
-    assert lines[2].startswith("| compiler |") and len(lines) == 4 + len(versions)
-    assert "not measured" in lines[4]  # numba's cold compilation was skipped
+    lines = markdown(results).splitlines()
+    assert lines[0].startswith("| compiler |") and len(lines) == 2 + len(versions)
+    assert "not measured" in lines[2]  # numba's cold compilation was skipped
