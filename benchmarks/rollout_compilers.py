@@ -7,7 +7,8 @@ through the soft saturation, and one RK4 step of the plant (four evaluations of 
 the arm swings. Checks that never stop the rollout (margin -inf, level -inf) make every version take all the steps.
 Every version's final state is compared with numba's, so they compute the same thing.
 
-- numpy: the plant's and the backup's lambdified functions (``safe_envs.compiled``) in a Python loop;
+- numpy: the plant's own RK4 (``ControlAffinePlant.rk4_step``), ``soft_saturation`` and the backup's lambdified
+  law in a Python loop;
 - numba: the certificate's own generated kernel, ``rollout_with``;
 - C: ``sympy.ccode`` of the same expressions (common subexpressions eliminated), a C loop, ``cc -O2``, ctypes;
 - casadi: SX expressions from the same sympy, one closed-loop step as a casadi Function, ``mapaccum`` over the
@@ -39,6 +40,7 @@ import numpy as np
 import sympy
 
 import safe_envs  # noqa: F401
+from safe_envs.backup import soft_saturation
 from wrappers import ECBFSafetyWrapper
 
 __all__ = ["rollout_compilers"]
@@ -64,36 +66,22 @@ def _problem():
     return certificate, plant.state_symbols, inputs, backup.anchor_symbols, expressions, anchor
 
 
-def _saturate(z, centre, half, fraction):
-    """safe_envs.backup.soft_saturation, on a numpy vector."""
-    e = z - centre
-    knee = fraction * half
-    outer = knee + (half - knee) * np.tanh((np.abs(e) - knee) / (half - knee))
-    return centre + np.where(np.abs(e) > knee, np.sign(e) * outer, e)
-
-
-def _numpy_version(certificate, x_symbols, inputs, a_symbols, expressions):
-    functions = {name: sympy.lambdify([list(x_symbols), list(inputs) if name == "dynamics" else list(a_symbols)],
-                                      exprs, modules="numpy", cse=True)
-                 for name, exprs in expressions.items() if name in ("dynamics", "brake", "lyapunov")}
+def _numpy_version(certificate, x_symbols, a_symbols, expressions):
+    """The uncompiled path: the plant's own RK4 (``ControlAffinePlant.rk4_step``) and ``soft_saturation``, with the
+    backup's law, V and the barriers lambdified."""
+    law = {name: sympy.lambdify([list(x_symbols), list(a_symbols)], expressions[name], modules="numpy", cse=True)
+           for name in ("brake", "lyapunov")}
     barriers = sympy.lambdify([list(x_symbols)], expressions["barriers"], modules="numpy", cse=True)
-    h = certificate.sampled_model.dt / certificate.sampled_model.substeps
-    centre, half, fraction = certificate._centre, certificate._half, certificate._fraction
-
-    def dynamics(x, u):
-        return np.array(functions["dynamics"](x, u), dtype=float)
+    plant, sampled = certificate.plant, certificate.sampled_model
+    low, high = certificate._centre - certificate._half, certificate._centre + certificate._half
 
     def rollout(x0, a, steps):
         x = np.array(x0, dtype=float)
         for _ in range(steps):
             barriers(x)
-            functions["lyapunov"](x, a)
-            u = _saturate(np.array(functions["brake"](x, a), dtype=float), centre, half, fraction)
-            k1 = dynamics(x, u)
-            k2 = dynamics(x + 0.5 * h * k1, u)
-            k3 = dynamics(x + 0.5 * h * k2, u)
-            k4 = dynamics(x + h * k3, u)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            law["lyapunov"](x, a)
+            u = soft_saturation(np.array(law["brake"](x, a), dtype=float), low, high, certificate._fraction)
+            x = plant.rk4_step(x, u, sampled.dt, sampled.substeps)
         return x
 
     return rollout
@@ -269,8 +257,7 @@ def rollout_compilers(steps: int = 2000, repeats: int = 7, numpy_steps: int = 20
     with tempfile.TemporaryDirectory() as directory:
         builders = {
             "numba (wrappers.certificate)": lambda: numba_rollout,
-            "numpy (lambdify, Python loop)": lambda: _numpy_version(certificate, x_symbols, inputs, a_symbols,
-                                                                     expressions),
+            "numpy (lambdify, Python loop)": lambda: _numpy_version(certificate, x_symbols, a_symbols, expressions),
             "C (sympy.ccode, cc -O2, ctypes)": lambda: _c_version(certificate, x_symbols, inputs, a_symbols,
                                                                    expressions, directory),
             "casadi (SX, mapaccum)": lambda: _casadi_version(certificate, x_symbols, inputs, a_symbols, expressions,
