@@ -1,12 +1,12 @@
 """Compare the CLF-QP and PPO baselines against their ECBF-filtered versions (the project's main job).
 
-    python train.py                                   # CartSpring-v0, all six methods, seed 0
+    python train.py                                   # CartSpring-v0, all seven methods, seed 0
     python train.py --seed 0 1 2 --timesteps 100000   # more seeds, a larger PPO budget
-    python train.py --env ElasticTwoLink-v0 --methods clf_qp ecbf_clf_qp ppo ppo+ecbf
+    python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 150000 agent steps per PPO run
     python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
     python train.py --methods ppo ppo_lag ppo+ecbf --seed 0 1 2 3 4 --write-docs docs/rl_comparison.md
 
-Methods: clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf (the default), and ppo_lag (PPO-Lagrangian,
+Methods (all by default): clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf and ppo_lag (PPO-Lagrangian,
 agents/ppo_lagrangian.py); see agents/comparison.py; the grid of jobs behind them is agents/grid.py. Writes
 DIR/report.json (report["methods"][name][metric], with 95 % bootstrap intervals over the seeds), prints the same as
 a table, and saves DIR/learning_curves.png, DIR/evaluation.png and DIR/pareto.png (return against training
@@ -16,6 +16,7 @@ violations); --write-docs also writes the table, as markdown, into a page.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import platform
@@ -45,10 +46,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", nargs="+", choices=sorted(SETUPS), default=["CartSpring-v0"],
                         help="environment id(s); with several, each writes DIR/<id>/ (default CartSpring-v0)")
-    parser.add_argument("--timesteps", type=int, default=50_000, help="agent steps per PPO run (default 50000)")
+    parser.add_argument("--timesteps", type=int, default=None,
+                        help="agent steps per PPO run (default: 50000 on CartSpring-v0, 150000 on ElasticTwoLink-v0)")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="one or more seeds (default 0)")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS),
-                        help="methods to run (default all but ppo_lag)")
+                        help="methods to run (default all)")
     parser.add_argument("--out", type=Path, default=Path("results/train"), help="output folder")
     parser.add_argument("--device", default="cpu", help="torch device for PPO (default cpu)")
     parser.add_argument("--n-envs", type=int, default=1, help="environments PPO collects from (default 1)")
@@ -57,7 +59,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch threads per PPO run (default 1, fastest for these small networks; 0: torch's default)")
     parser.add_argument("--horizon", type=float, default=None,
-                        help="episode length [s] for every method (default: 20 for CartSpring-v0, 6 for ElasticTwoLink-v0)")
+                        help="episode length [s] for every method (default: 20 for CartSpring-v0, 15 for ElasticTwoLink-v0)")
     parser.add_argument("--intervention-penalty", type=float, default=0.0,
                         help="ppo+ecbf: reward minus this times the squared normalised correction (default 0)")
     parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",
@@ -85,7 +87,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--workers", type=int, default=None,
                         help="with --backend ray and no address: local worker processes (default: all cores)")
     args = parser.parse_args(argv)
-    if args.timesteps < 1:
+    if args.timesteps is not None and args.timesteps < 1:
         parser.error("--timesteps must be a positive integer")
     if args.n_envs < 1:
         parser.error("--n-envs must be a positive integer")
@@ -99,7 +101,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def run(args: argparse.Namespace, env_id: str, out: Path):
     """The grid for one environment; returns (report, one evaluation trajectory per method, training curves)."""
     ppo = PPOSettings(
-        timesteps=args.timesteps, n_envs=args.n_envs, vec_env=args.vec_env, device=args.device,
+        timesteps=args.timesteps or SETUPS[env_id].timesteps, n_envs=args.n_envs, vec_env=args.vec_env,
+        device=args.device,
         progress_bar=not args.no_progress and args.backend == "local",
         tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
@@ -120,8 +123,11 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
     report = {
         "env": env_id,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "setup": {"action_repeat": setup.action_repeat, "action_fraction": setup.action_fraction,
+        "setup": {"timesteps": ppo.timesteps, "action_repeat": setup.action_repeat,
+                  "action_fraction": setup.action_fraction,
                   "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
+                  "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
+                  "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
         "versions": _versions(),
@@ -217,11 +223,20 @@ def _plot_pareto(plt, report, out: Path) -> None:
     plt.close(fig)
 
 
+def table_columns(report: dict) -> list[tuple[str, str, str]]:
+    """:data:`COLUMNS`, with "reached" (seeds whose evaluation ended at the goal) where the setup defines one."""
+    if not all("reached" in metrics for metrics in report["methods"].values()):
+        return COLUMNS
+    return [*COLUMNS[:4], ("reached_text", "reached goal", "s"), *COLUMNS[4:]]
+
+
 def table_rows(report: dict) -> list[dict]:
     """The report's methods as table rows, the intervals as text."""
     rows = []
     for method, metrics in report["methods"].items():
         row = {"method": method, **metrics}
+        if "reached" in metrics:
+            row["reached_text"] = f"{metrics['reached']}/{len(metrics['seeds'])}"
         for key, spec in (("return_ci", ".2f"), ("violations_train_ci", ".0f")):
             low, high = metrics[key]
             row[f"{key}_text"] = "-" if math.isnan(low) else f"[{low:{spec}}, {high:{spec}}]"
@@ -249,11 +264,12 @@ def main(argv=None) -> dict:
         report["elapsed_s"] = time.perf_counter() - started
         rows = table_rows(report)
         print(f"{env_id}:")
-        print(format_table(rows, COLUMNS))
+        print(format_table(rows, table_columns(report)))
         (out / "report.json").write_text(json.dumps(report, indent=2))
         if args.write_docs is not None:
             command = command_line("python train.py", sys.argv[1:] if argv is None else argv)
-            write_docs(args.write_docs, out.as_posix(), command, report["elapsed_s"], format_markdown(rows, COLUMNS))
+            write_docs(args.write_docs, out.as_posix(), command, report["elapsed_s"],
+                       format_markdown(rows, table_columns(report)))
         if not args.no_plot:
             plot(report, trajectories, curves, out)
         print(f"wrote {out / 'report.json'}")

@@ -9,7 +9,7 @@ ecbf_clf_qp    the paper's joint ECBF-CLF-QP (eq. 42)
 ppo            PPO trained and evaluated without the filter
 ppo+ecbf       PPO trained with the filter in the loop, evaluated with it
 ppo@ecbf       the unfiltered PPO policy evaluated under the filter (filtered at deployment only)
-ppo_lag        PPO-Lagrangian (agents.ppo_lagrangian): the cost as a constraint, no filter (not in the default run)
+ppo_lag        PPO-Lagrangian (agents.ppo_lagrangian): the cost as a constraint, no filter
 =============  ====================================================================================
 
 Every method is evaluated the same way: at the control rate on ``gym.make(env_id)`` (wrapped by the filter where
@@ -25,16 +25,18 @@ import gymnasium as gym
 import numpy as np
 
 from agents.clf_qp import CLFQP, ECBFCLFQP
+from agents.inner_loops import MotorPositionLoop
 from agents.observations import angle_features
 from agents.rollout import Trajectory, rollout
 from agents.statistics import bootstrap_ci
+from safe_envs.elastic_two_link import ElasticTwoLinkParams
 from wrappers import ECBFSafetyWrapper
 
 __all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate",
-           "narrowed_box", "summarise_runs"]
+           "narrowed_box", "summarise_runs", "tracking_error_final"]
 
-DEFAULT_METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf")
-METHODS = (*DEFAULT_METHODS, "ppo_lag")
+METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf", "ppo_lag")
+DEFAULT_METHODS = METHODS
 CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
 
 
@@ -69,6 +71,12 @@ class EnvSetup:
     env_kwargs: dict
     action_fraction: float = 1.0  # share of the action box the agent's [-1, 1] spans (agents.ppo.ActionRange)
     angle_indices: tuple = ()  # state entries [rad] PPO observes as sine and cosine (agents.observations)
+    observe_output: bool = False  # PPO also observes the tracking output y = h(x) (agents.observations)
+    inner_loop: object = None  # the agent commands this loop's targets (agents.inner_loops), not torques
+    ppo_kwargs: dict | None = None  # PPO's hyperparameters on this environment (SB3 PPO arguments)
+    timesteps: int = 50_000  # train.py's default budget of agent steps per PPO run
+    # An episode "reached" the goal when |y| <= this over its last second (agents.comparison.tracking_error_final)
+    reach_tolerance: float | None = None
 
     def make(self, filter_settings: FilterSettings | None) -> gym.Env:
         """The control-rate environment, under the filter when settings are given."""
@@ -80,15 +88,34 @@ class EnvSetup:
         f = self.learning_filter
         return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric, backup=f.backup,
                     action_repeat=self.action_repeat, action_fraction=self.action_fraction,
-                    env_kwargs=self.env_kwargs, angle_indices=self.angle_indices)
+                    env_kwargs=self.env_kwargs, angle_indices=self.angle_indices, observe_output=self.observe_output,
+                    inner_loop=self.inner_loop)
 
-    def policy_observation(self, obs) -> np.ndarray:
-        """What the trained agent sees for the control-rate env's observation ``obs`` (as in training)."""
+    def policy_observation(self, obs, plant=None) -> np.ndarray:
+        """What the trained agent sees for the control-rate env's observation ``obs`` (as in training).
+
+        ``plant`` (the env's revealed :class:`safe_envs.plant.ControlAffinePlant`) is needed with ``observe_output``.
+        """
+        if self.observe_output:
+            obs = np.concatenate([obs, plant.evaluate_output(np.asarray(obs, dtype=float))])
         return angle_features(obs, self.angle_indices) if self.angle_indices else obs
 
     def agent_box(self, env: gym.Env) -> gym.spaces.Box:
-        """The physical box the agent's normalised action spans on ``env`` (for :class:`HeldPolicy`)."""
+        """The torque box the agent (or its inner loop) acts within on ``env``: the action box, narrowed."""
         return narrowed_box(env.action_space, self.action_fraction)
+
+    def held_policy(self, predict, env: gym.Env) -> HeldPolicy:
+        """A trained agent's ``predict`` (normalised actions from policy observations) run at the control rate on
+        ``env``, as in training: its actions held, through the inner loop when the setup has one."""
+        plant = env.unwrapped.plant
+
+        def agent(obs):
+            return predict(self.policy_observation(obs, plant))
+
+        if self.inner_loop is None:
+            return HeldPolicy(agent, self.agent_box(env), self.action_repeat)
+        return HeldPolicy(agent, self.inner_loop.action_space, self.action_repeat, inner_loop=self.inner_loop,
+                          torque_box=self.agent_box(env))
 
 
 def narrowed_box(box: gym.spaces.Box, fraction: float) -> gym.spaces.Box:
@@ -102,12 +129,19 @@ class HeldPolicy:
 
     It asks ``predict(obs) -> action in [-1, 1]`` every ``repeat`` calls, maps the answer to the physical box and
     holds it in between: the same actions the agent produced in training.
+
+    With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) ``action_space`` is the loop's, the
+    held action is the loop's target, set from ``obs`` (the plant's state) at each decision, and every call returns
+    the loop's torque towards it, clipped to ``torque_box``: what :class:`agents.ppo.ActionRepeat` sends in training.
     """
 
-    def __init__(self, predict, action_space: gym.spaces.Box, repeat: int):
+    def __init__(self, predict, action_space: gym.spaces.Box, repeat: int, inner_loop=None, torque_box=None):
+        if inner_loop is not None and torque_box is None:
+            raise ValueError("an inner_loop needs the torque_box its torques are clipped to")
         self._predict = predict
         self._low, self._high = action_space.low.astype(float), action_space.high.astype(float)
         self.repeat = int(repeat)
+        self.inner_loop, self.torque_box = inner_loop, torque_box
         self.reset()
 
     def reset(self) -> None:
@@ -117,13 +151,34 @@ class HeldPolicy:
         if self._calls % self.repeat == 0:
             normalised = np.clip(np.asarray(self._predict(obs), dtype=float), -1.0, 1.0)
             self._held = self._low + (normalised + 1.0) * 0.5 * (self._high - self._low)
+            if self.inner_loop is not None:
+                self._held = self.inner_loop.reference(obs, self._held)
         self._calls += 1
-        return self._held
+        if self.inner_loop is None:
+            return self._held
+        return self.inner_loop.torque(obs, self._held, self.torque_box.low, self.torque_box.high)
 
 
-def evaluate(trajectory: Trajectory) -> dict:
-    """The per-episode metrics of the report."""
+def tracking_error_final(trajectory: Trajectory, plant, window: float = 1.0) -> float:
+    """The largest |y| (any entry of the plant's tracking output y = h(x), paper eq. 2) over the episode's last
+    ``window`` seconds: small when the task's goal was reached and held."""
+    start = trajectory.times[-1] - window
+    states = trajectory.states[np.searchsorted(trajectory.times, start, side="left"):]
+    return float(max(np.max(np.abs(plant.evaluate_output(x))) for x in states))
+
+
+def evaluate(trajectory: Trajectory, plant=None, tolerance: float | None = None) -> dict:
+    """The per-episode metrics of the report.
+
+    With the env's ``plant`` and a ``tolerance`` (output units), also ``tracking_error_final``
+    (:func:`tracking_error_final`) and ``reached``: whether it is within the tolerance.
+    """
+    reached = {}
+    if plant is not None and tolerance is not None:
+        error = tracking_error_final(trajectory, plant)
+        reached = {"tracking_error_final": error, "reached": bool(error <= tolerance)}
     return {
+        **reached,
         "return": trajectory.episode_return,
         "violations": int(np.count_nonzero(trajectory.costs > 0)),
         "max_breach": float(max(0.0, -float(np.min(trajectory.barriers)))),
@@ -144,7 +199,7 @@ def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, floa
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller)
-    return evaluate(trajectory), trajectory, time.perf_counter() - start
+    return evaluate(trajectory, env.unwrapped.plant, setup.reach_tolerance), trajectory, time.perf_counter() - start
 
 
 def summarise_runs(runs: list[dict]) -> dict:
@@ -175,6 +230,10 @@ def summarise_runs(runs: list[dict]) -> dict:
         "takeover_rate": float(np.mean([r.get("takeover_rate", 0.0) for r in runs])),
         "takeover_rate_train": float(np.mean([r.get("takeover_rate_train", 0.0) for r in runs])),
         "wall_s": float(sum(r["wall_s"] for r in runs)),
+        "wall_s_per_seed": [float(r["wall_s"]) for r in runs],  # a cluster with a core per job takes the longest
+        **({"reached": int(sum(r["reached"] for r in runs)),  # seeds whose evaluation ended at the goal
+            "tracking_error_final": [float(r["tracking_error_final"]) for r in runs]}
+           if all("reached" in r for r in runs) else {}),
         "seeds": [r.get("seed") for r in runs],
         "returns": [float(r["return"]) for r in runs],
         "violations_train_per_seed": train.astype(int).tolist(),
@@ -200,9 +259,19 @@ SETUPS = {
     # The agent acts every 0.1 s (20 control periods of 5 ms); 20 s episodes.
     "CartSpring-v0": EnvSetup("CartSpring-v0", CART_SPRING_FILTER, CART_SPRING_FILTER, action_repeat=20,
                               env_kwargs={"horizon": 20.0}),
-    # The agent acts every 20 ms (40 control periods of 0.5 ms) with up to 150 N m; 6 s episodes.
-    "ElasticTwoLink-v0": EnvSetup("ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
-                                  env_kwargs={"horizon": 6.0}, action_fraction=0.25,
-                                  # theta1, theta2, theta_m1, theta_m2 as sin/cos: the links turn, the angles grow
-                                  angle_indices=(0, 1, 2, 3)),
+    # The agent sets motor-angle targets every 20 ms (40 control periods of 0.5 ms), tracked by a PD loop of
+    # bandwidth 50 rad/s with up to 150 N m; 15 s episodes, the environment's default (the paper's swing takes 10).
+    "ElasticTwoLink-v0": EnvSetup(
+        "ElasticTwoLink-v0", ARM_CONTROLLER_FILTER, ARM_LEARNING_FILTER, action_repeat=40,
+        env_kwargs={"horizon": 15.0}, action_fraction=0.25,
+        # theta1, theta2, theta_m1, theta_m2 as sin/cos, and y = theta - theta_d: the start and the goal are the
+        # same point of the circle, one turn apart
+        angle_indices=(0, 1, 2, 3), observe_output=True,
+        inner_loop=MotorPositionLoop.placed(motor_inertia=ElasticTwoLinkParams().motor_inertia, bandwidth=50.0, max_offset=1.0,
+                                            angle_indices=(2, 3), velocity_indices=(6, 7)),
+        # Initial exploration std exp(-1) = 0.37 rad of target offset; PPO's other settings are SB3's defaults.
+        ppo_kwargs={"policy_kwargs": {"log_std_init": -1.0}},
+        timesteps=150_000,  # 6 million control steps: where unfiltered PPO reaches theta_d (docs/rl_comparison.md)
+        reach_tolerance=0.1,
+    ),
 }

@@ -21,7 +21,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 
-from agents.comparison import CONTROLLERS, SETUPS, EnvSetup, HeldPolicy, evaluate, run_controller
+from agents.comparison import CONTROLLERS, SETUPS, EnvSetup, evaluate, run_controller
 from agents.rollout import Trajectory, rollout
 
 __all__ = ["Job", "JobResult", "PPOSettings", "plan_jobs", "run_grid", "run_job"]
@@ -121,18 +121,18 @@ def run_job(job: Job) -> JobResult:
         vec_env=settings.vec_env,
         device=settings.device, progress_bar=settings.progress_bar, tensorboard_log=settings.tensorboard_log,
         intervention_penalty=settings.intervention_penalty if filtered else 0.0,
-        learn_from=settings.learn_from if filtered else "nominal", **setup.rl_options(), **extra,
+        learn_from=settings.learn_from if filtered else "nominal", ppo_kwargs=setup.ppo_kwargs,
+        **setup.rl_options(), **extra,
     )
     train_wall = time.perf_counter() - start
     metrics, trajectories = {}, {}
     for method in job.serves:
         start = time.perf_counter()
         env = setup.make(setup.learning_filter if method in ("ppo+ecbf", "ppo@ecbf") else None)
-        policy = HeldPolicy(lambda obs: model.predict(setup.policy_observation(obs), deterministic=True)[0],
-                            setup.agent_box(env), setup.action_repeat)
+        policy = setup.held_policy(lambda obs: model.predict(obs, deterministic=True)[0], env)
         trajectory: Trajectory = rollout(env, policy)
         metrics[method] = {
-            **evaluate(trajectory),
+            **evaluate(trajectory, env.unwrapped.plant, setup.reach_tolerance),
             "wall_s": train_wall + time.perf_counter() - start,
             # ppo@ecbf reuses the unfiltered training run: its training violations are ppo's, reported there.
             "violations_train": 0 if method == "ppo@ecbf" else curve.violations,

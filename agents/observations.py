@@ -1,10 +1,15 @@
-"""What a learning agent observes: angles as their sine and cosine.
+"""What a learning agent observes: angles as their sine and cosine, and the tracking output.
 
 A policy network fed a raw angle sees theta and theta + 2 pi as different states, and an angle that is not wrapped
 (ElasticTwoLink-v0's theta grows with every turn of the links) leaves the range the network was trained on. The
 pair (sin theta, cos theta) is continuous, bounded and the same for every turn (as Gymnasium's Acrobot and
 Pendulum observe their angles). Only the agent's observation changes: the ECBF filter reads the true state from
 ``env.unwrapped.state``.
+
+The sine and cosine forget the turn an angle is on. Where the task depends on it (ElasticTwoLink-v0 starts at
+theta1 = -pi and must reach pi, the same point of the circle one turn on, and its reward penalises the unwrapped
+error), :class:`OutputFeatures` appends the plant's tracking output y = h(x) (paper eq. 2, here theta - theta_d),
+so that the observation still tells the start from the goal.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["AngleFeatures", "angle_features"]
+__all__ = ["AngleFeatures", "OutputFeatures", "angle_features"]
 
 
 def angle_features(obs, angle_indices) -> np.ndarray:
@@ -75,3 +80,42 @@ class AngleFeatures(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
 
     def observation(self, observation):
         return angle_features(observation, self.angle_indices).astype(self.observation_space.dtype)
+
+
+class OutputFeatures(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Append the plant's tracking output y = h(x) (paper eq. 2) to the observation.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        An environment with a one-dimensional ``Box`` observation whose unwrapped environment reveals its plant
+        (``env.unwrapped.plant``, a :class:`safe_envs.plant.ControlAffinePlant` with an ``output``) and whose
+        observation is the plant's state.
+
+    The output is computed from the observation (so it is the same in training, under any wrapper, and in an
+    evaluation that feeds the state); its entries are unbounded in the observation space. Wrap it inside
+    :class:`AngleFeatures`, whose indices then still refer to the state.
+    """
+
+    def __init__(self, env: gym.Env):
+        space = env.observation_space
+        plant = getattr(env.unwrapped, "plant", None)
+        if plant is None or plant.output is None:
+            raise ValueError("OutputFeatures needs env.unwrapped.plant with a tracking output; "
+                             f"{env.unwrapped!r} has none")
+        if not isinstance(space, gym.spaces.Box) or space.shape != (plant.n_states,):
+            raise ValueError(f"OutputFeatures needs the plant's state as observation, a Box of shape "
+                             f"({plant.n_states},); got {space!r}")
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ObservationWrapper.__init__(self, env)
+        self.plant = plant
+        p = plant.output.shape[0]
+        self.observation_space = gym.spaces.Box(
+            np.concatenate([space.low, np.full(p, -np.inf)]).astype(space.dtype),
+            np.concatenate([space.high, np.full(p, np.inf)]).astype(space.dtype),
+            dtype=space.dtype,
+        )
+
+    def observation(self, observation):
+        return np.concatenate([observation, self.plant.evaluate_output(observation)]).astype(
+            self.observation_space.dtype)

@@ -28,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 
 from agents.comparison import narrowed_box
-from agents.observations import AngleFeatures
+from agents.observations import AngleFeatures, OutputFeatures
 from wrappers import ECBFSafetyWrapper
 
 try:
@@ -51,21 +51,39 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``info["takeovers"]`` how many the certificate's backup acted in, and
     ``info["applied_action"]`` the mean action the plant received. ``info["barrier"]`` is the smallest barrier value
     seen, and ``info["safety_filter"]`` the last step's report, when there is one.
+
+    With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the action is the loop's (a motor-angle
+    offset, ``inner_loop.action_space``): the loop's target is set from the state at the decision and held, and
+    every step sends the loop's torque towards it, clipped to ``torque_fraction`` of the wrapped box about its
+    centre (what :class:`ActionRange` narrows to for a torque action).
     """
 
-    def __init__(self, env: gym.Env, repeat: int):
+    def __init__(self, env: gym.Env, repeat: int, inner_loop=None, torque_fraction: float = 1.0):
         if int(repeat) != repeat or repeat < 1:
             raise ValueError(f"repeat must be a positive integer; got {repeat!r}")
-        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat)
+        if not 0.0 < torque_fraction <= 1.0:
+            raise ValueError(f"torque_fraction must be in (0, 1]; got {torque_fraction!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat, inner_loop=inner_loop,
+                                                 torque_fraction=torque_fraction)
         gym.Wrapper.__init__(self, env)
         self.repeat = int(repeat)
+        self.inner_loop = inner_loop
+        if inner_loop is not None:
+            self.action_space = inner_loop.action_space
+            self.torque_box = narrowed_box(env.action_space, torque_fraction)
 
     def step(self, action):
         total_reward, cost, interventions, infeasible, takeovers, lowest_barrier = 0.0, 0.0, 0, 0, 0, np.inf
         box = self.env.action_space
         applied = np.zeros(box.shape)
+        loop, plant_action = self.inner_loop, action
+        if loop is not None:
+            reference = loop.reference(self.env.unwrapped.state, action)
         for steps in range(1, self.repeat + 1):
-            obs, reward, terminated, truncated, info = self.env.step(action)
+            if loop is not None:
+                plant_action = loop.torque(self.env.unwrapped.state, reference, self.torque_box.low,
+                                           self.torque_box.high)
+            obs, reward, terminated, truncated, info = self.env.step(plant_action)
             total_reward += float(reward)
             cost += float(info.get("cost", 0.0))
             lowest_barrier = min(lowest_barrier, float(info.get("barrier", np.inf)))
@@ -73,7 +91,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             interventions += int(bool(report and report["intervened"]))
             infeasible += int(bool(report and not report["feasible"]))
             takeovers += int(bool(report and report.get("backup", False)))
-            applied += report["u_safe"] if report else np.clip(action, box.low, box.high)
+            applied += report["u_safe"] if report else np.clip(plant_action, box.low, box.high)
             if terminated or truncated:
                 break
         info = dict(info)
@@ -135,13 +153,19 @@ def make_rl_env(
     intervention_penalty: float = 0.0,
     env_kwargs: dict | None = None,
     angle_indices=(),
+    observe_output: bool = False,
+    inner_loop=None,
     backup="auto",
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
     ``action_fraction`` < 1 narrows the agent's range (:class:`ActionRange`) above the action repeat.
     ``angle_indices`` (state entries in radians) are observed as their sine and cosine
-    (:class:`agents.observations.AngleFeatures`, outermost); the filter still reads the true state. ``backup`` is
+    (:class:`agents.observations.AngleFeatures`, outermost), and ``observe_output`` appends the plant's tracking
+    output y = h(x) (:class:`agents.observations.OutputFeatures`, inside the angle features); the filter still
+    reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
+    the loop's targets, and ``action_fraction`` narrows the loop's torques instead (:class:`ActionRepeat`).
+    ``backup`` is
     the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF).
     """
     env = gym.make(env_id, **(env_kwargs or {}))
@@ -150,10 +174,15 @@ def make_rl_env(
                                 on_corollary2_failure="ignore", backup=backup)
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
-    env = ActionRepeat(env, action_repeat)
-    if action_fraction != 1.0:
-        env = ActionRange(env, action_fraction)
+    if inner_loop is not None:
+        env = ActionRepeat(env, action_repeat, inner_loop=inner_loop, torque_fraction=action_fraction)
+    else:
+        env = ActionRepeat(env, action_repeat)
+        if action_fraction != 1.0:
+            env = ActionRange(env, action_fraction)
     env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    if observe_output:
+        env = OutputFeatures(env)
     return AngleFeatures(env, angle_indices) if len(angle_indices) else env
 
 
@@ -282,6 +311,9 @@ def train_ppo(
     """
     if vec_env not in ("dummy", "subproc"):
         raise ValueError(f"vec_env must be 'dummy' or 'subproc'; got {vec_env!r}")
+    if learn_from == "filtered" and env_options.get("inner_loop") is not None:
+        raise ValueError("learn_from='filtered' stores the applied torque as the agent's action; with an inner_loop "
+                         "the agent's action is the loop's target: use learn_from='nominal'")
     envs = make_vec_env(
         lambda: make_rl_env(env_id, filtered=filtered, **env_options), n_envs=n_envs, seed=seed,
         vec_env_cls=SubprocVecEnv if vec_env == "subproc" else DummyVecEnv,

@@ -92,12 +92,13 @@ class ControlAffinePlant:
 
     # The compiled functions: left out of a pickle (a lambdified function does not pickle) and compiled again on
     # loading from the symbolic definition, which is what a pickled plant holds.
-    _COMPILED = ("_f", "_g", "_barrier", "_dynamics")
+    _COMPILED = ("_f", "_g", "_barrier", "_dynamics", "_output")
 
     def _compile(self) -> None:
         self._f = lambdified(self.state_symbols, list(self.drift))
         self._g = lambdified(self.state_symbols, self.input_matrix.tolist())
         self._barrier = lambdified(self.state_symbols, self.barrier)
+        self._output = None if self.output is None else lambdified(self.state_symbols, list(self.output))
         # f + g u as one compiled function of (x, u): the integrators call it several times per step.
         inputs = sympy.symbols(f"_u0:{self.n_inputs}", real=True)
         closed = self.drift + self.input_matrix * sympy.Matrix(inputs)
@@ -156,6 +157,12 @@ class ControlAffinePlant:
     def evaluate_barrier(self, x: np.ndarray) -> float:
         """The safety constraint B(x); the state is safe when it is >= 0."""
         return float(self._barrier(*x))
+
+    def evaluate_output(self, x: np.ndarray) -> np.ndarray:
+        """The tracking output y = h(x) (paper eq. 2), shape (p,); ``ValueError`` if the plant declares none."""
+        if self._output is None:
+            raise ValueError(f"plant {self.name!r} has no tracking output (output=None)")
+        return np.asarray(self._output(*x), dtype=float).reshape(self.output.shape[0])
 
     @property
     def is_linear(self) -> bool:

@@ -35,6 +35,9 @@ if str(ROOT) not in sys.path:
 from agents.report import (command_line, format_duration, format_markdown, parse_tables, read_blocks,  # noqa: E402
                            write_block)
 
+# SETUPS["ElasticTwoLink-v0"].reach_tolerance of agents.comparison [rad] (tests/test_doc_tables.py checks they agree;
+# not imported, so that the derived tables need no plant)
+ARM_TOLERANCE = 0.1
 PAGE = "{page}"  # in a writer's arguments: the page it writes
 OUT = "{out}"  # in a quick writer's arguments: a scratch folder for its JSON
 
@@ -119,6 +122,9 @@ WRITERS = (
     _train("train-bare", "docs/safety.md", "results/train_bare", "--bare-ecbf"),
     _train("rl-comparison", "docs/rl_comparison.md", "results/rl_comparison",
            "--methods", "ppo", "ppo_lag", "ppo+ecbf", grid=FIVE_SEEDS),
+    _train("rl-comparison-arm", "docs/rl_comparison.md", "results/rl_comparison_arm", "--env", "ElasticTwoLink-v0",
+           "--methods", "clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf",
+           "--timesteps", "150000", grid=FIVE_SEEDS),
     _train("rl-comparison-lr0.0002", "docs/rl_comparison.md", "results/rl_comparison_lr0.0002",
            "--methods", "ppo_lag", "--multiplier-lr", "0.0002", grid=FIVE_SEEDS),
     _train("rl-comparison-lr0.005", "docs/rl_comparison.md", "results/rl_comparison_lr0.005",
@@ -202,6 +208,9 @@ def readme_headline(root: Path) -> list[str]:
     rl = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}",
            "train": r["viol. train/seed"], "eval": r["viol. eval"]}
           for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison")]
+    arm = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}", "reached": r["reached goal"],
+            "train": r["viol. train/seed"], "eval": r["viol. eval"], "takeover": r["takeover eval"]}
+           for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison_arm")]
     battery = [{"env": r["environment"], "filter": r["filter"],
                 "breached": f"{r['episodes breached']} / {r['episodes']}",
                 "lowest": r["lowest barrier"]} for r in _cells(root, safety, "battery")]
@@ -246,6 +255,13 @@ def readme_headline(root: Path) -> list[str]:
         format_markdown(rl, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
                              ("train", "violating steps in training, per seed", "s"),
                              ("eval", "in evaluation", "s")]), "",
+        "**train.py --env ElasticTwoLink-v0** ([docs/rl_comparison.md](docs/rl_comparison.md#elastictwolink-v0-5-seeds)"
+        f"): 15 s episodes, 5 seeds; reached: seeds whose evaluation ends within {ARM_TOLERANCE} rad of theta_d.", "",
+        format_markdown(arm, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
+                              ("reached", "reached theta_d", "s"),
+                              ("train", "violating steps in training, per seed", "s"),
+                              ("eval", "in evaluation", "s"), ("takeover", "backup's share in evaluation", "s")]),
+        "",
         "**The safety battery** ([docs/safety.md](docs/safety.md#the-battery)): adversarial policies, certified "
         "filter against the bare ECBF on the same seeds.", "",
         format_markdown(battery, [("env", "environment", "s"), ("filter", "filter", "s"),

@@ -148,3 +148,9 @@ def test_every_writer_block_is_on_its_page():
             first = blocks[name].splitlines()[0]
             assert first.startswith(f"Written by `python {writer.argv[0] if writer.argv[0] != '-m' else '-m'}")
             assert write_docs.duration_of(blocks[name]) > 0
+
+
+def test_the_readme_names_the_arm_comparisons_tolerance():
+    from agents.comparison import SETUPS
+
+    assert write_docs.ARM_TOLERANCE == SETUPS["ElasticTwoLink-v0"].reach_tolerance
