@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import gymnasium as gym
 import numpy as np
 
@@ -66,6 +65,8 @@ class MotorPositionLoop:
         critically damped loop, kp = J_m bandwidth^2 and kd = 2 J_m bandwidth. The spring to the link adds to the
         stiffness the loop sees; the motor still settles within a few 1 / bandwidth.
         """
+        import control  # here, not at the top: python-control is a heavy import (as in wrappers.ecbf)
+
         if not (np.isfinite(motor_inertia) and motor_inertia > 0):
             raise ValueError(f"motor_inertia must be a positive finite number; got {motor_inertia!r}")
         if not (np.isfinite(bandwidth) and bandwidth > 0):

@@ -2,7 +2,7 @@
 
 The environment an agent sees is built in one place, :func:`make_rl_env`, in this order::
 
-    gym.make(env_id)  ->  ECBFSafetyWrapper (optional)  ->  ActionRepeat  ->  ActionRange (optional)
+    gym.make(env_id)  ->  ECBFSafetyWrapper (optional)  ->  ActionRange (optional)  ->  ActionRepeat
                       ->  RescaleAction([-1, 1])
 
 so the filter acts every control period in physical units, while the agent acts every ``action_repeat`` periods on
@@ -54,23 +54,19 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the action is the loop's (a motor-angle
     offset, ``inner_loop.action_space``): the loop's target is set from the state at the decision and held, and
-    every step sends the loop's torque towards it, clipped to ``torque_fraction`` of the wrapped box about its
-    centre (what :class:`ActionRange` narrows to for a torque action).
+    every step sends the loop's torque towards it, clipped to the wrapped action box (narrowed by
+    :class:`ActionRange` below, when there is one).
     """
 
-    def __init__(self, env: gym.Env, repeat: int, inner_loop=None, torque_fraction: float = 1.0):
+    def __init__(self, env: gym.Env, repeat: int, inner_loop=None):
         if int(repeat) != repeat or repeat < 1:
             raise ValueError(f"repeat must be a positive integer; got {repeat!r}")
-        if not 0.0 < torque_fraction <= 1.0:
-            raise ValueError(f"torque_fraction must be in (0, 1]; got {torque_fraction!r}")
-        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat, inner_loop=inner_loop,
-                                                 torque_fraction=torque_fraction)
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=repeat, inner_loop=inner_loop)
         gym.Wrapper.__init__(self, env)
         self.repeat = int(repeat)
         self.inner_loop = inner_loop
         if inner_loop is not None:
             self.action_space = inner_loop.action_space
-            self.torque_box = narrowed_box(env.action_space, torque_fraction)
 
     def step(self, action):
         total_reward, cost, interventions, infeasible, takeovers, lowest_barrier = 0.0, 0.0, 0, 0, 0, np.inf
@@ -81,8 +77,7 @@ class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
             reference = loop.reference(self.env.unwrapped.state, action)
         for steps in range(1, self.repeat + 1):
             if loop is not None:
-                plant_action = loop.torque(self.env.unwrapped.state, reference, self.torque_box.low,
-                                           self.torque_box.high)
+                plant_action = loop.torque(self.env.unwrapped.state, reference, box.low, box.high)
             obs, reward, terminated, truncated, info = self.env.step(plant_action)
             total_reward += float(reward)
             cost += float(info.get("cost", 0.0))
@@ -159,12 +154,12 @@ def make_rl_env(
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
-    ``action_fraction`` < 1 narrows the agent's range (:class:`ActionRange`) above the action repeat.
+    ``action_fraction`` < 1 narrows the plant's torques (:class:`ActionRange`) below the action repeat.
     ``angle_indices`` (state entries in radians) are observed as their sine and cosine
     (:class:`agents.observations.AngleFeatures`, outermost), and ``observe_output`` appends the plant's tracking
     output y = h(x) (:class:`agents.observations.OutputFeatures`, inside the angle features); the filter still
     reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
-    the loop's targets, and ``action_fraction`` narrows the loop's torques instead (:class:`ActionRepeat`).
+    the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows.
     ``backup`` is
     the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF).
     """
@@ -174,12 +169,9 @@ def make_rl_env(
                                 on_corollary2_failure="ignore", backup=backup)
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
-    if inner_loop is not None:
-        env = ActionRepeat(env, action_repeat, inner_loop=inner_loop, torque_fraction=action_fraction)
-    else:
-        env = ActionRepeat(env, action_repeat)
-        if action_fraction != 1.0:
-            env = ActionRange(env, action_fraction)
+    if action_fraction != 1.0:
+        env = ActionRange(env, action_fraction)
+    env = ActionRepeat(env, action_repeat, inner_loop=inner_loop)
     env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
     if observe_output:
         env = OutputFeatures(env)
