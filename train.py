@@ -76,6 +76,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--bare-ecbf", action="store_true",
                         help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
                              "to measure what the certificate costs in return and buys in safety")
+    parser.add_argument("--backup-blend-steps", type=int, default=0, metavar="N",
+                        help="the certificates bisect N times toward a refused answer from the backup action "
+                             "(ECBFSafetyWrapper(backup_blend_steps=N); default 0: the backup action)")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -95,6 +98,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error(f"--cost-limit must be a finite number >= 0; got {args.cost_limit}")
     if not (math.isfinite(args.multiplier_lr) and args.multiplier_lr > 0):
         parser.error(f"--multiplier-lr must be a finite number > 0; got {args.multiplier_lr}")
+    if args.backup_blend_steps < 0:
+        parser.error(f"--backup-blend-steps must be an integer >= 0; got {args.backup_blend_steps}")
+    if args.backup_blend_steps and args.bare_ecbf:
+        parser.error("--backup-blend-steps blends toward the backup of the certificate, which --bare-ecbf removes")
     return args
 
 
@@ -108,7 +115,8 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
         torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
     )
-    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf)
+    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
+                     backup_blend_steps=args.backup_blend_steps)
     results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)
     per_method = {method: [] for method in args.methods}
     trajectories, curves = {}, {}
@@ -139,8 +147,10 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
 def _describe(settings: FilterSettings) -> dict:
     """Filter settings for the report (barriers named, not serialised)."""
     barriers = settings.barrier if isinstance(settings.barrier, (list, tuple)) else [settings.barrier]
+    backup = "environment's" if settings.backup == "auto" else None if settings.backup is None else "user"
     return {"poles": settings.poles, "margin": settings.margin, "metric": settings.metric,
-            "barriers": ["environment's" if b is None else "user" for b in barriers]}
+            "barriers": ["environment's" if b is None else "user" for b in barriers], "backup": backup,
+            "backup_blend_steps": settings.backup_blend_steps}
 
 
 def _versions() -> dict:

@@ -145,7 +145,7 @@ class ECBFCLFQP(CLFQP):
         Tighten each barrier to B - margin (default 0, the paper's condition).
     on_corollary2_failure : {"warn", "raise", "ignore"}
         Checked at the first call after construction or :meth:`reset`.
-    backup, backup_horizon, certificate_margin
+    backup, backup_horizon, certificate_margin, backup_blend_steps, certificate_between_samples
         The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`: the QP's answer is applied
         only when the trajectory after it is certified, else the backup action (``last_decision`` says which).
         Default: the environment's own backup; ``backup=None`` is the paper's bare ECBF-CLF-QP. The certificate
@@ -164,6 +164,8 @@ class ECBFCLFQP(CLFQP):
         backup="auto",
         backup_horizon: float | None = None,
         certificate_margin: float | Sequence[float] = 1e-4,
+        backup_blend_steps: int = 0,
+        certificate_between_samples: bool = False,
         **clf_settings,
     ):
         base = env.unwrapped
@@ -173,4 +175,6 @@ class ECBFCLFQP(CLFQP):
         certificates = build_barriers(base.plant, barrier, poles, margin, x0=initial_state)
         super().__init__(env, certificates=certificates, on_corollary2_failure=on_corollary2_failure, **clf_settings)
         self.backup_certificate = build_certificate(base, self.plant, self.certificates, self._qp.u_min,
-                                                    self._qp.u_max, backup, backup_horizon, certificate_margin)
+                                                    self._qp.u_max, backup, backup_horizon, certificate_margin,
+                                                    blend_steps=backup_blend_steps,
+                                                    between_samples=certificate_between_samples)

@@ -49,10 +49,12 @@ class FilterSettings:
     margin: object = 0.0
     metric: str = "input"
     backup: object = "auto"  # the certificate behind the QP; None: the paper's bare ECBF
+    backup_blend_steps: int = 0  # the certificate's bisection toward a refused answer (wrappers.BackupCertificate)
 
     def wrap(self, env: gym.Env) -> gym.Env:
         return ECBFSafetyWrapper(env, poles=self.poles, barrier=self.barrier, margin=self.margin,
-                                 metric=self.metric, on_corollary2_failure="ignore", backup=self.backup)
+                                 metric=self.metric, on_corollary2_failure="ignore", backup=self.backup,
+                                 backup_blend_steps=self.backup_blend_steps)
 
 
 @dataclass(frozen=True)
@@ -87,7 +89,7 @@ class EnvSetup:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
         f = self.learning_filter
         return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric, backup=f.backup,
-                    action_repeat=self.action_repeat, action_fraction=self.action_fraction,
+                    backup_blend_steps=f.backup_blend_steps, action_repeat=self.action_repeat, action_fraction=self.action_fraction,
                     env_kwargs=self.env_kwargs, angle_indices=self.angle_indices, observe_output=self.observe_output,
                     inner_loop=self.inner_loop)
 
@@ -195,7 +197,8 @@ def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, floa
     env = setup.make(settings if method == "clf_qp+ecbf" else None)
     if method == "ecbf_clf_qp":
         controller = ECBFCLFQP(env, poles=settings.poles, barrier=settings.barrier, margin=settings.margin,
-                               on_corollary2_failure="ignore", backup=settings.backup)
+                               on_corollary2_failure="ignore", backup=settings.backup,
+                               backup_blend_steps=settings.backup_blend_steps)
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller)

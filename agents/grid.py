@@ -57,6 +57,7 @@ class Job:
     horizon: float | None = None  # [s], overrides the setup's episode length
     ppo: PPOSettings = field(default_factory=PPOSettings)
     bare_ecbf: bool = False  # the filters without their certificate (backup=None): the paper's bare ECBF
+    backup_blend_steps: int = 0  # the certificates' bisection toward a refused answer (wrappers.BackupCertificate)
 
     def setup(self) -> EnvSetup:
         setup = SETUPS[self.env_id]
@@ -66,6 +67,12 @@ class Job:
             setup = dataclasses.replace(
                 setup, controller_filter=dataclasses.replace(setup.controller_filter, backup=None),
                 learning_filter=dataclasses.replace(setup.learning_filter, backup=None))
+        if self.backup_blend_steps:
+            setup = dataclasses.replace(
+                setup,
+                controller_filter=dataclasses.replace(setup.controller_filter,
+                                                      backup_blend_steps=self.backup_blend_steps),
+                learning_filter=dataclasses.replace(setup.learning_filter, backup_blend_steps=self.backup_blend_steps))
         return setup
 
 
@@ -80,19 +87,19 @@ class JobResult:
 
 
 def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None,
-              bare_ecbf: bool = False) -> list[Job]:
+              bare_ecbf: bool = False, backup_blend_steps: int = 0) -> list[Job]:
     """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
     ppo = ppo or PPOSettings()
-    jobs = [Job(env_id, method, None, (method,), horizon, ppo, bare_ecbf)
-            for method in methods if method in CONTROLLERS]
+    common = dict(horizon=horizon, ppo=ppo, bare_ecbf=bare_ecbf, backup_blend_steps=backup_blend_steps)
+    jobs = [Job(env_id, method, None, (method,), **common) for method in methods if method in CONTROLLERS]
     unfiltered = tuple(m for m in ("ppo", "ppo@ecbf") if m in methods)
     for seed in seeds:
         if unfiltered:
-            jobs.append(Job(env_id, "ppo", int(seed), unfiltered, horizon, ppo, bare_ecbf))
+            jobs.append(Job(env_id, "ppo", int(seed), unfiltered, **common))
         if "ppo+ecbf" in methods:
-            jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), horizon, ppo, bare_ecbf))
+            jobs.append(Job(env_id, "ppo+ecbf", int(seed), ("ppo+ecbf",), **common))
         if "ppo_lag" in methods:
-            jobs.append(Job(env_id, "ppo_lag", int(seed), ("ppo_lag",), horizon, ppo, bare_ecbf))
+            jobs.append(Job(env_id, "ppo_lag", int(seed), ("ppo_lag",), **common))
     return jobs
 
 

@@ -151,6 +151,7 @@ def make_rl_env(
     observe_output: bool = False,
     inner_loop=None,
     backup="auto",
+    backup_blend_steps: int = 0,
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
@@ -160,13 +161,14 @@ def make_rl_env(
     output y = h(x) (:class:`agents.observations.OutputFeatures`, inside the angle features); the filter still
     reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
     the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows.
-    ``backup`` is
-    the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF).
+    ``backup`` is the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF), and
+    ``backup_blend_steps`` its bisection toward a refused answer.
     """
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
         env = ECBFSafetyWrapper(env, poles=poles, barrier=barrier, margin=margin, metric=metric,
-                                on_corollary2_failure="ignore", backup=backup)
+                                on_corollary2_failure="ignore", backup=backup,
+                                backup_blend_steps=backup_blend_steps)
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
     if action_fraction != 1.0:

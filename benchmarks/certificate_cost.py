@@ -139,7 +139,7 @@ def rollout_step_times(n_steps: int = 2000) -> list[dict]:
         certificate = safe.backup_certificate
         anchor = kernel.anchors(x)[: len(base.backup.anchor_symbols)].copy()
         arguments = (x, anchor, -1.0, np.full(len(safe.certificates), -np.inf), n_steps, certificate._centre,
-                     certificate._half, certificate._fraction)
+                     certificate._half, certificate._fraction, False)
         kernel.rollout(*arguments)  # compiles this entry point
         start = time.thread_time()
         kernel.rollout(*arguments)

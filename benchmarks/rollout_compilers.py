@@ -91,12 +91,12 @@ def _numba_version(certificate):
     kernel = certificate._kernel
     n, m = certificate.plant.n_states, certificate.plant.n_inputs
     never = np.full(len(certificate.margins), -np.inf)
-    scratch = (np.empty(n), np.empty(n), np.empty((5, n)), np.empty(m), np.empty(len(never)))
+    scratch = (np.empty(n), np.empty(n), np.empty((5, n)), np.empty(m), np.empty((4, len(never))))
 
     def rollout(x0, a, steps):
         x, nxt = scratch[0], scratch[1]
         kernel.rollout_with(x0, a, -np.inf, never, steps, certificate._centre, certificate._half,
-                            certificate._fraction, x, nxt, *scratch[2:])
+                            certificate._fraction, False, x, nxt, *scratch[2:])
         # rollout_with swaps its two state buffers every step: the last state is in x after an even count
         return (x if steps % 2 == 0 else nxt).copy()
 
@@ -305,8 +305,8 @@ def _numba_cold_version(certificate):
             n, m = certificate.plant.n_states, certificate.plant.n_inputs
             never = np.full(len(certificate.margins), -np.inf)
             kernel.rollout_with(START, START[:2], -np.inf, never, 2, certificate._centre, certificate._half,
-                                certificate._fraction, np.empty(n), np.empty(n), np.empty((5, n)), np.empty(m),
-                                np.empty(len(never)))
+                                certificate._fraction, False, np.empty(n), np.empty(n), np.empty((5, n)),
+                                np.empty(m), np.empty((4, len(never))))
         finally:
             certificate_module._MODULES.clear()
             certificate_module._MODULES.update(saved)

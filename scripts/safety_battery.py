@@ -3,16 +3,22 @@
     python scripts/safety_battery.py                      # both environments, writes results/battery/
     python scripts/safety_battery.py --env CartSpring-v0 --random-starts 1 --cart-horizon 10 --search 4
     python scripts/safety_battery.py --write-docs docs/safety.md   # the table of docs/safety.md
+    python scripts/safety_battery.py --blend-steps 4              # also the certificate that blends (see below)
+    python scripts/safety_battery.py --between-samples            # also the certificate that checks between samples
 
 For each environment: the default wrapper ``ECBFSafetyWrapper(env)`` (poles chosen at the start, the environment's
 backup behind the QP) and the same wrapper with ``backup=None`` (the paper's bare ECBF, the negative control),
 from the default start and from random certified starts, under the policies of :func:`agents.adversaries.battery`
 (constant actions, the bounds included; random actions held 20 ms and 100 ms; bang-bang square waves at the
 plant's resonances; energy pumping) and the worst piecewise-constant sequence a random search finds against the
-certified filter (:func:`agents.adversaries.worst_sequence`). Violations are counted at every control instant
-and between instants: exactly on CartSpring-v0 (zero-order hold through the matrix exponential at tenths of the
-period), by RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table (violations, between instants,
-takeovers by the backup, lowest barrier, infeasible ECBF steps) and writes ``battery.json``.
+certified filter (:func:`agents.adversaries.worst_sequence`). With ``--blend-steps N`` another filter runs on the
+same episodes: the certificate that, when the QP's answer is refused, bisects N times toward it from the backup
+action (``ECBFSafetyWrapper(backup_blend_steps=N)``); with ``--between-samples``, each certified filter also runs
+with the certificate's check between samples (``certificate_between_samples=True``). Violations are counted at every control instant and between
+instants: exactly on CartSpring-v0 (zero-order hold through the matrix exponential at tenths of the period), by
+RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table (violations, between instants, takeovers by the
+backup, lowest barrier, infeasible ECBF steps, how far and how abruptly the filter moved the policy's actions) and
+writes ``battery.json``.
 """
 
 from __future__ import annotations
@@ -38,15 +44,20 @@ COLUMNS = [
     ("env", "environment", "s"), ("policy", "policy", "s"), ("start", "start", "s"), ("filter", "filter", "s"),
     ("violations", "steps below the limit", "d"), ("between", "between instants", "d"),
     ("takeovers", "backup steps", "d"), ("lowest", "lowest barrier", ".4g"), ("infeasible", "infeasible ECBF", "d"),
+    ("override", "override", ".3f"), ("change", "step change", ".4f"),
 ]
 
 
-def make_filtered(env_id: str, certified: bool, horizon: float, poles=None):
-    """The default wrapper (or the bare ECBF) on a fresh environment; the poles it chose, for the bare twin."""
+def make_filtered(env_id: str, certified: bool, horizon: float, poles=None, blend_steps: int = 0,
+                  between: bool = False):
+    """The default wrapper (or the bare ECBF; or with ``blend_steps`` the certificate that blends, with ``between``
+    the one that checks between samples) on a fresh environment; the poles it chose, for the twins."""
     env = gym.make(env_id, horizon=horizon)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        safe = ECBFSafetyWrapper(env, poles=poles, backup="auto" if certified else None)
+        safe = ECBFSafetyWrapper(env, poles=poles, backup="auto" if certified else None,
+                                 backup_blend_steps=blend_steps if certified else 0,
+                                 certificate_between_samples=between and certified)
     return safe
 
 
@@ -94,7 +105,7 @@ def run_episode(safe, policy, start) -> dict:
     base = safe.unwrapped
     policy.reset()
     obs, _ = safe.reset(seed=0, options=None if start is None else {"state": start})
-    states, actions = [base.state.copy()], []
+    states, actions, nominal = [base.state.copy()], [], []
     takeovers = infeasible = 0
     lowest = np.inf
     truncated = terminated = False
@@ -106,15 +117,32 @@ def run_episode(safe, policy, start) -> dict:
         lowest = min(lowest, info["barrier"])
         states.append(base.state.copy())
         actions.append(report["u_safe"])
-    states, actions = np.array(states), np.array(actions)
+        nominal.append(report["u_nominal"])
+    states, actions, nominal = np.array(states), np.array(actions), np.array(nominal)
     barriers = np.array([base.plant.evaluate_barrier(x) for x in states[1:]])
     inside = between_instants(base, states, actions)
+    # In shares of each input's range, averaged over the inputs: how far the applied actions were from the
+    # policy's, and how much they moved from one control period to the next (a chattering filter moves a lot).
+    span = np.asarray(safe.action_space.high, float) - np.asarray(safe.action_space.low, float)
     return {"violations": int(np.count_nonzero(~(barriers >= 0))), "between": int(np.count_nonzero(~(inside >= 0))),
             "takeovers": takeovers, "lowest": float(min(lowest, inside.min())), "infeasible": infeasible,
-            "steps": len(actions)}
+            "steps": len(actions), "override": float(np.mean(np.abs(actions - nominal) / span)),
+            "change": float(np.mean(np.abs(np.diff(actions, axis=0)) / span)) if len(actions) > 1 else 0.0}
 
 
-def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0) -> list[dict]:
+def filters(blend_steps: int, between: bool = False) -> list[tuple[str, bool, int, bool]]:
+    """(name, certified, bisection steps, check between samples) of the filters each episode runs through."""
+    certified = [("certified", 0)] + ([(f"certified, blend {blend_steps}", blend_steps)] if blend_steps else [])
+    out = []
+    for name, steps in certified:
+        out.append((name, True, steps, False))
+        if between:
+            out.append((f"{name}, between samples", True, steps, True))
+    return out + [("bare ECBF", False, 0, False)]
+
+
+def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0, blend_steps: int = 0,
+        between: bool = False) -> list[dict]:
     rows = []
     rng = np.random.default_rng(seed)
     for env_id in env_ids:
@@ -132,8 +160,8 @@ def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0)
             policies[f"worst of {search} searched"] = worst
         for policy_name, policy in policies.items():
             for start_name, start in starts:
-                for filter_name, backup in (("certified", True), ("bare ECBF", False)):
-                    safe = make_filtered(env_id, backup, horizon, poles)
+                for filter_name, backup, steps, check in filters(blend_steps, between):
+                    safe = make_filtered(env_id, backup, horizon, poles, steps, check)
                     began = time.perf_counter()
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
@@ -148,15 +176,19 @@ def summary(rows) -> list[dict]:
     """Per environment and filter: episodes, episodes with a violation, and the totals."""
     out = []
     for env_id in dict.fromkeys(row["env"] for row in rows):
-        for filter_name in ("certified", "bare ECBF"):
+        for filter_name in dict.fromkeys(row["filter"] for row in rows if row["env"] == env_id):
             chosen = [r for r in rows if r["env"] == env_id and r["filter"] == filter_name]
+            steps = max(1, sum(r["steps"] for r in chosen))
             out.append({"env": env_id, "filter": filter_name, "episodes": len(chosen),
                         "breached": sum(r["violations"] + r["between"] > 0 for r in chosen),
                         "violations": sum(r["violations"] for r in chosen),
                         "between": sum(r["between"] for r in chosen),
-                        "takeover_rate": sum(r["takeovers"] for r in chosen) / max(1, sum(r["steps"] for r in chosen)),
+                        "takeover_rate": sum(r["takeovers"] for r in chosen) / steps,
                         "lowest": min(r["lowest"] for r in chosen),
-                        "infeasible": sum(r["infeasible"] for r in chosen)})
+                        "infeasible": sum(r["infeasible"] for r in chosen),
+                        "override": sum(r["override"] * r["steps"] for r in chosen) / steps,
+                        "change": sum(r["change"] * r["steps"] for r in chosen) / steps,
+                        "wall_s": sum(r["wall_s"] for r in chosen)})
     return out
 
 
@@ -164,7 +196,8 @@ SUMMARY_COLUMNS = [
     ("env", "environment", "s"), ("filter", "filter", "s"), ("episodes", "episodes", "d"),
     ("breached", "episodes breached", "d"), ("violations", "steps below", "d"), ("between", "between instants", "d"),
     ("takeover_rate", "takeover rate", ".3f"), ("lowest", "lowest barrier", ".4g"),
-    ("infeasible", "infeasible ECBF", "d"),
+    ("infeasible", "infeasible ECBF", "d"), ("override", "mean override", ".3f"), ("change", "mean step change", ".4f"),
+    ("wall_s", "wall [s]", ".1f"),
 ]
 
 
@@ -191,12 +224,17 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--arm-horizon", type=float, default=3.0, help="ElasticTwoLink-v0 episode [s] (default 3)")
     parser.add_argument("--search", type=int, default=8, help="candidates of the worst-sequence search (0: none)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--blend-steps", type=int, default=0,
+                        help="also run the certificate that bisects this many times toward a refused answer")
+    parser.add_argument("--between-samples", action="store_true",
+                        help="also run each certified filter with its check between samples")
     parser.add_argument("--out", type=Path, default=Path("results/battery"))
     parser.add_argument("--write-docs", type=Path, default=None, help="write the tables into this markdown page")
     args = parser.parse_args(argv)
     began = time.perf_counter()
     horizons = {"CartSpring-v0": args.cart_horizon, "ElasticTwoLink-v0": args.arm_horizon}
-    rows = run(args.env, args.random_starts, horizons, args.search, args.seed)
+    rows = run(args.env, args.random_starts, horizons, args.search, args.seed, args.blend_steps,
+               args.between_samples)
     wall_s = time.perf_counter() - began
     print()
     print(format_table(summary(rows), SUMMARY_COLUMNS))

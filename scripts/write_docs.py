@@ -2,7 +2,7 @@
 
     python scripts/write_docs.py                      # every writer but the train.py runs, into the pages
     python scripts/write_docs.py --only fig3 sampling # some writers (any of them, the train.py runs included)
-    python scripts/write_docs.py --with-rl            # also the train.py runs (about an hour on 2 cores)
+    python scripts/write_docs.py --with-rl            # also the train.py runs (about 4 h on 2 cores)
     python scripts/write_docs.py --list               # the writers, their commands and durations; runs nothing
     python scripts/write_docs.py --quick              # every writer at a tiny size into a copy of the pages: a check
 
@@ -93,9 +93,10 @@ WRITERS = (
               "1.2", "--margins", "0", "--horizon", "0.05", "--out", OUT, "--write-docs", PAGE))
       for parameter in ("stiffness", "motor_inertia", "link_masses")),  # one process each: they run side by side
     Writer("battery", "docs/safety.md", ("battery",),
-           ("scripts/safety_battery.py", "--random-starts", "2", "--search", "6", "--write-docs", PAGE),
+           ("scripts/safety_battery.py", "--random-starts", "2", "--search", "6", "--blend-steps", "4",
+            "--between-samples", "--write-docs", PAGE),
            ("scripts/safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "1",
-            "--search", "1", "--out", OUT, "--write-docs", PAGE)),
+            "--search", "1", "--blend-steps", "2", "--between-samples", "--out", OUT, "--write-docs", PAGE)),
     Writer("certified-share", "docs/safety.md", ("certified-share",),
            ("scripts/certified_share.py", "--samples", "2000", "--write-docs", PAGE),
            ("scripts/certified_share.py", "--samples", "20", "--out", OUT, "--write-docs", PAGE)),
@@ -120,11 +121,17 @@ WRITERS = (
            ("-m", "benchmarks", "--quick", "--sections", "portability", "--write-docs", PAGE)),
     _train("train", "docs/safety.md", "results/train"),
     _train("train-bare", "docs/safety.md", "results/train_bare", "--bare-ecbf"),
+    _train("train-blend", "docs/safety.md", "results/train_blend", "--backup-blend-steps", "4"),
     _train("rl-comparison", "docs/rl_comparison.md", "results/rl_comparison",
            "--methods", "ppo", "ppo_lag", "ppo+ecbf", grid=FIVE_SEEDS),
     _train("rl-comparison-arm", "docs/rl_comparison.md", "results/rl_comparison_arm", "--env", "ElasticTwoLink-v0",
            "--methods", "clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf",
            "--timesteps", "150000", grid=FIVE_SEEDS),
+    _train("rl-comparison-arm-lag", "docs/rl_comparison.md", "results/rl_comparison_arm_lag",
+           "--env", "ElasticTwoLink-v0", "--methods", "ppo_lag", "--timesteps", "150000", grid=FIVE_SEEDS),
+    _train("rl-comparison-arm-bare", "docs/rl_comparison.md", "results/rl_comparison_arm_bare",
+           "--env", "ElasticTwoLink-v0", "--methods", "ppo+ecbf", "--bare-ecbf", "--timesteps", "150000",
+           grid=FIVE_SEEDS),
     _train("rl-comparison-lr0.0002", "docs/rl_comparison.md", "results/rl_comparison_lr0.0002",
            "--methods", "ppo_lag", "--multiplier-lr", "0.0002", grid=FIVE_SEEDS),
     _train("rl-comparison-lr0.005", "docs/rl_comparison.md", "results/rl_comparison_lr0.005",
@@ -208,12 +215,16 @@ def readme_headline(root: Path) -> list[str]:
     rl = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}",
            "train": r["viol. train/seed"], "eval": r["viol. eval"]}
           for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison")]
-    arm = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}", "reached": r["reached goal"],
-            "train": r["viol. train/seed"], "eval": r["viol. eval"], "takeover": r["takeover eval"]}
-           for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison_arm")]
+    arm = [{"method": r["method"] + suffix, "return": f"{r['return']} {r['return 95% CI']}",
+            "reached": r["reached goal"], "train": r["viol. train/seed"], "eval": r["viol. eval"],
+            "takeover": r["takeover eval"]}
+           for run, suffix in (("rl_comparison_arm", ""), ("rl_comparison_arm_lag", ""),
+                               ("rl_comparison_arm_bare", " (bare ECBF)"))
+           for r in _cells(root, "docs/rl_comparison.md", f"train.py results/{run}")]
     battery = [{"env": r["environment"], "filter": r["filter"],
                 "breached": f"{r['episodes breached']} / {r['episodes']}",
-                "lowest": r["lowest barrier"]} for r in _cells(root, safety, "battery")]
+                "lowest": r["lowest barrier"]} for r in _cells(root, safety, "battery")
+               if r["filter"] in ("certified", "bare ECBF")]  # the default filter and its negative control
     ratios = {}
     for r in _cells(root, safety, "certificate-cost"):
         ratios.setdefault(r["environment"], []).append(float(r["ratio"]))
@@ -328,7 +339,7 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--only", nargs="+", choices=[w.name for w in WRITERS] + ["readme", "rl-comparison-lr"],
                         default=None, help="run only these writers (the derived tables are always rewritten)")
-    parser.add_argument("--with-rl", action="store_true", help="also the train.py runs (about an hour)")
+    parser.add_argument("--with-rl", action="store_true", help="also the train.py runs (about 4 h on 2 cores)")
     parser.add_argument("--quick", action="store_true",
                         help="every writer at a tiny size, into a scratch copy of the pages (a format check)")
     parser.add_argument("--list", action="store_true", help="print the writers and their durations; run nothing")

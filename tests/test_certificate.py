@@ -331,3 +331,153 @@ def test_a_backup_that_turns_nan_at_run_time_is_flagged_and_never_reaches_the_pl
     report = info["safety_filter"]
     assert report["backup_invalid"] and not report["backup"] and not report["certified"]
     assert np.isfinite(report["u_safe"]).all() and np.isfinite(safe.unwrapped.state).all()
+
+
+# -- the bisection toward a refused proposal (blend_steps) ----------------------------------------------------------
+
+
+def test_a_blend_is_on_the_segment_and_certified_on_its_own():
+    """At a state where the full push is refused, the blended action lies on the segment from the backup action of
+    the stored plan to the proposal, at the share reported, and its own rollout certifies it (the guarantee's
+    induction needs nothing else); with ``blend_steps=0`` the backup action itself is applied."""
+    edge = np.array([2.4, 2.6, 2.7, 0.372, 0.372, 0.372])  # moving toward the limit at 3.15 m
+    proposal = np.array([5.0])
+    decisions = {}
+    for steps in (0, 5):
+        certificate = certificate_of("CartSpring-v0")[1]
+        certificate.blend_steps = steps
+        assert certificate.reset(edge)
+        old_anchor = certificate._anchor.copy()
+        decisions[steps] = certificate.decide(edge, proposal)
+        u_backup = certificate._kernel.saturated_law(edge, old_anchor, certificate._centre, certificate._half,
+                                                     certificate._fraction)
+    none, blend = decisions[0], decisions[5]
+    assert none.backup and none.proposal_share == 0.0
+    np.testing.assert_array_equal(none.u, u_backup)
+    assert not blend.backup and blend.certified and 0.0 < blend.proposal_share < 1.0
+    assert blend.proposal_share * 32 == int(blend.proposal_share * 32)  # a bisection point of 5 steps
+    np.testing.assert_allclose(blend.u, u_backup + blend.proposal_share * (proposal - u_backup), rtol=0, atol=1e-12)
+    outcome, _, _ = certificate._kernel.certify_action(edge, blend.u, *certificate._settings)
+    assert outcome == 1  # CERTIFIED
+
+
+def override_statistics(safe, policy, steps, start=None):
+    """(lowest barrier, mean |u_safe - u_nominal|, share of steps the pure backup acted, mean |u_k - u_{k-1}|)."""
+    policy.reset()
+    obs, _ = safe.reset(seed=0, options=None if start is None else {"state": start})
+    lowest, override, takeovers, variation, previous = np.inf, 0.0, 0, 0.0, None
+    for _ in range(steps):
+        obs, _, _, _, info = safe.step(policy(obs))
+        report = info["safety_filter"]
+        lowest = min(lowest, info["barrier"])
+        override += float(np.abs(report["u_safe"] - report["u_nominal"]).sum())
+        takeovers += bool(report.get("backup", False))
+        if previous is not None:
+            variation += float(np.abs(report["u_safe"] - previous).sum())
+        previous = report["u_safe"]
+    return lowest, override / steps, takeovers / steps, variation / (steps - 1)
+
+
+@pytest.mark.parametrize("env_id, policy, steps, start", [
+    # the resonant square wave from the moving start, where the bare ECBF breaches (above)
+    ("CartSpring-v0", SquareWavePolicy(np.array([5.0]), 1.0 / (2 * np.pi), 0.005), 4000,
+     np.array([2.43, -0.87, 1.92, -0.32, 0.36, 0.04])),
+    ("CartSpring-v0", ConstantPolicy(np.array([-5.0])), 4000, None),  # away from the limit, ever faster
+    ("ElasticTwoLink-v0", ConstantPolicy(np.array([600.0, 600.0])), 2000, None),
+])
+def test_blending_keeps_the_limit(env_id, policy, steps, start):
+    """Adversarial policies through the certified filter with 4 bisection steps keep the margin at every sample, as
+    the backup action alone does; the bare ECBF breaches on the same scenarios (the negative control). On the cart
+    the blend replaces the backup's bang-bang overrides by a smooth one: the plain certificate alternates between
+    the proposal and the braking backup (a backup share of 0.2-0.4 and a large step-to-step change in the applied
+    force), the blend keeps the same mean override (what the limit, or the speed the backup can still brake from
+    within its horizon, demands) with the backup acting on under a tenth as many steps and a fifth of the change.
+    On the arm it changes little (docs/safety.md)."""
+    kwargs = dict(poles=CART_POLES if env_id == "CartSpring-v0" else ARM_POLES)
+    horizon = dict(horizon=steps * (0.005 if env_id == "CartSpring-v0" else 0.0005))
+    results = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for name, extra in (("plain", {}), ("blend", dict(backup_blend_steps=4)), ("bare", dict(backup=None))):
+            safe = ECBFSafetyWrapper(gym.make(env_id, **horizon), **kwargs, **extra)
+            results[name] = override_statistics(safe, policy, steps, start)
+    margin = 1e-4 - 1e-12
+    assert results["plain"][0] >= margin and results["blend"][0] >= margin
+    if start is not None or env_id != "CartSpring-v0":
+        assert results["bare"][0] < 0
+    if env_id == "CartSpring-v0":
+        (_, override, takeover, change), (_, plain_override, plain_takeover, plain_change) = (results["blend"],
+                                                                                               results["plain"])
+        assert plain_takeover > 0.1
+        assert takeover < 0.1 * plain_takeover and change < 0.2 * plain_change
+        assert override <= 1.05 * plain_override
+
+
+@pytest.mark.parametrize("steps", [-1, 1.5, True, "2"])
+def test_blend_steps_must_be_a_non_negative_integer(steps):
+    with pytest.raises(ValueError, match="blend_steps must be a non-negative integer"):
+        ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=CART_POLES, backup_blend_steps=steps)
+
+
+# -- the check between samples (check_between_samples) -------------------------------------------------------------
+
+
+def test_hermite_minimum_is_the_least_value_of_scipys_hermite_spline():
+    """The kernel's least value of the cubic through a period's end values and rates, against scipy's
+    CubicHermiteSpline sampled densely, on random periods with and without an interior minimum."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    certificate = certificate_of("ElasticTwoLink-v0")[1]
+    dt = certificate._kernel.DT
+    rng = np.random.default_rng(0)
+    grid = np.linspace(0.0, dt, 20001)
+    interior = 0
+    for _ in range(200):
+        b0, b1 = rng.uniform(-1e-3, 1e-3, 2)
+        r0, r1 = rng.normal(scale=4.0, size=2)
+        spline = CubicHermiteSpline([0.0, dt], [b0, b1], [r0, r1])
+        expected = spline(grid).min()
+        got = certificate._kernel.hermite_minimum(b0, r0, b1, r1)
+        assert got == pytest.approx(expected, abs=1e-11) and got <= expected + 1e-15  # the grid misses the bottom
+        interior += expected < min(b0, b1) - 1e-9
+    assert interior > 20  # the cases include minima inside the period
+    assert np.isnan(certificate._kernel.hermite_minimum(0.0, np.nan, 1.0, 0.0))
+
+
+def lowest_between_samples(plant, states, actions, dt, parts=20):
+    """The least barrier at ``parts`` RK4 sub-steps of every period (the plant's own RK4, in Python)."""
+    lowest = np.inf
+    for x, u in zip(states[:-1], actions):
+        for _ in range(parts):
+            x = plant.rk4_step(x, u, dt / parts)
+            lowest = min(lowest, plant.evaluate_barrier(x))
+    return lowest
+
+
+def test_the_check_between_samples_closes_the_dip_that_blending_opens():
+    """From a state of the battery's constant-torque episode on the arm (both motors at 600 N m, the certificate
+    blending 4 times): without the check, the end effector dips 6.4e-6 m below the limit between two control
+    instants, every sample keeping the margin (the negative control); with it, no dip, at or between samples."""
+    start = np.array([23.604148793313126, 40.30761940892509, 35.76667396807887, 40.79961074702475,
+                      29.49324909169195, 21.029691877607434, 190.66214716442371, 135.8888974386861])
+    lowest = {}
+    for check in (False, True):
+        safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0", horizon=0.06), poles=[-1.0, -1.1, -1.2, -1.3],
+                                 backup_blend_steps=4, certificate_between_samples=check)
+        assert safe.certified(start)
+        safe.reset(seed=0, options={"state": start})
+        states, actions, samples = [start.copy()], [], np.inf
+        for _ in range(120):
+            _, _, _, _, info = safe.step(np.array([600.0, 600.0]))
+            states.append(safe.unwrapped.state.copy())
+            actions.append(info["safety_filter"]["u_safe"])
+            samples = min(samples, info["barrier"])
+        assert samples >= 1e-4 - 1e-12
+        lowest[check] = lowest_between_samples(safe.unwrapped.plant, states, actions, safe.unwrapped.dt)
+    assert lowest[False] < 0
+    assert lowest[True] >= 0
+
+
+def test_check_between_samples_must_be_a_bool():
+    with pytest.raises(ValueError, match="check_between_samples must be True or False"):
+        ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=CART_POLES, certificate_between_samples="yes")

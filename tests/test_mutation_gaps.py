@@ -267,9 +267,9 @@ def test_a_generated_module_loads_from_disk_as_it_compiled(monkeypatch):
     assert fresh is not kept and certificate_module._MODULES == {fresh.__name__.removeprefix("_ecbf_certificate_"):
                                                                   fresh}
     for state in (np.zeros(6), EDGE, np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])):
-        args = (certificate.margins, certificate.max_steps, certificate._centre, certificate._half,
-                certificate._fraction)
-        assert fresh.certify_state(state, *args)[:2] == kept.certify_state(state, *args)[:2]
+        for between in (False, True):
+            args = (*certificate._settings[:-1], between)
+            assert fresh.certify_state(state, *args)[:2] == kept.certify_state(state, *args)[:2]
 
 
 def test_the_backup_action_is_saturated_into_asymmetric_bounds():
@@ -329,28 +329,35 @@ def test_a_non_finite_backup_action_is_reported_uncertified_as_a_bool():
     np.testing.assert_array_equal(decision.u, [5.0])  # the proposal, the one finite action left
 
 
-def test_decide_batch_is_decide_for_each_environment():
+@pytest.mark.parametrize("blend_steps", [0, 4])
+def test_decide_batch_is_decide_for_each_environment(blend_steps):
     """``BackupCertificate.decide_batch__mutmut_*`` (only the batched filter's tests reach it): the batch against
-    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused; and
-    ``decide_batch__mutmut_9``: integer proposals kept as integers."""
+    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused, with and
+    without the bisection toward a refused proposal; and ``decide_batch__mutmut_9``: integer proposals kept as
+    integers."""
     certificate = cart_filter().backup_certificate
+    certificate.blend_steps = blend_steps
     far = np.array([2.2, 2.3, 2.4, 0.1, 0.1, 0.1])
     fast = np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])  # not certified, whatever the action
     states = np.array([far, EDGE, EDGE, fast, EDGE])
     proposals = np.array([[5.0], [5.0], [5.0], [0.0], [-5.0]])
     has_plan = np.array([True, True, False, True, False])
     anchors = np.array([certificate.plan(x)[1] for x in states])
-    u, backup, certified, invalid, new_anchors, new_plan = certificate.decide_batch(states, proposals, anchors,
-                                                                                    has_plan)
+    u, backup, certified, invalid, new_anchors, new_plan, share = certificate.decide_batch(states, proposals,
+                                                                                           anchors, has_plan)
     for k in range(len(states)):
         certificate._anchor = anchors[k].copy() if has_plan[k] else None
         one = certificate.decide(states[k], proposals[k].copy())
         np.testing.assert_array_equal(u[k], one.u)
         assert (backup[k], certified[k], invalid[k]) == (one.backup, one.certified, one.backup_invalid)
+        assert share[k] == one.proposal_share
         assert new_plan[k] == certificate.has_plan
         if certificate.has_plan:
             np.testing.assert_array_equal(new_anchors[k], certificate._anchor)
-    np.testing.assert_array_equal(backup, [False, True, False, True, False])  # the cases are the intended ones
+    # The cases are the intended ones; with the bisection the refused push at the edge is blended, and nothing is
+    # certified from the fast state.
+    np.testing.assert_array_equal(backup, [False, blend_steps == 0, False, True, False])
+    assert share[3] == 0.0 and (0.0 < share[1] < 1.0 if blend_steps else share[1] == 0.0)
     np.testing.assert_array_equal(certified, [True, True, False, True, True])
     # Integer proposals (a discrete policy's): the same floats, the backup's actions not truncated to integers.
     from_integers = certificate.decide_batch(states, proposals.astype(int), anchors, has_plan)

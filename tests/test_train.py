@@ -109,6 +109,36 @@ def test_cli_rejects_bad_arguments():
     assert completed.returncode != 0 and "invalid choice: 'dqn'" in completed.stderr
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--backup-blend-steps", "-1"], "--backup-blend-steps must be an integer >= 0"),
+    (["--backup-blend-steps", "2", "--bare-ecbf"], "which --bare-ecbf removes"),
+])
+def test_cli_rejects_bad_certificate_options(argv, message, capsys):
+    from train import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_blend_steps_reach_every_filter_of_a_job():
+    """``train.py --backup-blend-steps N``: the controllers' filter and PPO's, in training and in evaluation."""
+    from agents.grid import plan_jobs
+
+    jobs = plan_jobs("CartSpring-v0", ["clf_qp+ecbf", "ppo+ecbf"], [0], backup_blend_steps=3)
+    setup = jobs[1].setup()
+    assert setup.controller_filter.backup_blend_steps == setup.learning_filter.backup_blend_steps == 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trained_on = make_rl_env("CartSpring-v0", filtered=True, **setup.rl_options())
+        evaluated_on = setup.make(setup.learning_filter)
+    for env in (trained_on, evaluated_on):
+        wrapper = env
+        while not hasattr(wrapper, "backup_certificate"):
+            wrapper = wrapper.env
+        assert wrapper.backup_certificate.blend_steps == 3
+
+
 def test_action_repeat_sums_rewards_and_counts_costs():
     outside = np.array([0.0, 0.0, 3.2, 0.0, 0.0, 0.0])
     env = ActionRepeat(gym.make("CartSpring-v0"), 5)

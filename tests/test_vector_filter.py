@@ -170,7 +170,8 @@ def assert_same_as_single(env_id, states, actions, **kwargs):
             u_single, expected = single.filter(u)
         got = report.for_env(k)
         assert set(got) == set(expected)
-        for flag in ("intervened", "feasible", "status", "nominal_invalid", "backup", "certified", "backup_invalid"):
+        for flag in ("intervened", "feasible", "status", "nominal_invalid", "backup", "certified", "backup_invalid",
+                     "proposal_share"):
             if flag not in expected:
                 continue
             assert got[flag] == expected[flag], (k, flag, got, expected)
@@ -181,23 +182,34 @@ def assert_same_as_single(env_id, states, actions, **kwargs):
         np.testing.assert_allclose(got["barriers"], expected["barriers"], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(got["barrier_slack"], expected["barrier_slack"], rtol=1e-8,
                                    atol=1e-9 * (1.0 + np.abs(expected["barrier_slack"]).max()) * scale)
-        if expected["status"] == "unconstrained" and not expected["nominal_invalid"] and not expected.get("backup"):
+        if (expected["status"] == "unconstrained" and not expected["nominal_invalid"]
+                and expected.get("proposal_share", 1.0) == 1.0):  # the QP's answer, applied
             np.testing.assert_array_equal(u_batch[k], u)
     return report
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-@pytest.mark.parametrize("tight", [False, True], ids=["paper_bounds", "tight_bounds"])
-def test_batch_matches_single_wrapper(env_id, tight):
+@pytest.mark.parametrize("tight, blend_steps, between", [(False, 0, False), (True, 0, False), (False, 3, False),
+                                                         (False, 3, True)],
+                         ids=["paper_bounds", "tight_bounds", "blend", "blend_between_samples"])
+def test_batch_matches_single_wrapper(env_id, tight, blend_steps, between):
     rng = np.random.default_rng(1)
     env_kwargs = TIGHT_BOUNDS[env_id] if tight else {}
     high = gym.make(env_id, **env_kwargs).action_space.high
     states = random_states(env_id, 60, rng)
     actions = rng.uniform(-2.0, 2.0, (60, high.size)) * high  # many outside the box, many pushing
     actions[:5] = high  # full push
+    if blend_steps and env_id == "CartSpring-v0":
+        # Far from the limit but so fast that the backup can only just brake within its horizon (from a constant
+        # -5 N push): the QP leaves the push as it is, the certificate refuses it and certifies a blend.
+        states[0] = [-19.6696, -15.7701, -13.1806, -5.4334, -6.41, -10.2066]
+        actions[0] = -high
     actions[5:8] = np.nan
     actions[8, 0] = np.inf
-    report = assert_same_as_single(env_id, states, actions, poles=PAPER_POLES[env_id], env_kwargs=env_kwargs)
+    report = assert_same_as_single(env_id, states, actions, poles=PAPER_POLES[env_id], env_kwargs=env_kwargs,
+                                   backup_blend_steps=blend_steps, certificate_between_samples=between)
+    if blend_steps and env_id == "CartSpring-v0":  # the refused push was blended, the same in the batch
+        assert 0 < report.proposal_share[0] < 1
     statuses = set(report.status)
     assert "solved" in statuses
     if tight:

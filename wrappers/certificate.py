@@ -8,7 +8,10 @@ seconds, keeps every barrier >= ``margin`` at every sample and enters the backup
 which is invariant under the backup and lies inside every barrier's safe set (:mod:`safe_envs.backup`). If it is
 not certified, the backup action of the plan certified at the step before, pi(x_k, a_{k-1}), is applied instead: on
 the model that plan's trajectory continues from x_k, so it stays certified by induction and no new rollout is
-needed. From a certified start, whatever the nominal actions, every sample stays in the safe set with ``margin``
+needed. With ``blend_steps`` > 0 the certificate first searches, by bisection, the segment from that backup action
+to the QP's answer for the action nearest the answer whose trajectory is certified, and applies it: where the
+backup alone alternates between braking and the answer, one steady override (docs/safety.md measures it), for one
+rollout per bisection step on the periods where the answer is rejected. From a certified start, whatever the nominal actions, every sample stays in the safe set with ``margin``
 to spare (on the model); ``margin`` also covers the motion between samples (see :class:`BackupCertificate`).
 
 The rollout is the hot path (up to horizon / dt closed-loop steps per control period), so it is compiled: the
@@ -65,7 +68,10 @@ class BackupDecision:
     backup_invalid : bool
         The backup action was not finite; the proposal was applied instead.
     rollout_steps : int
-        Closed-loop steps the rollout took (0: the next state was already in the backup set).
+        Closed-loop steps the rollout of the proposal took (0: the next state was already in the backup set).
+    proposal_share : float
+        Where ``u`` lies on the segment from the backup action (0) to the proposal (1): 1 when the proposal was
+        applied, 0 when the backup action was, in between for a certified blend (``blend_steps`` > 0).
     """
 
     u: np.ndarray
@@ -73,6 +79,7 @@ class BackupDecision:
     certified: bool
     backup_invalid: bool
     rollout_steps: int
+    proposal_share: float = 1.0
 
 
 class _Printer(PythonCodePrinter):
@@ -164,15 +171,56 @@ def saturated_law(x, a, centre, half, fraction):
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, x, nxt, work, u, b):
+def hermite_minimum(b0, r0, b1, r1):
+    """The least value over one control period of the cubic Hermite interpolant of a barrier through its values b0,
+    b1 and rates r0, r1 [per s] at the period's ends (nan if any is nan)."""
+    d0, d1 = DT * r0, DT * r1
+    # H(s) = b0 + d0 s + c2 s^2 + c3 s^3 on s in [0, 1]
+    c2 = 3.0 * (b1 - b0) - 2.0 * d0 - d1
+    c3 = 2.0 * (b0 - b1) + d0 + d1
+    lowest = min(b0, b1)
+    qa, qb, qc = 3.0 * c3, 2.0 * c2, d0  # H'(s) = qa s^2 + qb s + qc
+    if qa == 0.0:
+        roots = (-qc / qb if qb != 0.0 else -1.0, -1.0)
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc < 0.0:
+            roots = (-1.0, -1.0)
+        else:
+            root = math.sqrt(disc)
+            roots = ((-qb - root) / (2.0 * qa), (-qb + root) / (2.0 * qa))
+    for s in roots:
+        if 0.0 < s < 1.0:
+            lowest = min(lowest, b0 + s * (d0 + s * (c2 + s * c3)))
+    if not (math.isfinite(b0) and math.isfinite(b1) and math.isfinite(r0) and math.isfinite(r1)):
+        return math.nan
+    return lowest
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def interval_clear(x, nxt, u, b0, b1, r0, r1):
+    """Whether every barrier's Hermite interpolant over the period from x to nxt under u stays >= 0 (b0, b1: the
+    barriers at x and nxt, given; r0, r1: scratch for their rates)."""
+    rates_into(x, u, r0)
+    rates_into(nxt, u, r1)
+    for i in range(b0.shape[0]):
+        if not (hermite_minimum(b0[i], r0[i], b1[i], r1[i]) >= 0.0):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, between, x, nxt, work, u, b):
     """(outcome, steps) of the backup from x0 for anchor a: CERTIFIED (1) once V <= c with every barrier >= its
-    margin at every sample so far, BREACHED (-1) at the first sample below a margin (nan counts), else
-    HORIZON_EXCEEDED (0). x, nxt, work, u and b are scratch arrays (reused across a batch)."""
+    margin at every sample so far (and, with ``between``, every interpolant between samples >= 0), BREACHED (-1) at
+    the first sample below a margin (nan counts) or period whose interpolant dips below 0, else HORIZON_EXCEEDED
+    (0). x, nxt, work, u and b (shape (4, number of barriers)) are scratch arrays (reused across a batch)."""
     x[:] = x0
+    here, there, r0, r1 = b[0], b[1], b[2], b[3]
+    barriers_into(x, here)
     for j in range(max_steps + 1):
-        barriers_into(x, b)
-        for i in range(b.shape[0]):
-            if not (b[i] >= margins[i]):
+        for i in range(here.shape[0]):
+            if not (here[i] >= margins[i]):
                 return -1, j
         if lyapunov(x, a) <= c:
             return 1, j
@@ -181,20 +229,24 @@ def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, x, nxt, w
         brake_into(x, a, u)  # V > c here: the braking law
         saturate_into(u, centre, half, fraction)
         step_into(x, u, nxt, work)
+        barriers_into(nxt, there)
+        if between and not interval_clear(x, nxt, u, here, there, r0, r1):
+            return -1, j + 1
         x, nxt = nxt, x
+        here, there = there, here
     return 0, max_steps
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def rollout(x0, a, c, margins, max_steps, centre, half, fraction):
+def rollout(x0, a, c, margins, max_steps, centre, half, fraction, between):
     """rollout_with, with its own scratch arrays."""
     n = x0.shape[0]
-    return rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, np.empty(n), np.empty(n),
-                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty(margins.shape[0]))
+    return rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, between, np.empty(n), np.empty(n),
+                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty((4, margins.shape[0])))
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidates, a, x, nxt, work, u, b):
+def certify_state_with(x0, margins, max_steps, centre, half, fraction, between, candidates, a, x, nxt, work, u, b):
     """(outcome, steps) of a plan that starts at x0 itself, its anchor written into a: the first candidate anchor
     whose rollout is certified (steps summed over the candidates tried), else the first candidate."""
     anchors_into(x0, candidates)
@@ -203,8 +255,8 @@ def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidate
     for k in range(N_CANDIDATES):
         for i in range(N_ANCHOR):
             a[i] = candidates[k * N_ANCHOR + i]
-        outcome, steps = rollout_with(x0, a, level(a), margins, max_steps, centre, half, fraction, x, nxt, work, u,
-                                      b)
+        outcome, steps = rollout_with(x0, a, level(a), margins, max_steps, centre, half, fraction, between, x, nxt,
+                                      work, u, b)
         total += steps
         if outcome == 1:
             return outcome, total
@@ -214,24 +266,35 @@ def certify_state_with(x0, margins, max_steps, centre, half, fraction, candidate
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def certify_state(x, margins, max_steps, centre, half, fraction):
+def certify_state(x, margins, max_steps, centre, half, fraction, between):
     """(outcome, steps, anchor) of a plan that starts at x itself."""
     n = x.shape[0]
     a = np.empty(N_ANCHOR)
-    outcome, steps = certify_state_with(x, margins, max_steps, centre, half, fraction,
+    outcome, steps = certify_state_with(x, margins, max_steps, centre, half, fraction, between,
                                         np.empty(N_ANCHOR * N_CANDIDATES), a, np.empty(n), np.empty(n),
-                                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty(margins.shape[0]))
+                                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty((4, margins.shape[0])))
     return outcome, steps, a
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def certify_action(x, u, margins, max_steps, centre, half, fraction):
-    """(outcome, steps, anchor) of the plan that applies u at x, then the backup from the next state."""
-    return certify_state(step(x, u), margins, max_steps, centre, half, fraction)
+def first_period_clear(x, u, start, b):
+    """Whether the period from x to start = step(x, u) keeps every barrier's interpolant >= 0 (b: (4, nb) scratch)."""
+    barriers_into(x, b[0])
+    barriers_into(start, b[1])
+    return interval_clear(x, start, u, b[0], b[1], b[2], b[3])
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def certify_actions(states, actions, margins, max_steps, centre, half, fraction):
+def certify_action(x, u, margins, max_steps, centre, half, fraction, between):
+    """(outcome, steps, anchor) of the plan that applies u at x, then the backup from the next state."""
+    start = step(x, u)
+    if between and not first_period_clear(x, u, start, np.empty((4, margins.shape[0]))):
+        return -1, 0, anchors(start)[:N_ANCHOR].copy()
+    return certify_state(start, margins, max_steps, centre, half, fraction, between)
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def certify_actions(states, actions, margins, max_steps, centre, half, fraction, between):
     """certify_action for each row of states and actions, with one set of scratch arrays."""
     count, n = states.shape
     outcomes = np.empty(count, dtype=np.int64)
@@ -239,11 +302,16 @@ def certify_actions(states, actions, margins, max_steps, centre, half, fraction)
     anchors = np.empty((count, N_ANCHOR))
     candidates = np.empty(N_ANCHOR * N_CANDIDATES)
     start, x, nxt, work = np.empty(n), np.empty(n), np.empty(n), np.empty((5, n))
-    u, b = np.empty(centre.shape[0]), np.empty(margins.shape[0])
+    u, b = np.empty(centre.shape[0]), np.empty((4, margins.shape[0]))
     for k in range(count):
         step_into(states[k], actions[k], start, work)
-        outcomes[k], steps[k] = certify_state_with(start, margins, max_steps, centre, half, fraction, candidates,
-                                                   anchors[k], x, nxt, work, u, b)
+        if between and not first_period_clear(states[k], actions[k], start, b):
+            outcomes[k], steps[k] = -1, 0
+            anchors_into(start, candidates)
+            anchors[k] = candidates[:N_ANCHOR]
+            continue
+        outcomes[k], steps[k] = certify_state_with(start, margins, max_steps, centre, half, fraction, between,
+                                                   candidates, anchors[k], x, nxt, work, u, b)
     return outcomes, steps, anchors
 
 
@@ -375,6 +443,20 @@ class BackupCertificate:
         1e-4. Between samples a barrier of relative degree >= 2 dips below the chord between two samples by at
         most |B''| dt^2 / 8, so the margin covers the motion between samples when |B''| <= 8 margin / dt^2 on the
         trajectory (CartSpring-v0: |x3''| <= 32 m/s^2; ElasticTwoLink-v0: |p2y''| <= 3200 m/s^2).
+    blend_steps : int, optional
+        When the proposal is not certified, the bisection steps searched on the segment from the backup action u_b
+        to the proposal u_p (default 0: apply u_b). Step j tries u_b + s (u_p - u_b) at the midpoint s of the
+        current bracket [lo, hi], starting from [0, 1]; a certified try raises lo, a rejected one lowers hi. The
+        action at the last certified s is applied, u_b when none was. Every applied action has a certified
+        trajectory of its own, so the guarantee is unchanged (the box of the bounds is convex, so every blend
+        is within them). Each step costs one rollout, on the periods where the proposal was rejected.
+    check_between_samples : bool, optional
+        Also certify every control period of the trajectory between its samples (default False): the cubic
+        Hermite interpolant of each barrier through its values and its rates dB/dt = grad B (f + g u) at the
+        period's two ends must stay >= 0 over the period. B differs from that interpolant by at most
+        max |B''''| dt^4 / 384 over a period of dt (1.6e-16 s^4 |p2y''''| on ElasticTwoLink-v0, 1.6e-12 s^4
+        |x3''''| on CartSpring-v0), which replaces the margin's assumption on |B''|. It costs two rate
+        evaluations per sample.
 
     Notes
     -----
@@ -385,7 +467,8 @@ class BackupCertificate:
     """
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, backup: BackupController, barriers,
-                 u_min, u_max, horizon: float | None = None, margin: float | Sequence[float] = 1e-4):
+                 u_min, u_max, horizon: float | None = None, margin: float | Sequence[float] = 1e-4,
+                 blend_steps: int = 0, check_between_samples: bool = False):
         if not isinstance(backup, BackupController):
             raise TypeError(f"backup must be a safe_envs.backup.BackupController (a law and its invariant sets) or "
                             f"None; got {type(backup).__name__}")
@@ -400,6 +483,12 @@ class BackupCertificate:
         if not (np.isfinite(horizon) and horizon > 0):
             raise ValueError(f"horizon must be a positive finite time [s]; got {horizon!r}")
         self.horizon = float(horizon)
+        if isinstance(blend_steps, bool) or not isinstance(blend_steps, (int, np.integer)) or blend_steps < 0:
+            raise ValueError(f"blend_steps must be a non-negative integer (bisection steps); got {blend_steps!r}")
+        self.blend_steps = int(blend_steps)
+        if not isinstance(check_between_samples, (bool, np.bool_)):
+            raise ValueError(f"check_between_samples must be True or False; got {check_between_samples!r}")
+        self.check_between_samples = bool(check_between_samples)
         self.max_steps = max(1, int(round(self.horizon / sampled_model.dt)))
         u_min, u_max = (np.asarray(v, dtype=float).reshape(plant.n_inputs) for v in (u_min, u_max))
         self._centre = np.where(np.isfinite(u_min + u_max), (u_min + u_max) / 2, 0.0)
@@ -426,6 +515,10 @@ class BackupCertificate:
         margins = self.margins.tolist()
         anchors = self.backup.anchors(self.barriers, margins)
         candidates = [entry for anchor in anchors for entry in anchor]  # flattened, candidate after candidate
+        # dB/dt = grad B (f + g u) under a held input: the ends' slopes of the interpolant between samples
+        inputs = sympy.symbols(f"_u0:{self.plant.n_inputs}", real=True)
+        velocity = self.plant.drift + self.plant.input_matrix * sympy.Matrix(inputs)
+        rates = [sum(sympy.diff(b, s) * v for s, v in zip(x, velocity)) for b in self.barriers]
         parts = [
             "import math", "import numpy as np", "from numba import njit", "",
             f"N_ANCHOR = {len(a)}", f"N_CANDIDATES = {len(anchors)}", "",
@@ -435,7 +528,9 @@ class BackupCertificate:
             _function("lyapunov", [("x", x), ("a", a)], [self.backup.lyapunov()], scalar=True), "",
             _function("level", [("a", a)], [self.backup.level(self.barriers, margins)], scalar=True), "",
             _function("anchors", [("x", x)], candidates, scalar=False), "",
-            _function("barriers", [("x", x)], self.barriers, scalar=False),
+            _function("barriers", [("x", x)], self.barriers, scalar=False), "",
+            f"DT = {float(self.sampled_model.dt)!r}", "",
+            _function("rates", [("x", x), ("u", inputs)], rates, scalar=False),
             _KERNEL,
         ]
         return "\n".join(parts)
@@ -453,6 +548,11 @@ class BackupCertificate:
             if not (np.isfinite(self._kernel.lyapunov(x, a)) and np.isfinite(self._kernel.level(a))):
                 raise ValueError(f"backup's V(x, a) and level c(a) must be finite; not at probe state {x}")
 
+    @property
+    def _settings(self) -> tuple:
+        """The kernel's arguments after the state (and action): margins, steps, saturation, the between check."""
+        return (self.margins, self.max_steps, self._centre, self._half, self._fraction, self.check_between_samples)
+
     # -- the public API ---------------------------------------------------------------------------------------------
 
     @property
@@ -462,14 +562,12 @@ class BackupCertificate:
 
     def certified(self, state) -> bool:
         """Whether ``state`` has a certified backup trajectory of its own (changes nothing)."""
-        outcome, _, _ = self._kernel.certify_state(np.asarray(state, dtype=float), self.margins, self.max_steps,
-                                                   self._centre, self._half, self._fraction)
+        outcome, _, _ = self._kernel.certify_state(np.asarray(state, dtype=float), *self._settings)
         return outcome == CERTIFIED
 
     def plan(self, state) -> tuple[bool, np.ndarray]:
         """(certified, anchor) of the plan that starts at ``state`` itself (changes nothing)."""
-        outcome, _, anchor = self._kernel.certify_state(np.asarray(state, dtype=float), self.margins, self.max_steps,
-                                                        self._centre, self._half, self._fraction)
+        outcome, _, anchor = self._kernel.certify_state(np.asarray(state, dtype=float), *self._settings)
         return outcome == CERTIFIED, anchor
 
     def reset(self, state) -> bool:
@@ -483,8 +581,7 @@ class BackupCertificate:
         action of the plan certified before. With no plan (an uncertified start, before any proposal has been
         certified) the proposal is applied and reported uncertified."""
         x = np.asarray(state, dtype=float)
-        outcome, steps, anchor = self._kernel.certify_action(x, proposal, self.margins, self.max_steps, self._centre,
-                                                             self._half, self._fraction)
+        outcome, steps, anchor = self._kernel.certify_action(x, proposal, *self._settings)
         if outcome == CERTIFIED:
             self._anchor = anchor
             return BackupDecision(proposal, False, True, False, int(steps))
@@ -499,16 +596,33 @@ class BackupCertificate:
                               "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning, stacklevel=3)
                 self._warned_invalid = True
             return BackupDecision(proposal, False, False, True, int(steps))
-        return BackupDecision(u, True, True, False, int(steps))
+        share, blend = self._blend(x, u, np.asarray(proposal, dtype=float))
+        return BackupDecision(blend, share == 0.0, True, False, int(steps), share)
+
+    def _blend(self, x, backup_action, proposal) -> tuple[float, np.ndarray]:
+        """(s, action) nearest ``proposal`` on the segment from ``backup_action`` found certified by
+        ``blend_steps`` bisection steps; (0, ``backup_action``) when none was. Stores the plan of a certified
+        blend."""
+        low, high, share, action = 0.0, 1.0, 0.0, backup_action
+        for _ in range(self.blend_steps):
+            middle = 0.5 * (low + high)
+            trial = backup_action + middle * (proposal - backup_action)
+            outcome, _, anchor = self._kernel.certify_action(x, trial, *self._settings)
+            if outcome == CERTIFIED:
+                low, share, action = middle, middle, trial
+                self._anchor = anchor
+            else:
+                high = middle
+        return share, action
 
     def decide_batch(self, states, proposals, anchors, has_plan):
         """:meth:`decide` for N environments, with their stored plans passed in and returned.
 
-        Returns (u, backup, certified, backup_invalid, anchors, has_plan), arrays over the environments.
+        Returns (u, backup, certified, backup_invalid, anchors, has_plan, proposal_share), arrays over the
+        environments.
         """
         states, proposals = np.asarray(states, dtype=float), np.asarray(proposals, dtype=float)
-        outcomes, _, new_anchors = self._kernel.certify_actions(states, proposals, self.margins, self.max_steps,
-                                                                self._centre, self._half, self._fraction)
+        outcomes, _, new_anchors = self._kernel.certify_actions(states, proposals, *self._settings)
         accepted = outcomes == CERTIFIED
         rejected = ~accepted & has_plan  # without a plan the proposal is applied, as in decide()
         u = proposals.copy()
@@ -525,4 +639,24 @@ class BackupCertificate:
             invalid[index[~finite]] = True
             certified[index[~finite]] = False
         anchors = np.where(accepted[:, None], new_anchors, anchors)
-        return u, backup, certified, invalid, anchors, has_plan | accepted
+        share = np.where(backup, 0.0, 1.0)
+        if self.blend_steps and backup.any():
+            index = np.flatnonzero(backup)
+            share[index], u[index], anchors[index] = self._blend_batch(states[index], u[index], proposals[index],
+                                                                       anchors[index])
+            backup[index] = share[index] == 0.0
+        return u, backup, certified, invalid, anchors, has_plan | accepted, share
+
+    def _blend_batch(self, states, backup_actions, proposals, anchors):
+        """:meth:`_blend` for N states at once: (shares, actions, anchors), the anchors updated where a blend was
+        certified."""
+        low, high = np.zeros(len(states)), np.ones(len(states))
+        share, actions, anchors = np.zeros(len(states)), backup_actions.copy(), anchors.copy()
+        for _ in range(self.blend_steps):
+            middle = 0.5 * (low + high)
+            trials = backup_actions + middle[:, None] * (proposals - backup_actions)
+            outcomes, _, trial_anchors = self._kernel.certify_actions(states, trials, *self._settings)
+            ok = outcomes == CERTIFIED
+            low, high = np.where(ok, middle, low), np.where(ok, high, middle)
+            share[ok], actions[ok], anchors[ok] = middle[ok], trials[ok], trial_anchors[ok]
+        return share, actions, anchors

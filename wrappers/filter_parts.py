@@ -160,13 +160,16 @@ def output_chains(plant, metric: str):
 
 
 def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", horizon=None, margin=1e-4,
-                      sampled_model: SampledModel | None = None) -> BackupCertificate | None:
+                      sampled_model: SampledModel | None = None, blend_steps: int = 0,
+                      between_samples: bool = False) -> BackupCertificate | None:
     """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
 
     ``backup="auto"`` takes the environment's own (``base.backup``); an environment without one gets the bare
     ECBF and a :class:`wrappers.BackupWarning` saying so. ``backup=None`` is the paper's bare ECBF. Every barrier
     of ``certificates`` is checked along the backup trajectories, predicted with ``sampled_model`` (default the
-    environment's own, ``base.sampled_model``: how it steps its plant over one control period).
+    environment's own, ``base.sampled_model``: how it steps its plant over one control period); ``blend_steps``
+    and ``between_samples``: the certificate's bisection toward a rejected proposal and its check between samples
+    (:class:`wrappers.BackupCertificate`, ``check_between_samples``).
 
     Raises
     ------
@@ -194,7 +197,8 @@ def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", ho
     if not isinstance(sampled_model, SampledModel):
         raise TypeError(f"sampled_model must be a safe_envs.SampledModel; got {type(sampled_model).__name__}")
     return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
-                             horizon=horizon, margin=margin)
+                             horizon=horizon, margin=margin, blend_steps=blend_steps,
+                             check_between_samples=between_samples)
 
 
 class StateReader:

@@ -81,6 +81,14 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     certificate_margin : float or list of float
         What every barrier must keep at each sample of a certified trajectory [barrier units], default 1e-4; it
         covers the motion between samples (see :class:`wrappers.BackupCertificate`).
+    backup_blend_steps : int
+        When the QP's answer is not certified, the bisection steps that search the segment from the backup action
+        to it for the nearest certified action (default 0: the backup action itself; see
+        :class:`wrappers.BackupCertificate`, ``blend_steps``). Each step costs one rollout on those periods.
+    certificate_between_samples : bool
+        Also certify each period between its samples, by the Hermite interpolant of every barrier through its
+        values and rates at the period's ends (default False: the margin covers it under a bound on |B''|; see
+        :class:`wrappers.BackupCertificate`, ``check_between_samples``).
 
     Notes
     -----
@@ -89,7 +97,8 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     (every ECBF row held), ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by
     zero before filtering), ``barrier_slack`` (violation of each row, 0 when feasible), ``barriers`` (B_i at the
     state filtered), ``backup`` (the backup action replaced the QP's answer), ``certified`` (a certified backup
-    trajectory stands behind the applied action) and ``backup_invalid`` (the backup action was not finite).
+    trajectory stands behind the applied action), ``backup_invalid`` (the backup action was not finite) and
+    ``proposal_share`` (where the applied action lies from the backup action, 0, to the QP's answer, 1).
 
     Guarantee: with a backup, if :meth:`certified` holds after ``reset``, every state at a control instant keeps
     every barrier >= ``certificate_margin``, whatever the nominal actions, on the model (``plant``) within the
@@ -130,12 +139,15 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         certificate_margin: float | Sequence[float] = 1e-4,
         state: Callable | None = None,
         sampled_model: SampledModel | None = None,
+        backup_blend_steps: int = 0,
+        certificate_between_samples: bool = False,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
             backup_horizon=backup_horizon, certificate_margin=certificate_margin, state=state,
-            sampled_model=sampled_model,
+            sampled_model=sampled_model, backup_blend_steps=backup_blend_steps,
+            certificate_between_samples=certificate_between_samples,
         )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -164,7 +176,8 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
         self._warned_invalid = False
         self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high, backup,
-                                                    backup_horizon, certificate_margin, sampled_model)
+                                                    backup_horizon, certificate_margin, sampled_model,
+                                                    backup_blend_steps, certificate_between_samples)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
@@ -200,11 +213,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.backup_certificate is None:
             return u_proposal, report
         decision = self.backup_certificate.decide(state, u_proposal)
-        if decision.backup:
+        if decision.proposal_share < 1.0:  # the backup action, or a certified blend of it with the proposal
             report["u_safe"] = decision.u.copy()
             report["intervened"] = True
         report["backup"], report["certified"] = decision.backup, decision.certified
         report["backup_invalid"] = decision.backup_invalid
+        report["proposal_share"] = decision.proposal_share
         return decision.u, report
 
     def propose(self, action) -> tuple[np.ndarray, dict]:

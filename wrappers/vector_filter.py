@@ -71,6 +71,8 @@ class BatchFilterReport:
     backup, certified, backup_invalid : ndarray of bool, shape (N,), or None
         With a certificate: the backup action replaced the QP's answer; a certified backup trajectory stands
         behind the applied action; the backup action was not finite. None without one.
+    proposal_share : ndarray, shape (N,), or None
+        With a certificate: where the applied action lies from the backup action (0) to the QP's answer (1).
     """
 
     u_nominal: np.ndarray
@@ -84,6 +86,7 @@ class BatchFilterReport:
     backup: np.ndarray | None = None
     certified: np.ndarray | None = None
     backup_invalid: np.ndarray | None = None
+    proposal_share: np.ndarray | None = None
 
     def for_env(self, index: int) -> dict:
         """Environment ``index``'s entry, the same dict (types included) as the single wrapper's
@@ -100,7 +103,8 @@ class BatchFilterReport:
         }
         if self.backup is not None:  # with a certificate, as the single wrapper reports
             entry.update(backup=bool(self.backup[index]), certified=bool(self.certified[index]),
-                         backup_invalid=bool(self.backup_invalid[index]))
+                         backup_invalid=bool(self.backup_invalid[index]),
+                         proposal_share=float(self.proposal_share[index]))
         return entry
 
     def vector_info(self) -> dict:
@@ -131,7 +135,7 @@ class BatchSafetyFilter:
         The state default poles must satisfy Corollary 2 at (when ``poles`` is omitted).
     initial_box : (lows, highs), optional
         With no poles given: the box of initial states [state units] they must satisfy Corollary 2 over instead.
-    backup, backup_horizon, certificate_margin
+    backup, backup_horizon, certificate_margin, backup_blend_steps, certificate_between_samples
         The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch (one
         compiled call rolls out every environment's backup). It needs ``env``.
     env : gymnasium.Env, optional
@@ -164,6 +168,8 @@ class BatchSafetyFilter:
         certificate_margin: float | Sequence[float] = 1e-4,
         env=None,
         sampled_model: SampledModel | None = None,
+        backup_blend_steps: int = 0,
+        certificate_between_samples: bool = False,
     ):
         if not isinstance(action_space, gym.spaces.Box):
             raise TypeError(f"action_space must be a Box; got {action_space}")
@@ -182,7 +188,7 @@ class BatchSafetyFilter:
         # Without an environment there is no integrator to predict with, nor a backup: the bare ECBF.
         self.backup_certificate = None if env is None else build_certificate(
             env, plant, self.certificates, self.u_min, self.u_max, backup, backup_horizon, certificate_margin,
-            sampled_model)
+            sampled_model, backup_blend_steps, certificate_between_samples)
         self._anchors: np.ndarray | None = None  # per environment: the anchor of the plan certified last
         self._has_plan: np.ndarray | None = None
 
@@ -268,11 +274,11 @@ class BatchSafetyFilter:
                                                                    result.hard_slack)
         else:
             u_safe, feasible, status, slack = self._solve_each(states, reference, a, b)
-        backup = certified = backup_invalid = None
+        backup = certified = backup_invalid = share = None
         if self.backup_certificate is not None:
             if self._has_plan is None or len(self._has_plan) != n_batch:
                 self.start(states)  # first call without a reset: plans start here
-            u_safe, backup, certified, backup_invalid, self._anchors, self._has_plan = (
+            u_safe, backup, certified, backup_invalid, self._anchors, self._has_plan, share = (
                 self.backup_certificate.decide_batch(states, u_safe, self._anchors, self._has_plan))
         return u_safe, BatchFilterReport(
             u_nominal=u_nominal.copy(),
@@ -286,6 +292,7 @@ class BatchSafetyFilter:
             backup=backup,
             certified=certified,
             backup_invalid=backup_invalid,
+            proposal_share=share,
         )
 
     def _solve_each(self, states, reference, a, b):
@@ -327,7 +334,8 @@ class BatchSafetyFilter:
 
 
 def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box,
-                 backup="auto", backup_horizon=None, certificate_margin=1e-4, sampled_model=None):
+                 backup="auto", backup_horizon=None, certificate_margin=1e-4, sampled_model=None,
+                 backup_blend_steps=0, certificate_between_samples=False):
     """The unwrapped sub-environments, and the batched filter built on ``plant`` or, by default, on their plant
     (checked to be one), with default poles chosen at the first sub-environment's state as the single wrapper
     chooses them at its own."""
@@ -355,7 +363,9 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
     batch_filter = BatchSafetyFilter(model, action_space, poles=poles, barrier=barrier, margin=margin, metric=metric,
                                      x0=None if first_state is None else np.asarray(first_state, dtype=float),
                                      initial_box=initial_box, backup=backup, backup_horizon=backup_horizon,
-                                     certificate_margin=certificate_margin, env=bases[0], sampled_model=sampled_model)
+                                     certificate_margin=certificate_margin, env=bases[0], sampled_model=sampled_model,
+                                     backup_blend_steps=backup_blend_steps,
+                                     certificate_between_samples=certificate_between_samples)
     return bases, batch_filter
 
 
@@ -380,7 +390,7 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         one) is the model every sub-environment is filtered with. The state is always ``env.unwrapped.state`` (no
         ``state=`` reader: with worker processes it would have to run in the workers); an environment that keeps it
         elsewhere takes one :class:`wrappers.ECBFSafetyWrapper` per sub-environment.
-    backup, backup_horizon, certificate_margin, sampled_model
+    backup, backup_horizon, certificate_margin, sampled_model, backup_blend_steps, certificate_between_samples
         The certificate, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch.
 
     Notes
@@ -418,11 +428,14 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         backup_horizon: float | None = None,
         certificate_margin: float | Sequence[float] = 1e-4,
         sampled_model: SampledModel | None = None,
+        backup_blend_steps: int = 0,
+        certificate_between_samples: bool = False,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
             backup_horizon=backup_horizon, certificate_margin=certificate_margin, sampled_model=sampled_model,
+            backup_blend_steps=backup_blend_steps, certificate_between_samples=certificate_between_samples,
         )
         gym.vector.VectorWrapper.__init__(self, env)
         self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
@@ -430,7 +443,8 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
                                                       "ECBFSafetyVectorWrapper",
                                                       poles, barrier, margin, metric, plant, initial_box, backup,
-                                                      backup_horizon, certificate_margin, sampled_model)
+                                                      backup_horizon, certificate_margin, sampled_model,
+                                                      backup_blend_steps, certificate_between_samples)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
@@ -515,7 +529,7 @@ def _sb3_vec_env_class():
             same plant.
         poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
             As for :class:`wrappers.ECBFSafetyVectorWrapper`.
-        backup, backup_horizon, certificate_margin, sampled_model
+        backup, backup_horizon, certificate_margin, sampled_model, backup_blend_steps, certificate_between_samples
             The certificate, as for :class:`wrappers.ECBFSafetyVectorWrapper`.
 
         Notes
@@ -546,6 +560,8 @@ def _sb3_vec_env_class():
             backup_horizon: float | None = None,
             certificate_margin: float | Sequence[float] = 1e-4,
             sampled_model: SampledModel | None = None,
+            backup_blend_steps: int = 0,
+            certificate_between_samples: bool = False,
         ):
             super().__init__(venv)
             self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
@@ -553,7 +569,8 @@ def _sb3_vec_env_class():
             self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
                                                           "ECBFSafetyVecEnv", poles,
                                                           barrier, margin, metric, plant, initial_box, backup,
-                                                          backup_horizon, certificate_margin, sampled_model)
+                                                          backup_horizon, certificate_margin, sampled_model,
+                                                          backup_blend_steps, certificate_between_samples)
             self._report: BatchFilterReport | None = None
 
         # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:
