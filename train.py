@@ -59,7 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--torch-threads", type=int, default=1,
                         help="torch threads per PPO run (default 1, fastest for these small networks; 0: torch's default)")
     parser.add_argument("--horizon", type=float, default=None,
-                        help="episode length [s] for every method (default: 20 for CartSpring-v0, 15 for ElasticTwoLink-v0)")
+                        help="episode length [s] for every method (default: 20 for CartSpring-v0, 15 for "
+                             "ElasticTwoLink-v0)")
     parser.add_argument("--intervention-penalty", type=float, default=0.0,
                         help="ppo+ecbf: reward minus this times the squared normalised correction (default 0)")
     parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",

@@ -89,7 +89,8 @@ class EnvSetup:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
         f = self.learning_filter
         return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric, backup=f.backup,
-                    backup_blend_steps=f.backup_blend_steps, action_repeat=self.action_repeat, action_fraction=self.action_fraction,
+                    backup_blend_steps=f.backup_blend_steps, action_repeat=self.action_repeat,
+                    action_fraction=self.action_fraction,
                     env_kwargs=self.env_kwargs, angle_indices=self.angle_indices, observe_output=self.observe_output,
                     inner_loop=self.inner_loop)
 
@@ -270,8 +271,8 @@ SETUPS = {
         # theta1, theta2, theta_m1, theta_m2 as sin/cos, and y = theta - theta_d: the start and the goal are the
         # same point of the circle, one turn apart
         angle_indices=(0, 1, 2, 3), observe_output=True,
-        inner_loop=MotorPositionLoop.placed(motor_inertia=ElasticTwoLinkParams().motor_inertia, bandwidth=50.0, max_offset=1.0,
-                                            angle_indices=(2, 3), velocity_indices=(6, 7)),
+        inner_loop=MotorPositionLoop.placed(motor_inertia=ElasticTwoLinkParams().motor_inertia, bandwidth=50.0,
+                                            max_offset=1.0, angle_indices=(2, 3), velocity_indices=(6, 7)),
         # Initial exploration std exp(-1) = 0.37 rad of target offset; PPO's other settings are SB3's defaults.
         ppo_kwargs={"policy_kwargs": {"log_std_init": -1.0}},
         timesteps=150_000,  # 6 million control steps: where unfiltered PPO reaches theta_d (docs/rl_comparison.md)

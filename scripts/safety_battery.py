@@ -14,11 +14,11 @@ plant's resonances; energy pumping) and the worst piecewise-constant sequence a 
 certified filter (:func:`agents.adversaries.worst_sequence`). With ``--blend-steps N`` another filter runs on the
 same episodes: the certificate that, when the QP's answer is refused, bisects N times toward it from the backup
 action (``ECBFSafetyWrapper(backup_blend_steps=N)``); with ``--between-samples``, each certified filter also runs
-with the certificate's check between samples (``certificate_between_samples=True``). Violations are counted at every control instant and between
-instants: exactly on CartSpring-v0 (zero-order hold through the matrix exponential at tenths of the period), by
-RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table (violations, between instants, takeovers by the
-backup, lowest barrier, infeasible ECBF steps, how far and how abruptly the filter moved the policy's actions) and
-writes ``battery.json``.
+with the certificate's check between samples (``certificate_between_samples=True``). Violations are counted at
+every control instant and between instants: exactly on CartSpring-v0 (zero-order hold through the matrix
+exponential at tenths of the period), by RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table
+(violations, between instants, takeovers by the backup, lowest barrier, infeasible ECBF steps, how far and how
+abruptly the filter moved the policy's actions) and writes ``battery.json``.
 """
 
 from __future__ import annotations

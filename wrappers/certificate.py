@@ -11,8 +11,9 @@ the model that plan's trajectory continues from x_k, so it stays certified by in
 needed. With ``blend_steps`` > 0 the certificate first searches, by bisection, the segment from that backup action
 to the QP's answer for the action nearest the answer whose trajectory is certified, and applies it: where the
 backup alone alternates between braking and the answer, one steady override (docs/safety.md measures it), for one
-rollout per bisection step on the periods where the answer is rejected. From a certified start, whatever the nominal actions, every sample stays in the safe set with ``margin``
-to spare (on the model); ``margin`` also covers the motion between samples (see :class:`BackupCertificate`).
+rollout per bisection step on the periods where the answer is rejected. From a certified start, whatever the
+nominal actions, every sample stays in the safe set with ``margin`` to spare (on the model); ``margin`` also covers
+the motion between samples (see :class:`BackupCertificate`), or ``check_between_samples`` certifies it.
 
 The rollout is the hot path (up to horizon / dt closed-loop steps per control period), so it is compiled: the
 plant's dynamics, the backup law, V, c(a), the anchor and the barriers are printed from sympy into one Python
@@ -39,6 +40,7 @@ from sympy.printing.pycode import PythonCodePrinter
 from safe_envs.backup import BackupController
 from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant, zoh_matrices
+from wrappers.lie_derivatives import lie_derivatives
 
 __all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "CERTIFIED", "BREACHED", "HORIZON_EXCEEDED"]
 
@@ -173,7 +175,9 @@ def saturated_law(x, a, centre, half, fraction):
 @njit(cache=True, nogil=True, error_model='numpy')
 def hermite_minimum(b0, r0, b1, r1):
     """The least value over one control period of the cubic Hermite interpolant of a barrier through its values b0,
-    b1 and rates r0, r1 [per s] at the period's ends (nan if any is nan)."""
+    b1 and rates r0, r1 [per s] at the period's ends (nan if any is not finite)."""
+    if not (math.isfinite(b0) and math.isfinite(b1) and math.isfinite(r0) and math.isfinite(r1)):
+        return math.nan
     d0, d1 = DT * r0, DT * r1
     # H(s) = b0 + d0 s + c2 s^2 + c3 s^3 on s in [0, 1]
     c2 = 3.0 * (b1 - b0) - 2.0 * d0 - d1
@@ -192,8 +196,6 @@ def hermite_minimum(b0, r0, b1, r1):
     for s in roots:
         if 0.0 < s < 1.0:
             lowest = min(lowest, b0 + s * (d0 + s * (c2 + s * c3)))
-    if not (math.isfinite(b0) and math.isfinite(b1) and math.isfinite(r0) and math.isfinite(r1)):
-        return math.nan
     return lowest
 
 
@@ -515,10 +517,16 @@ class BackupCertificate:
         margins = self.margins.tolist()
         anchors = self.backup.anchors(self.barriers, margins)
         candidates = [entry for anchor in anchors for entry in anchor]  # flattened, candidate after candidate
-        # dB/dt = grad B (f + g u) under a held input: the ends' slopes of the interpolant between samples
+        # dB/dt = L_f B + L_g B u under a held input (L_g B = 0 from relative degree 2): the ends' slopes of the
+        # interpolant between samples, from the barriers' Lie-derivative chains
         inputs = sympy.symbols(f"_u0:{self.plant.n_inputs}", real=True)
-        velocity = self.plant.drift + self.plant.input_matrix * sympy.Matrix(inputs)
-        rates = [sum(sympy.diff(b, s) * v for s, v in zip(x, velocity)) for b in self.barriers]
+        rates = []
+        for barrier in self.barriers:
+            chain = lie_derivatives(self.plant, barrier)
+            rate = chain.lie_f[1]
+            if chain.relative_degree == 1:
+                rate += sum(entry * u for entry, u in zip(chain.lie_g_lie_f, inputs))
+            rates.append(rate)
         parts = [
             "import math", "import numpy as np", "from numba import njit", "",
             f"N_ANCHOR = {len(a)}", f"N_CANDIDATES = {len(anchors)}", "",
@@ -601,19 +609,13 @@ class BackupCertificate:
 
     def _blend(self, x, backup_action, proposal) -> tuple[float, np.ndarray]:
         """(s, action) nearest ``proposal`` on the segment from ``backup_action`` found certified by
-        ``blend_steps`` bisection steps; (0, ``backup_action``) when none was. Stores the plan of a certified
-        blend."""
-        low, high, share, action = 0.0, 1.0, 0.0, backup_action
-        for _ in range(self.blend_steps):
-            middle = 0.5 * (low + high)
-            trial = backup_action + middle * (proposal - backup_action)
-            outcome, _, anchor = self._kernel.certify_action(x, trial, *self._settings)
-            if outcome == CERTIFIED:
-                low, share, action = middle, middle, trial
-                self._anchor = anchor
-            else:
-                high = middle
-        return share, action
+        ``blend_steps`` bisection steps (:meth:`_blend_batch` for one state); (0, ``backup_action``) when none was.
+        Stores the plan of a certified blend."""
+        shares, actions, anchors = self._blend_batch(x[None], backup_action[None], proposal[None],
+                                                     self._anchor[None])
+        if shares[0] > 0.0:
+            self._anchor = anchors[0]
+        return float(shares[0]), actions[0]
 
     def decide_batch(self, states, proposals, anchors, has_plan):
         """:meth:`decide` for N environments, with their stored plans passed in and returned.
@@ -648,8 +650,8 @@ class BackupCertificate:
         return u, backup, certified, invalid, anchors, has_plan | accepted, share
 
     def _blend_batch(self, states, backup_actions, proposals, anchors):
-        """:meth:`_blend` for N states at once: (shares, actions, anchors), the anchors updated where a blend was
-        certified."""
+        """The bisection of ``blend_steps`` steps for N states at once: (shares, actions, anchors), the anchors
+        updated where a blend was certified (the last certified try of each state)."""
         low, high = np.zeros(len(states)), np.ones(len(states))
         share, actions, anchors = np.zeros(len(states)), backup_actions.copy(), anchors.copy()
         for _ in range(self.blend_steps):
