@@ -2,7 +2,7 @@
 
     python train.py                                   # CartSpring-v0, all seven methods, seed 0
     python train.py --seed 0 1 2 --timesteps 100000   # more seeds, a larger PPO budget
-    python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 150000 agent steps per PPO run
+    python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 300000 agent steps per PPO run
     python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
     python train.py --methods ppo ppo_lag ppo+ecbf --seed 0 1 2 3 4 --write-docs docs/rl_comparison.md
 
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
-from agents.grid import PPOSettings, plan_jobs, run_grid
+from agents.grid import PPOSettings, code_digest, plan_jobs, run_grid
 from agents.report import command_line, format_markdown, format_table, write_tables
 from agents.statistics import pareto_front
 
@@ -47,7 +47,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--env", nargs="+", choices=sorted(SETUPS), default=["CartSpring-v0"],
                         help="environment id(s); with several, each writes DIR/<id>/ (default CartSpring-v0)")
     parser.add_argument("--timesteps", type=int, default=None,
-                        help="agent steps per PPO run (default: 50000 on CartSpring-v0, 150000 on ElasticTwoLink-v0)")
+                        help="agent steps per PPO run (default: "
+                             + ", ".join(f"{setup.timesteps} on {env_id}" for env_id, setup in SETUPS.items()) + ")")
     parser.add_argument("--seed", type=int, nargs="+", default=[0], help="one or more seeds (default 0)")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(DEFAULT_METHODS),
                         help="methods to run (default all)")
@@ -80,6 +81,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--backup-blend-steps", type=int, default=0, metavar="N",
                         help="the certificates bisect N times toward a refused answer from the backup action "
                              "(ECBFSafetyWrapper(backup_blend_steps=N); default 0: the backup action)")
+    parser.add_argument("--resume", action="store_true",
+                        help="load the jobs already finished in DIR/jobs by an earlier run with the same settings and "
+                             "code, and run only the others (every run keeps each job's result there as it ends)")
     parser.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs to DIR/tensorboard")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar while PPO trains")
     parser.add_argument("--no-plot", action="store_true", help="skip the PNGs")
@@ -118,7 +122,8 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
     )
     jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
                      backup_blend_steps=args.backup_blend_steps)
-    results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers)
+    results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers,
+                       checkpoint=out / "jobs", resume=args.resume)
     per_method = {method: [] for method in args.methods}
     trajectories, curves = {}, {}
     for result in results:
@@ -140,6 +145,9 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
         "versions": _versions(),
+        "code_digest": code_digest(),
+        "jobs": len(jobs),
+        "jobs_loaded": sum(result.loaded for result in results),  # --resume: from DIR/jobs, not run by this call
         "methods": {method: summarise_runs(runs) for method, runs in per_method.items()},
     }
     return report, trajectories, curves
@@ -255,12 +263,12 @@ def table_rows(report: dict) -> list[dict]:
     return rows
 
 
-def write_docs(path: Path, key: str, command: str, wall_s: float, table: str) -> None:
+def write_docs(path: Path, key: str, command: str, wall_s: float, table: str, notes=()) -> None:
     """Put ``table`` under ``command`` and its wall time ``wall_s`` [s] into the block ``train.py KEY`` of ``path``
     (KEY: the run's folder; markers ``<!-- train.py KEY:begin -->`` and ``<!-- train.py KEY:end -->``, added at the
-    end of the page if absent)."""
+    end of the page if absent), with ``notes`` after it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_tables(path, f"train.py {key}", command, wall_s, [("", table)])
+    write_tables(path, f"train.py {key}", command, wall_s, [("", table)], notes)
 
 
 def main(argv=None) -> dict:
@@ -279,8 +287,12 @@ def main(argv=None) -> dict:
         (out / "report.json").write_text(json.dumps(report, indent=2))
         if args.write_docs is not None:
             command = command_line("python train.py", sys.argv[1:] if argv is None else argv)
+            notes = [] if not report["jobs_loaded"] else [
+                f"{report['jobs_loaded']} of the {report['jobs']} jobs were loaded from {out.as_posix()}/jobs "
+                "(--resume): an earlier run of the same code finished them. The time above is this run's; the wall "
+                "column is each method's own jobs'."]
             write_docs(args.write_docs, out.as_posix(), command, report["elapsed_s"],
-                       format_markdown(rows, table_columns(report)))
+                       format_markdown(rows, table_columns(report)), notes)
         if not args.no_plot:
             plot(report, trajectories, curves, out)
         print(f"wrote {out / 'report.json'}")

@@ -235,6 +235,7 @@ def summarise_runs(runs: list[dict]) -> dict:
         "takeover_rate_train": float(np.mean([r.get("takeover_rate_train", 0.0) for r in runs])),
         "wall_s": float(sum(r["wall_s"] for r in runs)),
         "wall_s_per_seed": [float(r["wall_s"]) for r in runs],  # a cluster with a core per job takes the longest
+        **({"cpu_s_per_seed": [float(r["cpu_s"]) for r in runs]} if all("cpu_s" in r for r in runs) else {}),
         **({"reached": int(sum(r["reached"] for r in runs)),  # seeds whose evaluation ended at the goal
             "tracking_error_final": [float(r["tracking_error_final"]) for r in runs]}
            if all("reached" in r for r in runs) else {}),
@@ -275,7 +276,7 @@ SETUPS = {
                                             max_offset=1.0, angle_indices=(2, 3), velocity_indices=(6, 7)),
         # Initial exploration std exp(-1) = 0.37 rad of target offset; PPO's other settings are SB3's defaults.
         ppo_kwargs={"policy_kwargs": {"log_std_init": -1.0}},
-        timesteps=150_000,  # 6 million control steps: where unfiltered PPO reaches theta_d (docs/rl_comparison.md)
+        timesteps=300_000,  # 12 million control steps: where unfiltered PPO settles at theta_d (docs/rl_comparison.md)
         reach_tolerance=0.1,
     ),
 }

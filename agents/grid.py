@@ -13,18 +13,26 @@ One job is one unit of work that shares nothing with the others:
 :func:`run_grid` runs the jobs one after another here (``backend="local"``, the default), or as Ray tasks
 (``backend="ray"``, the ``ray`` extra): on a local Ray of ``workers`` processes, or on the cluster at ``address``.
 Either way the results come back as :class:`JobResult` objects in the order of the jobs, so the report is the same.
+With a ``checkpoint`` folder each finished job is kept there as it ends, and a later call loads the jobs it already
+holds instead of running them again (``train.py --resume``): a grid of several hours survives an interruption.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import pickle
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from agents.comparison import CONTROLLERS, SETUPS, EnvSetup, evaluate, run_controller
 from agents.rollout import Trajectory, rollout
 
-__all__ = ["Job", "JobResult", "PPOSettings", "plan_jobs", "run_grid", "run_job"]
+__all__ = ["Job", "JobResult", "PPOSettings", "code_digest", "plan_jobs", "run_grid", "run_job"]
+
+# The packages whose source decides a job's result: a kept result is reused only if none of them changed.
+_RESULT_PACKAGES = ("agents", "safe_envs", "wrappers")
 
 
 @dataclass(frozen=True)
@@ -84,6 +92,7 @@ class JobResult:
     metrics: dict  # method -> metrics of agents.comparison.evaluate, plus wall_s and the training figures
     trajectories: dict  # method -> Trajectory
     curve: object = None  # agents.ppo.TrainingCurve
+    loaded: bool = False  # True if run_grid loaded it from its checkpoint folder rather than running it
 
 
 def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None,
@@ -112,7 +121,7 @@ def run_job(job: Job) -> JobResult:
     from agents.ppo import train_ppo  # the rl extra: imported only when PPO runs
 
     filtered = job.kind == "ppo+ecbf"
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     settings = job.ppo
     if settings.torch_threads is not None:
         import torch
@@ -131,16 +140,18 @@ def run_job(job: Job) -> JobResult:
         learn_from=settings.learn_from if filtered else "nominal", ppo_kwargs=setup.ppo_kwargs,
         **setup.rl_options(), **extra,
     )
-    train_wall = time.perf_counter() - start
+    train_wall, train_cpu = time.perf_counter() - start, time.process_time() - cpu_start
     metrics, trajectories = {}, {}
     for method in job.serves:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         env = setup.make(setup.learning_filter if method in ("ppo+ecbf", "ppo@ecbf") else None)
         policy = setup.held_policy(lambda obs: model.predict(obs, deterministic=True)[0], env)
         trajectory: Trajectory = rollout(env, policy)
         metrics[method] = {
             **evaluate(trajectory, env.unwrapped.plant, setup.reach_tolerance),
             "wall_s": train_wall + time.perf_counter() - start,
+            # the job's processor time: unlike the wall time, not inflated by other work on shared cores
+            "cpu_s": train_cpu + time.process_time() - cpu_start,
             # ppo@ecbf reuses the unfiltered training run: its training violations are ppo's, reported there.
             "violations_train": 0 if method == "ppo@ecbf" else curve.violations,
             "intervention_rate_train": curve.intervention_rate,
@@ -153,7 +164,44 @@ def run_job(job: Job) -> JobResult:
     return JobResult(job, metrics, trajectories, curve)
 
 
-def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None, workers: int | None = None):
+def code_digest() -> str:
+    """A digest of the source of the packages that compute a job's result (agents, safe_envs, wrappers)."""
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    for package in _RESULT_PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+def _checkpoint_path(folder: Path, job: Job, code: str) -> Path:
+    # repr of the frozen dataclasses names every setting; the code digest ties the result to the source that made it
+    key = hashlib.sha256(f"{job!r}\0{code}".encode()).hexdigest()[:20]
+    return folder / f"{job.kind.replace('+', '_').replace('@', '_at_')}-seed{job.seed}-{key}.pkl"
+
+
+def _load(path: Path, job: Job) -> JobResult | None:
+    try:
+        with path.open("rb") as file:
+            result = pickle.load(file)
+    except FileNotFoundError:
+        return None
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
+        raise RuntimeError(f"checkpoint {path} cannot be read ({error}); delete it to run its job again") from error
+    if not isinstance(result, JobResult) or result.job != job:
+        raise RuntimeError(f"checkpoint {path} holds another job's result; delete it to run its job again")
+    return dataclasses.replace(result, loaded=True)
+
+
+def _keep(path: Path, result: JobResult) -> None:
+    temporary = path.with_suffix(".tmp")
+    with temporary.open("wb") as file:
+        pickle.dump(result, file)
+    temporary.replace(path)  # atomic: an interruption leaves no half-written result
+
+
+def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None, workers: int | None = None,
+             checkpoint: str | Path | None = None, resume: bool = True):
     """Run ``jobs`` and return their :class:`JobResult` in order.
 
     Parameters
@@ -165,11 +213,36 @@ def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None
         ``"auto"``). Without one a local Ray is started with ``workers`` CPUs (default: all of this machine's).
     workers : int, optional
         Ray only, local: the number of worker processes (one CPU each; a PPO job uses one core).
+    checkpoint : path-like, optional
+        A folder that keeps each job's result as soon as the job ends (one pickle per job). Jobs whose result it
+        already holds are loaded, not run (their ``JobResult.loaded`` is True). A result is reused only for the same
+        job (every setting, the seed included) computed by the same source of agents/, safe_envs/ and wrappers/
+        (:func:`code_digest`); after any other change the job runs again.
+    resume : bool
+        With ``checkpoint``: load the results it already holds (default). False runs every job and overwrites them.
     """
-    if backend == "local":
-        return [run_job(job) for job in jobs]
-    if backend != "ray":
+    if backend not in ("local", "ray"):
         raise ValueError(f"backend must be 'local' or 'ray'; got {backend!r}")
+    results: list[JobResult | None] = [None] * len(jobs)
+    paths: list[Path | None] = [None] * len(jobs)
+    if checkpoint is not None:
+        folder = Path(checkpoint)
+        folder.mkdir(parents=True, exist_ok=True)
+        code = code_digest()
+        paths = [_checkpoint_path(folder, job, code) for job in jobs]
+        if resume:
+            results = [_load(path, job) for path, job in zip(paths, jobs)]
+    pending = [index for index, result in enumerate(results) if result is None]
+
+    def finish(index: int, result: JobResult) -> None:
+        results[index] = result
+        if paths[index] is not None:
+            _keep(paths[index], result)
+
+    if backend == "local" or not pending:
+        for index in pending:
+            finish(index, run_job(jobs[index]))
+        return results
     try:
         import ray
     except ImportError as error:
@@ -182,7 +255,12 @@ def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
         remote_job = ray.remote(num_cpus=1)(run_job)
-        return ray.get([remote_job.remote(job) for job in jobs])
+        running = {remote_job.remote(jobs[index]): index for index in pending}
+        while running:  # each result is kept as its job ends: an interruption loses only the jobs still running
+            done, _ = ray.wait(list(running), num_returns=1)
+            for ref in done:
+                finish(running.pop(ref), ray.get(ref))
+        return results
     finally:
         if started_here:
             ray.shutdown()

@@ -312,3 +312,72 @@ def test_train_ppo_normalises_rewards_unless_told_not_to():
                              env_kwargs={"horizon": 1.0}, normalize_reward=normalize,
                              ppo_kwargs={"n_steps": 64, "batch_size": 64, "n_epochs": 1})
         assert (model.get_vec_normalize_env() is not None) == normalize
+
+
+def test_grid_keeps_each_job_and_resumes_only_the_same_job_and_code(tmp_path, monkeypatch):
+    """run_grid(checkpoint=...) keeps each result; a second call loads it instead of running the job, unless the
+    job's settings or the source digest changed, or resume=False."""
+    import agents.grid as grid
+
+    jobs = grid.plan_jobs("CartSpring-v0", ["clf_qp", "clf_qp+ecbf"], [0], horizon=1.0)
+    calls = []
+    real_run_job = grid.run_job
+    monkeypatch.setattr(grid, "run_job", lambda job: calls.append(job) or real_run_job(job))
+    first = grid.run_grid(jobs, checkpoint=tmp_path / "jobs")
+    assert calls == jobs and len(list((tmp_path / "jobs").glob("*.pkl"))) == 2 and not any(r.loaded for r in first)
+    calls.clear()
+    again = grid.run_grid(jobs, checkpoint=tmp_path / "jobs")
+    assert calls == [] and all(r.loaded for r in again) and [r.job for r in again] == jobs
+    for before, after in zip(first, again):
+        assert after.metrics == before.metrics
+        np.testing.assert_array_equal(after.trajectories[after.job.kind].states,
+                                      before.trajectories[before.job.kind].states)
+    longer = grid.plan_jobs("CartSpring-v0", ["clf_qp"], [0], horizon=1.5)  # another setting: run again
+    assert not grid.run_grid(longer, checkpoint=tmp_path / "jobs")[0].loaded and calls == longer
+    calls.clear()
+    assert not any(r.loaded for r in grid.run_grid(jobs, checkpoint=tmp_path / "jobs", resume=False))
+    assert calls == jobs
+    calls.clear()
+    monkeypatch.setattr(grid, "code_digest", lambda: "other source")  # the code changed: run again
+    assert not any(r.loaded for r in grid.run_grid(jobs, checkpoint=tmp_path / "jobs")) and calls == jobs
+    broken = grid._checkpoint_path(tmp_path / "jobs", jobs[0], grid.code_digest())
+    assert broken.exists()
+    broken.write_bytes(b"not a pickle")
+    with pytest.raises(RuntimeError, match=f"checkpoint {broken} cannot be read"):
+        grid.run_grid(jobs, checkpoint=tmp_path / "jobs")
+
+
+def test_code_digest_follows_the_source(tmp_path, monkeypatch):
+    """The digest changes with any byte of the packages' source and with nothing else."""
+    import agents.grid as grid
+
+    for package in grid._RESULT_PACKAGES:
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "module.py").write_text("x = 1\n")
+    (tmp_path / "agents" / "grid.py").write_text("")
+    monkeypatch.setattr(grid, "__file__", str(tmp_path / "agents" / "grid.py"))
+    digest = grid.code_digest()
+    (tmp_path / "README.md").write_text("docs do not count\n")
+    assert grid.code_digest() == digest
+    (tmp_path / "wrappers" / "module.py").write_text("x = 2\n")
+    assert grid.code_digest() != digest
+
+
+def test_train_resumes_from_the_jobs_an_earlier_run_kept(report, tmp_path):
+    """train.py --resume on the fixture's kept jobs loads them all and reports the same methods; the page says so."""
+    import shutil
+
+    data, out = report
+    shutil.copytree(out / "jobs", tmp_path / "jobs")
+    (tmp_path / "page.md").write_text("# Results\n")
+    subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--seed", "0", "1", "--horizon", "6",
+         "--no-progress", "--no-plot", "--resume", "--out", str(tmp_path), "--write-docs", str(tmp_path / "page.md")],
+        capture_output=True, text=True, timeout=300, check=True,
+    )
+    resumed = json.loads((tmp_path / "report.json").read_text())
+    assert data["jobs_loaded"] == 0 and resumed["jobs_loaded"] == resumed["jobs"] == data["jobs"]
+    for method, metrics in data["methods"].items():
+        assert resumed["methods"][method]["returns"] == metrics["returns"]
+        assert resumed["methods"][method]["violations_train"] == metrics["violations_train"]
+    assert f"{data['jobs']} of the {data['jobs']} jobs were loaded from" in (tmp_path / "page.md").read_text()
