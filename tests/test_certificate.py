@@ -57,6 +57,38 @@ def test_compiled_step_is_the_environments_integrator(env_id):
         np.testing.assert_allclose(certificate._kernel.step(x, u), expected, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+def test_plan_barriers_follow_the_plan_through_the_environment(env_id):
+    """plan_barriers against the plan stepped by hand: the action for one period, then the backup's sympy laws
+    (its braking law while V > c, its law inside), softly saturated, through the environment's own transition."""
+    safe, certificate = certificate_of(env_id)
+    safe.reset(seed=0)
+    base, backup = safe.unwrapped, certificate.backup
+    x_sym, a_sym = base.plant.state_symbols, backup.anchor_symbols
+    law, brake, lyapunov = (sympy.lambdify((x_sym, a_sym), e, "numpy")
+                            for e in (backup.law(), backup.braking_law(), backup.lyapunov()))
+    level = float(backup.level(certificate.barriers, certificate.margins.tolist()).subs(
+        dict(zip(a_sym, certificate.anchor))))
+    u = np.asarray(safe.action_space.high) * 0.7
+    periods = 300
+    got = certificate.plan_barriers(base.state, u, periods=periods)
+    assert got.shape == (periods + 1, len(certificate.barriers))
+    x, expected = base.transition(base.state, u), []
+    for _ in range(periods + 1):
+        expected.append(base.plant.evaluate_barrier(x))
+        z = (law if lyapunov(x, certificate.anchor) <= level else brake)(x, certificate.anchor)
+        x = base.transition(x, soft_saturation(np.ravel(z), certificate.u_min, certificate.u_max,
+                                               backup.linear_fraction))
+    np.testing.assert_allclose(got[:, 0], expected, rtol=1e-9, atol=1e-9)
+    assert np.array_equal(certificate.plan_barriers(base.state, u, certificate.anchor, periods), got)
+    with pytest.raises(ValueError, match="periods must be a non-negative integer"):
+        certificate.plan_barriers(base.state, u, periods=-1)
+    certificate.reset(np.full(base.state.shape, np.nan))  # no plan: the anchor must be given
+    assert certificate.anchor is None
+    with pytest.raises(ValueError, match="anchor is needed when no plan is stored"):
+        certificate.plan_barriers(base.state, u)
+
+
 # -- the backups' sets -----------------------------------------------------------------------------------------
 
 

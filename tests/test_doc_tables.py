@@ -9,8 +9,10 @@ import shutil
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
+import safe_envs  # noqa: F401  (registers the environments)
 from agents.report import BLOCK, parse_tables, read_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -96,6 +98,20 @@ def test_vector_filter_cost_and_certified_share_tables(tmp_path):
     rows = json.loads((out / "certified_share.json").read_text())
     assert [row["certified outside"] for row in parse_tables(blocks["certified-share"])[0]] == [
         str(row["certified_outside"]) for row in rows]
+
+
+def test_backup_cbf_rows_table_is_its_json(tmp_path):
+    page, out = run_quick("backup-cbf-rows", tmp_path)
+    blocks = written_blocks(write_docs.BY_NAME["backup-cbf-rows"], page)
+    data = json.loads((out / "backup_cbf_rows.json").read_text())
+    summary = parse_tables(blocks["backup-cbf-rows"])[0]
+    assert [row["filter"] for row in summary] == ["certified", "+ backup-CBF rows, gamma 0.1"]
+    assert [row["takeover rate"] for row in summary] == [f"{row['takeover_rate']:.3f}" for row in data["summary"]]
+    assert [row["steps below the limit"] for row in summary] == ["0", "0"]  # the certificate still decides
+    env = gym.make("CartSpring-v0", horizon=4.0)  # the negative control: the same push unfiltered breaches
+    env.reset(seed=0)
+    costs = [env.step(env.action_space.high)[4]["cost"] for _ in range(env.unwrapped.n_steps)]
+    assert sum(costs) > 0
 
 
 def table_lines_outside_blocks(text: str) -> list[str]:

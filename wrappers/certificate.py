@@ -318,6 +318,23 @@ def certify_actions(states, actions, margins, max_steps, centre, half, fraction,
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
+def plan_barriers(x, u, a, centre, half, fraction, out):
+    """The barriers at every sample of the plan that applies u at x, then the backup for anchor a (its braking law
+    outside S(a), its law inside) every period: out, shape (periods + 1, number of barriers), row 0 after u."""
+    n = x.shape[0]
+    y, nxt, work, v = np.empty(n), np.empty(n), np.empty((5, n)), np.empty(centre.shape[0])
+    step_into(x, u, y, work)
+    c = level(a)
+    barriers_into(y, out[0])
+    for j in range(out.shape[0] - 1):
+        backup_law_into(y, a, c, v)
+        saturate_into(v, centre, half, fraction)
+        step_into(y, v, nxt, work)
+        barriers_into(nxt, out[j + 1])
+        y, nxt = nxt, y
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
 def backup_actions(states, anchors, centre, half, fraction):
     """The saturated backup action for each row of states and anchors."""
     out = np.empty((states.shape[0], centre.shape[0]))
@@ -567,6 +584,27 @@ class BackupCertificate:
     def has_plan(self) -> bool:
         """Whether a certified plan stands behind the current state."""
         return self._anchor is not None
+
+    @property
+    def anchor(self) -> np.ndarray | None:
+        """The anchor a of the plan certified last (the pose its backup holds), or None without a plan."""
+        return None if self._anchor is None else self._anchor.copy()
+
+    def plan_barriers(self, state, action, anchor=None, periods: int | None = None) -> np.ndarray:
+        """Every barrier at each control instant of the plan that applies ``action`` at ``state`` for one period
+        and then the backup for ``anchor`` (default: the stored plan's), for ``periods`` periods after the first
+        (default: the horizon's), without stopping at the backup set. Shape (periods + 1, number of barriers); row
+        0 is the state after ``action``. For plots of a plan, and for its sensitivity to the action."""
+        anchor = self._anchor if anchor is None else np.asarray(anchor, dtype=float)
+        if anchor is None:
+            raise ValueError("anchor is needed when no plan is stored (reset at an uncertified state, or no reset)")
+        periods = self.max_steps if periods is None else int(periods)
+        if periods < 0:
+            raise ValueError(f"periods must be a non-negative integer; got {periods}")
+        out = np.empty((periods + 1, len(self.barriers)))
+        self._kernel.plan_barriers(np.asarray(state, dtype=float), np.asarray(action, dtype=float), anchor,
+                                   self._centre, self._half, self._fraction, out)
+        return out
 
     def certified(self, state) -> bool:
         """Whether ``state`` has a certified backup trajectory of its own (changes nothing)."""
