@@ -174,9 +174,14 @@ def code_digest() -> str:
     return digest.hexdigest()
 
 
+def _what_decides(job: Job) -> Job:
+    """The job without the settings that do not change its result (the progress bar, where TensorBoard writes)."""
+    return dataclasses.replace(job, ppo=dataclasses.replace(job.ppo, progress_bar=False, tensorboard_log=None))
+
+
 def _checkpoint_path(folder: Path, job: Job, code: str) -> Path:
     # repr of the frozen dataclasses names every setting; the code digest ties the result to the source that made it
-    key = hashlib.sha256(f"{job!r}\0{code}".encode()).hexdigest()[:20]
+    key = hashlib.sha256(f"{_what_decides(job)!r}\0{code}".encode()).hexdigest()[:20]
     return folder / f"{job.kind.replace('+', '_').replace('@', '_at_')}-seed{job.seed}-{key}.pkl"
 
 
@@ -188,9 +193,9 @@ def _load(path: Path, job: Job) -> JobResult | None:
         return None
     except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as error:
         raise RuntimeError(f"checkpoint {path} cannot be read ({error}); delete it to run its job again") from error
-    if not isinstance(result, JobResult) or result.job != job:
+    if not isinstance(result, JobResult) or _what_decides(result.job) != _what_decides(job):
         raise RuntimeError(f"checkpoint {path} holds another job's result; delete it to run its job again")
-    return dataclasses.replace(result, loaded=True)
+    return dataclasses.replace(result, job=job, loaded=True)
 
 
 def _keep(path: Path, result: JobResult) -> None:
@@ -216,8 +221,9 @@ def run_grid(jobs: list[Job], backend: str = "local", address: str | None = None
     checkpoint : path-like, optional
         A folder that keeps each job's result as soon as the job ends (one pickle per job). Jobs whose result it
         already holds are loaded, not run (their ``JobResult.loaded`` is True). A result is reused only for the same
-        job (every setting, the seed included) computed by the same source of agents/, safe_envs/ and wrappers/
-        (:func:`code_digest`); after any other change the job runs again.
+        job (every setting that can change its result, the seed included: not the progress bar or the TensorBoard
+        folder) computed by the same source of agents/, safe_envs/ and wrappers/ (:func:`code_digest`); after any
+        other change the job runs again.
     resume : bool
         With ``checkpoint``: load the results it already holds (default). False runs every job and overwrites them.
     """

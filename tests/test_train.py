@@ -332,6 +332,10 @@ def test_grid_keeps_each_job_and_resumes_only_the_same_job_and_code(tmp_path, mo
         assert after.metrics == before.metrics
         np.testing.assert_array_equal(after.trajectories[after.job.kind].states,
                                       before.trajectories[before.job.kind].states)
+    shown = grid.plan_jobs("CartSpring-v0", ["clf_qp", "clf_qp+ecbf"], [0], horizon=1.0,
+                           ppo=grid.PPOSettings(progress_bar=True, tensorboard_log=str(tmp_path / "tb")))
+    loaded = grid.run_grid(shown, checkpoint=tmp_path / "jobs")  # the same result: loaded, under the job asked for
+    assert all(r.loaded for r in loaded) and [r.job for r in loaded] == shown and calls == []
     longer = grid.plan_jobs("CartSpring-v0", ["clf_qp"], [0], horizon=1.5)  # another setting: run again
     assert not grid.run_grid(longer, checkpoint=tmp_path / "jobs")[0].loaded and calls == longer
     calls.clear()
