@@ -276,7 +276,7 @@ SETUPS = {
                                             max_offset=1.0, angle_indices=(2, 3), velocity_indices=(6, 7)),
         # Initial exploration std exp(-1) = 0.37 rad of target offset; PPO's other settings are SB3's defaults.
         ppo_kwargs={"policy_kwargs": {"log_std_init": -1.0}},
-        timesteps=300_000,  # 12 million control steps: where unfiltered PPO settles at theta_d (docs/rl_comparison.md)
+        timesteps=300_000,  # 12 million control steps; at 150,000 PPO hovers near theta_d (docs/rl_comparison.md)
         reach_tolerance=0.1,
     ),
 }
