@@ -5,6 +5,7 @@
     python scripts/safety_battery.py --write-docs docs/safety.md   # the table of docs/safety.md
     python scripts/safety_battery.py --blend-steps 4              # also the certificate that blends (see below)
     python scripts/safety_battery.py --between-samples            # also the certificate that checks between samples
+    python scripts/safety_battery.py --cart-backup-horizon 48     # also the cart's certificate with a longer horizon
 
 For each environment: the default wrapper ``ECBFSafetyWrapper(env)`` (poles chosen at the start, the environment's
 backup behind the QP) and the same wrapper with ``backup=None`` (the paper's bare ECBF, the negative control),
@@ -14,7 +15,9 @@ plant's resonances; energy pumping) and the worst piecewise-constant sequence a 
 certified filter (:func:`agents.adversaries.worst_sequence`). With ``--blend-steps N`` another filter runs on the
 same episodes: the certificate that, when the QP's answer is refused, bisects N times toward it from the backup
 action (``ECBFSafetyWrapper(backup_blend_steps=N)``); with ``--between-samples``, each certified filter also runs
-with the certificate's check between samples (``certificate_between_samples=True``). Violations are counted at
+with the certificate's check between samples (``certificate_between_samples=True``); with
+``--cart-backup-horizon H``, CartSpring-v0's episodes also run the certificate whose backup may take H seconds to
+reach its set (``ECBFSafetyWrapper(backup_horizon=H)``). Violations are counted at
 every control instant and between instants: exactly on CartSpring-v0 (zero-order hold through the matrix
 exponential at tenths of the period), by RK4 at tenths of the period on ElasticTwoLink-v0. Prints a table
 (violations, between instants, takeovers by the backup, lowest barrier, infeasible ECBF steps, how far and how
@@ -49,15 +52,17 @@ COLUMNS = [
 
 
 def make_filtered(env_id: str, certified: bool, horizon: float, poles=None, blend_steps: int = 0,
-                  between: bool = False):
+                  between: bool = False, backup_horizon: float | None = None):
     """The default wrapper (or the bare ECBF; or with ``blend_steps`` the certificate that blends, with ``between``
-    the one that checks between samples) on a fresh environment; the poles it chose, for the twins."""
+    the one that checks between samples, with ``backup_horizon`` [s] the one whose backup may take that long) on a
+    fresh environment; the poles it chose, for the twins."""
     env = gym.make(env_id, horizon=horizon)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         safe = ECBFSafetyWrapper(env, poles=poles, backup="auto" if certified else None,
                                  backup_blend_steps=blend_steps if certified else 0,
-                                 certificate_between_samples=between and certified)
+                                 certificate_between_samples=between and certified,
+                                 **({"backup_horizon": backup_horizon} if backup_horizon and certified else {}))
     return safe
 
 
@@ -130,19 +135,23 @@ def run_episode(safe, policy, start) -> dict:
             "change": float(np.mean(np.abs(np.diff(actions, axis=0)) / span)) if len(actions) > 1 else 0.0}
 
 
-def filters(blend_steps: int, between: bool = False) -> list[tuple[str, bool, int, bool]]:
-    """(name, certified, bisection steps, check between samples) of the filters each episode runs through."""
+def filters(blend_steps: int, between: bool = False,
+            backup_horizon: float | None = None) -> list[tuple[str, bool, int, bool, float | None]]:
+    """(name, certified, bisection steps, check between samples, backup horizon [s] or None for the default) of the
+    filters each episode runs through."""
     certified = [("certified", 0)] + ([(f"certified, blend {blend_steps}", blend_steps)] if blend_steps else [])
     out = []
     for name, steps in certified:
-        out.append((name, True, steps, False))
+        out.append((name, True, steps, False, None))
         if between:
-            out.append((f"{name}, between samples", True, steps, True))
-    return out + [("bare ECBF", False, 0, False)]
+            out.append((f"{name}, between samples", True, steps, True, None))
+    if backup_horizon:
+        out.append((f"certified, backup horizon {backup_horizon:g} s", True, 0, False, backup_horizon))
+    return out + [("bare ECBF", False, 0, False, None)]
 
 
 def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0, blend_steps: int = 0,
-        between: bool = False) -> list[dict]:
+        between: bool = False, cart_backup_horizon: float | None = None) -> list[dict]:
     rows = []
     rng = np.random.default_rng(seed)
     for env_id in env_ids:
@@ -160,8 +169,9 @@ def run(env_ids, random_starts: int, horizons: dict, search: int, seed: int = 0,
             policies[f"worst of {search} searched"] = worst
         for policy_name, policy in policies.items():
             for start_name, start in starts:
-                for filter_name, backup, steps, check in filters(blend_steps, between):
-                    safe = make_filtered(env_id, backup, horizon, poles, steps, check)
+                for filter_name, backup, steps, check, backup_horizon in filters(
+                        blend_steps, between, cart_backup_horizon if env_id == "CartSpring-v0" else None):
+                    safe = make_filtered(env_id, backup, horizon, poles, steps, check, backup_horizon)
                     began = time.perf_counter()
                     with warnings.catch_warnings():
                         warnings.simplefilter("ignore")
@@ -228,13 +238,18 @@ def main(argv=None) -> list[dict]:
                         help="also run the certificate that bisects this many times toward a refused answer")
     parser.add_argument("--between-samples", action="store_true",
                         help="also run each certified filter with its check between samples")
+    parser.add_argument("--cart-backup-horizon", type=float, default=None, metavar="H",
+                        help="also run CartSpring-v0's certificate with a backup horizon of H seconds")
     parser.add_argument("--out", type=Path, default=Path("results/battery"))
     parser.add_argument("--write-docs", type=Path, default=None, help="write the tables into this markdown page")
     args = parser.parse_args(argv)
     began = time.perf_counter()
     horizons = {"CartSpring-v0": args.cart_horizon, "ElasticTwoLink-v0": args.arm_horizon}
+    if args.cart_backup_horizon is not None and not (np.isfinite(args.cart_backup_horizon)
+                                                     and args.cart_backup_horizon > 0):
+        parser.error(f"--cart-backup-horizon must be a positive number of seconds; got {args.cart_backup_horizon}")
     rows = run(args.env, args.random_starts, horizons, args.search, args.seed, args.blend_steps,
-               args.between_samples)
+               args.between_samples, args.cart_backup_horizon)
     wall_s = time.perf_counter() - began
     print()
     print(format_table(summary(rows), SUMMARY_COLUMNS))

@@ -94,9 +94,10 @@ WRITERS = (
       for parameter in ("stiffness", "motor_inertia", "link_masses")),  # one process each: they run side by side
     Writer("battery", "docs/safety.md", ("battery",),
            ("scripts/safety_battery.py", "--random-starts", "2", "--search", "6", "--blend-steps", "4",
-            "--between-samples", "--write-docs", PAGE),
+            "--between-samples", "--cart-backup-horizon", "48", "--write-docs", PAGE),
            ("scripts/safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "1",
-            "--search", "1", "--blend-steps", "2", "--between-samples", "--out", OUT, "--write-docs", PAGE)),
+            "--search", "1", "--blend-steps", "2", "--between-samples", "--cart-backup-horizon", "48", "--out", OUT,
+            "--write-docs", PAGE)),
     Writer("backup-cbf-rows", "docs/safety.md", ("backup-cbf-rows",),
            ("scripts/backup_cbf_rows.py", "--write-docs", PAGE),
            ("scripts/backup_cbf_rows.py", "--env", "CartSpring-v0", "--policies", "constant max", "--cart-horizon",
