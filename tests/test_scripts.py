@@ -1,4 +1,4 @@
-"""The Fig. 3 and Fig. 4 scripts end to end: table, JSON and PNG."""
+"""The scripts end to end (Fig. 3, Fig. 4, the battery, the certified share): tables, JSON and PNGs; bad options."""
 
 import json
 import subprocess
@@ -83,3 +83,22 @@ def test_certified_share_script(tmp_path):
     for row in rows:
         assert row["certified_outside"] == 0 and row["outside"] > 0  # never certified outside the safe set
         assert row["certified_share"] > 0.5
+
+
+def test_battery_and_backup_cbf_rows_reject_bad_options(capsys):
+    """Bad values of the certificate variants' options stop the scripts with a message naming the option."""
+    import importlib
+
+    import pytest
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        battery, rows = importlib.import_module("safety_battery"), importlib.import_module("backup_cbf_rows")
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    for module, argv, message in ((battery, ["--cart-backup-horizon", "0"], "--cart-backup-horizon must be"),
+                                  (battery, ["--cart-backup-horizon", "nan"], "--cart-backup-horizon must be"),
+                                  (rows, ["--gammas", "0.1", "1.5"], "--gammas must lie in (0, 1]")):
+        with pytest.raises(SystemExit):
+            module.main(argv)
+        assert message in capsys.readouterr().err
