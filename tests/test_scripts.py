@@ -64,8 +64,8 @@ def test_safety_battery_writes_its_table_and_the_bare_ecbf_breaches(tmp_path):
     page = tmp_path / "safety.md"
     page.write_text("# page\n<!-- battery:begin -->\nold\n<!-- battery:end -->\ntail\n")
     run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "20",
-               "--search", "1", "--seed", "0", "--blend-steps", "2", "--cart-backup-horizon", "48", "--out", str(tmp_path),
-               "--write-docs", str(page))
+               "--search", "1", "--seed", "0", "--blend-steps", "2", "--cart-backup-horizon", "48",
+               "--out", str(tmp_path), "--write-docs", str(page))
     report = json.loads((tmp_path / "battery.json").read_text())
     certified = [r for r in report["rows"] if r["filter"] != "bare ECBF"]
     assert {r["filter"] for r in certified} == {"certified", "certified, blend 2", "certified, backup horizon 48 s"}
