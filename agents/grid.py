@@ -71,16 +71,12 @@ class Job:
         setup = SETUPS[self.env_id]
         if self.horizon is not None:
             setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
-        if self.bare_ecbf:
+        changes = {**({"backup": None} if self.bare_ecbf else {}),
+                   **({"backup_blend_steps": self.backup_blend_steps} if self.backup_blend_steps else {})}
+        if changes:  # the same certificate settings for the controllers' filter and the learning one
             setup = dataclasses.replace(
-                setup, controller_filter=dataclasses.replace(setup.controller_filter, backup=None),
-                learning_filter=dataclasses.replace(setup.learning_filter, backup=None))
-        if self.backup_blend_steps:
-            setup = dataclasses.replace(
-                setup,
-                controller_filter=dataclasses.replace(setup.controller_filter,
-                                                      backup_blend_steps=self.backup_blend_steps),
-                learning_filter=dataclasses.replace(setup.learning_filter, backup_blend_steps=self.backup_blend_steps))
+                setup, controller_filter=dataclasses.replace(setup.controller_filter, **changes),
+                learning_filter=dataclasses.replace(setup.learning_filter, **changes))
         return setup
 
 

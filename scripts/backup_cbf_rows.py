@@ -18,7 +18,8 @@ share of it the plan may lose per period (alpha = gamma / dt). The rows go into 
 soft rows (``wrappers.qp.SafetyQP``: they never make it infeasible), and the certificate still decides, so safety
 is unchanged: what the rows could change is how often the backup takes over and how far the applied action is from
 the policy's. The episodes are the battery's (``scripts/safety_battery.py``) from the default start, with the
-default wrapper.
+default wrapper, run and counted by the battery's own ``run_episode`` and ``summary`` (violations at and between
+control instants, the backup's share, the override).
 """
 
 from __future__ import annotations
@@ -36,12 +37,15 @@ import numpy as np
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.adversaries import battery
 from agents.report import command_line, format_markdown, format_table, write_block, written_by
+from safety_battery import run_episode
+from safety_battery import summary as battery_summary
 from wrappers import ECBFSafetyWrapper
 from wrappers.qp import SafetyQP
 
 COLUMNS = [
     ("env", "environment", "s"), ("policy", "policy", "s"), ("filter", "filter", "s"),
-    ("violations", "steps below the limit", "d"), ("takeover_rate", "takeover rate", ".3f"),
+    ("violations", "steps below the limit", "d"), ("between", "between instants", "d"),
+    ("takeover_rate", "takeover rate", ".3f"),
     ("rows_active", "rows active", ".3f"), ("sensitivity", "median |J|", ".3g"), ("override", "mean override", ".3f"),
     ("lowest", "lowest barrier", ".4g"),
     ("wall_s", "wall [s]", ".1f"),
@@ -59,7 +63,6 @@ class BackupRowFilter(ECBFSafetyWrapper):
             raise ValueError(f"gamma must lie in (0, 1]; got {gamma}")
         certificate = self.backup_certificate
         self.gamma = gamma
-        self._margins = certificate.margins
         m, n_rows = self.action_space.shape[0], len(certificate.margins)
         self._qp_rows = SafetyQP(m, n_hard=len(self.certificates), n_soft=n_rows, u_min=certificate.u_min,
                                  u_max=certificate.u_max)
@@ -73,7 +76,7 @@ class BackupRowFilter(ECBFSafetyWrapper):
         return super().reset(**kwargs)
 
     def _lowest(self, state, action, anchor, index=None):
-        plan = self.backup_certificate.plan_barriers(state, action, anchor) - self._margins
+        plan = self.backup_certificate.plan_barriers(state, action, anchor) - self.backup_certificate.margins
         if index is None:
             index = np.argmin(plan, axis=0)
         return plan[index, np.arange(plan.shape[1])], index
@@ -118,28 +121,6 @@ def make(env_id: str, gamma: float | None, horizon: float, poles):
         return BackupRowFilter(env, gamma, poles=poles)
 
 
-def run_episode(safe, policy) -> dict:
-    policy.reset()
-    obs, _ = safe.reset(seed=0)
-    takeovers = steps = violations = 0
-    override, lowest = 0.0, np.inf
-    span = safe.action_space.high - safe.action_space.low
-    done = False
-    while not done:
-        obs, _, terminated, truncated, info = safe.step(policy(obs))
-        report = info["safety_filter"]
-        takeovers += bool(report["backup"])
-        override += float(np.mean(np.abs(report["u_safe"] - report["u_nominal"]) / span))
-        lowest = min(lowest, info["barrier"])
-        violations += not info["barrier"] >= 0
-        steps += 1
-        done = terminated or truncated
-    return {"violations": violations, "takeover_rate": takeovers / steps, "override": override / steps,
-            "lowest": float(lowest), "steps": steps, "rows_active": getattr(safe, "rows_active", 0) / steps,
-            "sensitivity": float(np.median(safe.sensitivities)) if getattr(safe, "sensitivities", None) else
-            float("nan")}
-
-
 def run(env_ids, gammas, horizons, policy_names) -> list[dict]:
     rows = []
     for env_id in env_ids:
@@ -152,26 +133,26 @@ def run(env_ids, gammas, horizons, policy_names) -> list[dict]:
                 began = time.perf_counter()
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    outcome = run_episode(safe, policies[name])
+                    outcome = run_episode(safe, policies[name], None)
+                sensitivities = getattr(safe, "sensitivities", [])
                 rows.append({"env": env_id, "policy": name,
                              "filter": "certified" if gamma is None else f"+ backup-CBF rows, gamma {gamma:g}",
-                             **outcome, "wall_s": time.perf_counter() - began})
+                             **outcome, "takeover_rate": outcome["takeovers"] / outcome["steps"],
+                             "rows_active": getattr(safe, "rows_active", 0) / outcome["steps"],
+                             "sensitivity": float(np.median(sensitivities)) if sensitivities else float("nan"),
+                             "wall_s": time.perf_counter() - began})
                 print(format_table([rows[-1]], COLUMNS).splitlines()[-1], flush=True)
     return rows
 
 
 def summary(rows) -> list[dict]:
-    out = []
-    for env_id in dict.fromkeys(r["env"] for r in rows):
-        for name in dict.fromkeys(r["filter"] for r in rows if r["env"] == env_id):
-            chosen = [r for r in rows if r["env"] == env_id and r["filter"] == name]
-            steps = sum(r["steps"] for r in chosen)
-            out.append({"env": env_id, "filter": name, "violations": sum(r["violations"] for r in chosen),
-                        **{key: sum(r[key] * r["steps"] for r in chosen) / steps
-                           for key in ("takeover_rate", "rows_active", "override")},
-                        "sensitivity": float(np.nanmedian([r["sensitivity"] for r in chosen]))
-                        if any(np.isfinite(r["sensitivity"]) for r in chosen) else float("nan"),
-                        "lowest": min(r["lowest"] for r in chosen), "wall_s": sum(r["wall_s"] for r in chosen)})
+    """The battery's summary per environment and filter, with the rows' share of active steps and median |J|."""
+    out = battery_summary(rows)
+    for entry in out:
+        chosen = [r for r in rows if r["env"] == entry["env"] and r["filter"] == entry["filter"]]
+        sensitivities = [r["sensitivity"] for r in chosen if np.isfinite(r["sensitivity"])]
+        entry["rows_active"] = sum(r["rows_active"] * r["steps"] for r in chosen) / sum(r["steps"] for r in chosen)
+        entry["sensitivity"] = float(np.median(sensitivities)) if sensitivities else float("nan")
     return out
 
 

@@ -108,6 +108,7 @@ def test_backup_cbf_rows_table_is_its_json(tmp_path):
     assert [row["filter"] for row in summary] == ["certified", "+ backup-CBF rows, gamma 0.1"]
     assert [row["takeover rate"] for row in summary] == [f"{row['takeover_rate']:.3f}" for row in data["summary"]]
     assert [row["steps below the limit"] for row in summary] == ["0", "0"]  # the certificate still decides
+    assert [row["between instants"] for row in summary] == ["0", "0"]
     env = gym.make("CartSpring-v0", horizon=4.0)  # the negative control: the same push unfiltered breaches
     env.reset(seed=0)
     costs = [env.step(env.action_space.high)[4]["cost"] for _ in range(env.unwrapped.n_steps)]

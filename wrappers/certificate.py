@@ -642,6 +642,8 @@ class BackupCertificate:
                               "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning, stacklevel=3)
                 self._warned_invalid = True
             return BackupDecision(proposal, False, False, True, int(steps))
+        if not self.blend_steps:
+            return BackupDecision(u, True, True, False, int(steps), 0.0)
         share, blend = self._blend(x, u, np.asarray(proposal, dtype=float))
         return BackupDecision(blend, share == 0.0, True, False, int(steps), share)
 
