@@ -67,8 +67,12 @@ def slsqp_reference(inst):
     # a failure; the point is then checked for feasibility and, by the caller, against piqp.
     assert result.success or result.status == 8, result.message
     z = result.x
-    assert np.all(inst["hard_a"] @ z[:m] - inst["hard_b"] >= -1e-9)
-    assert np.all(inst["soft_a"] @ z[:m] + z[m:] - inst["soft_b"] >= -1e-9)
+    # Feasible to SLSQP's precision, relative to the rows' terms (scipy 1.17's SLSQP leaves 3e-9 on a row whose
+    # terms reach 10 at mode 8); the answers are compared to 1e-5 below.
+    for a, b, value in ((inst["hard_a"], inst["hard_b"], inst["hard_a"] @ z[:m]),
+                        (inst["soft_a"], inst["soft_b"], inst["soft_a"] @ z[:m] + z[m:])):
+        scale = 1.0 + np.abs(b) + np.abs(a) @ np.abs(z[:m]) + (np.abs(z[m:]) if a is inst["soft_a"] else 0.0)
+        assert np.all(value - b >= -1e-9 * scale)
     return z[:m], z[m:]
 
 
@@ -618,3 +622,42 @@ def test_relaxed_row_whose_penalty_kink_comes_before_the_bounds():
         assert single.status == batch.status[0] == "relaxed"
         np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-3)
         assert np.all(np.abs(single.u) < 1e9)  # stopped short of the vertex, as the exact penalty says
+
+
+def test_unconstrained_agrees_with_solve():
+    """The float test for several rows against solve()'s own (numpy, scaled, clipped) on 4000 random problems: it
+    answers exactly when solve() returns the minimiser unconstrained, with the same result, and otherwise hands
+    over (None). The problems include minimisers on a row to within the rounding allowance, zero rows that hold
+    or fail, non-finite rows, targets outside the box and infinite bounds."""
+    rng = np.random.default_rng(SEED + 2)
+    answered = handed_over = 0
+    for _ in range(4000):
+        m, k = int(rng.integers(1, 5)), int(rng.integers(1, 5))
+        u_min = rng.uniform(-3.0, 0.0, m)
+        u_max = u_min + rng.uniform(0.0, 4.0, m)
+        u_min[rng.random(m) < 0.15] = -np.inf
+        u_max[rng.random(m) < 0.15] = np.inf
+        target = rng.uniform(-4.0, 4.0, m) * rng.choice([1e-3, 1.0, 1e3])
+        a = rng.normal(size=(k, m)) * rng.choice([1e-6, 1.0, 1e6], size=(k, 1))
+        b = a @ target - rng.normal(size=k) * rng.choice([0.0, 1e-13, 1.0], size=k)
+        a[rng.random((k, m)) < 0.1] = 0.0
+        case = rng.random()
+        if case < 0.05:
+            a[0] = 0.0  # no input direction: holds when b <= 0, fails otherwise
+            b[0] = rng.choice([-1.0, 0.0, 1.0])
+        elif case < 0.08:
+            b[0] = rng.choice([np.nan, np.inf, -np.inf])
+        elif case < 0.1:
+            a[0, 0] = rng.choice([np.nan, np.inf])
+        qp = SafetyQP(m, k, u_min=u_min, u_max=u_max)
+        fast = qp.unconstrained(target.tolist(), a.tolist(), b.tolist(), target)
+        general = qp.solve(np.eye(m), target, hard_a=a, hard_b=b, cost_minimiser=target)
+        if fast is None:
+            handed_over += 1
+            assert not (general.status == "unconstrained" and general.feasible)  # a zero row that fails is reported
+            continue
+        answered += 1
+        assert general.status == fast.status == "unconstrained" and fast.feasible and general.feasible
+        assert np.array_equal(fast.u, general.u) and fast.u.base is target  # a view of the minimiser, as solve's
+        assert np.array_equal(fast.hard_slack, general.hard_slack) and fast.soft_slack.shape == (0,)
+    assert answered > 300 and handed_over > 300  # both outcomes were tried

@@ -474,3 +474,40 @@ def test_wrong_model_rows_and_true_dynamics(paper_poles):
     bare = gym.make("CartSpring-v0").unwrapped
     bare.reset(options={"state": state})
     np.testing.assert_allclose(bare.step(info["safety_filter"]["u_safe"])[0], safe.unwrapped.state, atol=1e-12)
+
+
+def test_several_barriers_take_the_float_test_and_change_nothing(monkeypatch):
+    """The arm with three barriers (the end-effector height and both motor speeds, as around a learning agent):
+    on the steps where the nominal meets every row the filter answers from SafetyQP.unconstrained, on floats. The
+    same episode with that shortcut switched off (every step through solve()) is identical, state for state and
+    report for report; and the shortcut did answer most steps, while others needed the QP."""
+    from wrappers import SafetyQP
+
+    def episode():
+        safe = ECBFSafetyWrapper(
+            gym.make("ElasticTwoLink-v0"), barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
+            poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]], margin=[0.005, 0.0, 0.0])
+        safe.reset(seed=0)
+        rng = np.random.default_rng(3)
+        states, reports = [], []
+        for k in range(1500):
+            torque = rng.uniform(-1.0, 1.0, 2) * (150.0 if (k // 100) % 2 else 600.0)  # calm, then violent
+            safe.step(torque)
+            states.append(safe.unwrapped.state.copy())
+            reports.append(safe.filter(torque)[1])
+        return np.array(states), reports
+
+    answers = []  # whether each call of the shortcut answered
+    original = SafetyQP.unconstrained
+    monkeypatch.setattr(SafetyQP, "unconstrained",
+                        lambda self, *args: answers.append(original(self, *args)) or answers[-1])
+    states, reports = episode()
+    monkeypatch.setattr(SafetyQP, "unconstrained", lambda self, *args: None)
+    states_off, reports_off = episode()
+    assert np.array_equal(states, states_off)
+    for report, report_off in zip(reports, reports_off):
+        assert report.keys() == report_off.keys()
+        for key in report:
+            assert np.array_equal(report[key], report_off[key]), key
+    answered = sum(answer is not None for answer in answers)
+    assert len(answers) == 3000 and 1000 < answered < 2800  # the shortcut answered, and the QP was needed too

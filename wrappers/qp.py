@@ -16,7 +16,9 @@ the exact penalty ``rho * s_i + s_i^2`` gives the least-violating input; the res
 
 The wrapper's most common problem, M = I with one hard row and no soft rows, is the Euclidean projection onto a
 halfspace intersected with a box. It has an exact solution (:func:`project_onto_halfspace_box`, for a batch of
-such problems at once); :meth:`SafetyQP.solve` uses it for that case instead of piqp, with the same statuses.
+such problems at once); :meth:`SafetyQP.solve` uses it for that case instead of piqp, with the same statuses. With
+several hard rows, :meth:`SafetyQP.unconstrained` makes solve's first test (does the cost's minimiser already meet
+every row?) on Python floats, for the filter's steps that change nothing.
 """
 
 from __future__ import annotations
@@ -304,6 +306,40 @@ class SafetyQP:
         if not all(map(math.isfinite, reference + a_raw + [b_raw])):
             return None
         return self.project_one_row(reference, a_raw, b_raw, u_free.tolist(), u_free)
+
+    def unconstrained(self, free: list, rows_a: list, rows_b: list, minimiser: np.ndarray) -> QPResult | None:
+        """:meth:`solve`'s answer when the cost's minimiser already meets every hard row and the bounds, on Python
+        floats; None when it does not, or when a row needs the general path (a non-finite entry other than b = -inf,
+        or a row with no input direction that fails).
+
+        For a caller on the hot path with no soft rows and the identity metric (the filter with several barriers,
+        most of whose steps change nothing): the same test as :meth:`solve`'s, on the same unit-norm rows and with
+        the same rounding allowance, without numpy's cost per call. ``free`` is the minimiser as a list of m
+        floats, ``rows_a`` a list of rows (m floats each), ``rows_b`` their bounds, and ``minimiser`` the
+        minimiser's array, returned as a view (as :meth:`solve` does).
+        """
+        for entry, (low, high) in zip(free, self._bounds):
+            if not low <= entry <= high:
+                return None
+        # One row goes to the closed form (project_one_row: hypot, no allowance), several to the general path
+        # (numpy's norm, the sum of squares then the root; the rounding allowance): each test is the path's own.
+        closed_form = self.n_hard == 1 and self.closed_form
+        rounding = 0.0 if closed_form else _MINIMISER_ROUNDING * max(1.0, max(map(abs, free)))
+        for a, b in zip(rows_a, rows_b):
+            if not all(map(math.isfinite, a)) or b != b or b == math.inf:
+                return None  # solve() reports such a row
+            if b == -math.inf:
+                continue  # holds for every input
+            norm = math.hypot(*a) if closed_form else math.sqrt(sum(entry * entry for entry in a))
+            if norm < _ROW_SCALE_FLOOR:
+                if b > 0:  # no input meets it: solve() reports it
+                    return None
+                continue
+            # solve() clips b / norm to just outside the row's reach over the box first; inside the box that changes
+            # no outcome of this test, so it is made on the unclipped bound.
+            if sum(entry / norm * u for entry, u in zip(a, free)) < b / norm - rounding:
+                return None
+        return QPResult(minimiser.reshape(self.n_inputs), _NO_SLACK, np.zeros(self.n_hard), True, "unconstrained", 0)
 
     def project_one_row(self, reference: list, a: list, b: float, free: list | None = None,
                         minimiser: np.ndarray | None = None) -> QPResult:
