@@ -144,10 +144,11 @@ def test_paper_gains_by_hand():
     plant = make_plant((1.0, 1.0, 1.0), (1.0, 1.0), 3.15)
     cbf = ExponentialCBF(plant, plant.barrier, PAPER_POLES)
     p = -PAPER_POLES
-    # k_1 = prod p_i and k_r = sum p_i.
-    assert cbf.gains[0] == pytest.approx(np.prod(p), rel=1e-10)
-    assert cbf.gains[-1] == pytest.approx(np.sum(p), rel=1e-10)
-    assert cbf.gains[-2] == pytest.approx(sum(p[i] * p[j] for i in range(6) for j in range(i + 1, 6)), rel=1e-10)
+    # k_1 = prod p_i and k_r = sum p_i. python-control places the six poles numerically: 1.4e-10 of k_1 on some
+    # machines.
+    assert cbf.gains[0] == pytest.approx(np.prod(p), rel=1e-9)
+    assert cbf.gains[-1] == pytest.approx(np.sum(p), rel=1e-9)
+    assert cbf.gains[-2] == pytest.approx(sum(p[i] * p[j] for i in range(6) for j in range(i + 1, 6)), rel=1e-9)
 
 
 # --------------------------------------------------------------------------------------------------------------
