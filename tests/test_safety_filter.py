@@ -497,10 +497,14 @@ def test_several_barriers_take_the_float_test_and_change_nothing(monkeypatch):
             reports.append(safe.filter(torque)[1])
         return np.array(states), reports
 
-    answers = []  # whether each call of the shortcut answered
+    answers = []  # what each call of the shortcut returned (None: it handed over to solve())
     original = SafetyQP.unconstrained
-    monkeypatch.setattr(SafetyQP, "unconstrained",
-                        lambda self, *args: answers.append(original(self, *args)) or answers[-1])
+
+    def recorded(self, *args):
+        answers.append(original(self, *args))
+        return answers[-1]
+
+    monkeypatch.setattr(SafetyQP, "unconstrained", recorded)
     states, reports = episode()
     monkeypatch.setattr(SafetyQP, "unconstrained", lambda self, *args: None)
     states_off, reports_off = episode()

@@ -265,14 +265,14 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             rows = [row]
         else:
             rows = [certificate.row_values(x_list) for certificate in self.certificates]  # (a, b, chain), floats
-            if self._output_chains is None:
-                # Several barriers, the input metric: most steps change nothing, and the QP says so on floats.
-                result = self._qp.unconstrained(reference_list, [row[0] for row in rows], [row[1] for row in rows],
-                                                reference)
-                if result is not None:
-                    return self._report(u_nominal, result, nominal_invalid, [row[2][0] for row in rows],
-                                        reference_list)
         barriers = [row[2][0] for row in rows]
+        if self._output_chains is None:
+            # The input metric (here: several barriers, or closed_form=False): most steps change nothing, and the
+            # QP says so on floats.
+            result = self._qp.unconstrained(reference_list, [row[0] for row in rows], [row[1] for row in rows],
+                                            reference)
+            if result is not None:
+                return self._report(u_nominal, result, nominal_invalid, barriers, reference_list)
         if self._output_chains is None:
             metric = self._identity
         else:
