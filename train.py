@@ -64,6 +64,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "ElasticTwoLink-v0)")
     parser.add_argument("--intervention-penalty", type=float, default=0.0,
                         help="ppo+ecbf: reward minus this times the squared normalised correction (default 0)")
+    parser.add_argument("--tracking-penalty", type=float, default=None, metavar="W",
+                        help="every PPO method: train on the reward minus W |y|_1 per second, y the tracking "
+                             "output (theta - theta_d on the arm; agents/rewards.py); evaluation scores the "
+                             "environment's own reward (default: "
+                             + ", ".join(f"{setup.tracking_penalty:g} on {env_id}" for env_id, setup in SETUPS.items())
+                             + ")")
     parser.add_argument("--learn-from", choices=["nominal", "filtered"], default="nominal",
                         help="ppo+ecbf: store the policy's own action (default) or the filtered one in PPO's buffer")
     parser.add_argument("--cost-limit", type=float, default=0.0,
@@ -103,6 +109,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error(f"--cost-limit must be a finite number >= 0; got {args.cost_limit}")
     if not (math.isfinite(args.multiplier_lr) and args.multiplier_lr > 0):
         parser.error(f"--multiplier-lr must be a finite number > 0; got {args.multiplier_lr}")
+    if args.tracking_penalty is not None and not (math.isfinite(args.tracking_penalty)
+                                                  and args.tracking_penalty >= 0):
+        parser.error(f"--tracking-penalty must be a finite number >= 0; got {args.tracking_penalty}")
     if args.backup_blend_steps < 0:
         parser.error(f"--backup-blend-steps must be an integer >= 0; got {args.backup_blend_steps}")
     if args.backup_blend_steps and args.bare_ecbf:
@@ -119,6 +128,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         tensorboard_log=str(out / "tensorboard") if args.tensorboard else None,
         intervention_penalty=args.intervention_penalty, learn_from=args.learn_from,
         torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
+        tracking_penalty=args.tracking_penalty,
     )
     jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
                      backup_blend_steps=args.backup_blend_steps)
@@ -141,6 +151,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
                   "action_fraction": setup.action_fraction,
                   "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
                   "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
+                  "tracking_penalty": setup.tracking_penalty,
                   "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},

@@ -75,6 +75,7 @@ class EnvSetup:
     angle_indices: tuple = ()  # state entries [rad] PPO observes as sine and cosine (agents.observations)
     observe_output: bool = False  # PPO also observes the tracking output y = h(x) (agents.observations)
     inner_loop: object = None  # the agent commands this loop's targets (agents.inner_loops), not torques
+    tracking_penalty: float = 0.0  # PPO trains on the reward minus this times |y|_1 per second (agents.rewards)
     ppo_kwargs: dict | None = None  # PPO's hyperparameters on this environment (SB3 PPO arguments)
     timesteps: int = 50_000  # train.py's default budget of agent steps per PPO run
     # An episode "reached" the goal when |y| <= this over its last second (agents.comparison.tracking_error_final)
@@ -92,7 +93,7 @@ class EnvSetup:
                     backup_blend_steps=f.backup_blend_steps, action_repeat=self.action_repeat,
                     action_fraction=self.action_fraction,
                     env_kwargs=self.env_kwargs, angle_indices=self.angle_indices, observe_output=self.observe_output,
-                    inner_loop=self.inner_loop)
+                    inner_loop=self.inner_loop, tracking_penalty=self.tracking_penalty)
 
     def policy_observation(self, obs, plant=None) -> np.ndarray:
         """What the trained agent sees for the control-rate env's observation ``obs`` (as in training).

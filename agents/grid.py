@@ -49,6 +49,7 @@ class PPOSettings:
     learn_from: str = "nominal"  # ppo+ecbf only
     cost_limit: float = 0.0  # ppo_lag only: the limit on the mean episode cost [control steps per episode]
     multiplier_lr: float = 0.001  # ppo_lag only: the multiplier's ascent step [1 / (control steps per episode)]
+    tracking_penalty: float | None = None  # every PPO kind: overrides the setup's training-only penalty on |y|_1
     # PPO's 64-unit networks are fastest on one thread: on 2 shared cores torch's default thread pool made training
     # 13 times slower in the benchmarks (benchmarks/ppo_cost.py). None leaves torch's default.
     torch_threads: int | None = 1
@@ -71,6 +72,8 @@ class Job:
         setup = SETUPS[self.env_id]
         if self.horizon is not None:
             setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
+        if self.ppo.tracking_penalty is not None:
+            setup = dataclasses.replace(setup, tracking_penalty=self.ppo.tracking_penalty)
         changes = {**({"backup": None} if self.bare_ecbf else {}),
                    **({"backup_blend_steps": self.backup_blend_steps} if self.backup_blend_steps else {})}
         if changes:  # the same certificate settings for the controllers' filter and the learning one

@@ -29,6 +29,7 @@ import numpy as np
 
 from agents.comparison import narrowed_box
 from agents.observations import AngleFeatures, OutputFeatures
+from agents.rewards import TrackingErrorPenalty
 from wrappers import ECBFSafetyWrapper
 
 try:
@@ -152,6 +153,7 @@ def make_rl_env(
     inner_loop=None,
     backup="auto",
     backup_blend_steps: int = 0,
+    tracking_penalty: float = 0.0,
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
@@ -162,7 +164,9 @@ def make_rl_env(
     reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
     the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows.
     ``backup`` is the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF), and
-    ``backup_blend_steps`` its bisection toward a refused answer.
+    ``backup_blend_steps`` its bisection toward a refused answer. ``tracking_penalty`` > 0 adds
+    ``-tracking_penalty |y|_1`` per second to the reward PPO learns from (:class:`agents.rewards.TrackingErrorPenalty`,
+    above the action repeat); ``info["task_reward"]`` keeps the environment's own.
     """
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
@@ -174,6 +178,8 @@ def make_rl_env(
     if action_fraction != 1.0:
         env = ActionRange(env, action_fraction)
     env = ActionRepeat(env, action_repeat, inner_loop=inner_loop)
+    if tracking_penalty:
+        env = TrackingErrorPenalty(env, tracking_penalty)
     env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
     if observe_output:
         env = OutputFeatures(env)
@@ -231,6 +237,8 @@ class SafetyStatsCallback(BaseCallback):
         dones = self.locals["dones"]
         normaliser = self.model.get_vec_normalize_env()  # the curve keeps the environment's own rewards
         rewards = self.locals["rewards"] if normaliser is None else normaliser.get_original_reward()
+        if all("task_reward" in info for info in self.locals["infos"]):  # before a training-only penalty
+            rewards = np.array([info["task_reward"] for info in self.locals["infos"]])
         self._episode_returns += rewards
         for i, info in enumerate(self.locals["infos"]):
             self.curve.violations += int(round(info.get("cost", 0.0)))
