@@ -285,6 +285,8 @@ def main(argv=None) -> dict:
                 parser.error(f"--rerun-survivors-of: no run {args.rerun_survivors_of!r} in {args.json}")
             previous = runs[args.rerun_survivors_of]
         result = run(args.label, args.tests, args.per_module, args.seed, args.workdir, args.max_children, previous)
+        # Read again: a run of another label may have stored its result while this one ran.
+        runs = json.loads(args.json.read_text()) if args.json.exists() else {}
         runs[args.label] = result
         args.json.write_text(json.dumps(runs, indent=1) + "\n")
         print(format_markdown(result["rows"], COLUMNS))
