@@ -51,8 +51,29 @@ TESTS = ["tests/test_qp.py", "tests/test_ecbf.py", "tests/test_lie_derivatives.p
 SLOW = ["cart_backup_set_is_invariant_unsaturated", "constant_torque_on_the_arm", "certified_ecbf_clf_qp_keeps_fig3",
         "quadratic_user_barriers_on_the_arm", "check_env_passes_wrapped", "filter_wraps_a_controller"]
 SLOW_IDS = ["tests/test_safety_filter.py::test_user_barriers_with_the_environments_own[0.0005]"]
+# Tests that cannot pass under mutmut: its trampoline adds a frame between the caller and the mutated function, so
+# a warning's stack level names trampoline.py instead of the caller's file. Left out of every run.
+TRAMPOLINE_BLIND = ["the_corollary2_warning_points_at_the_callers_reset"]
 # Mutants that no input can distinguish from the original, each with the reason (judged by reading the diff).
 EQUIVALENT: dict[str, str] = {
+    "wrappers.qp.x_project_onto_halfspace_box__mutmut_126":
+        "a bound below the row's least value over the box clipped to 2 below it instead of 1: either way every "
+        "point of the box meets the row, and the answers are the same",
+    "wrappers.qp.xǁSafetyQPǁsolve__mutmut_180":
+        "a non-square cost matrix sent to np.linalg.solve, which refuses it (LinAlgError, returned as None), and "
+        "then to the same least squares",
+    "wrappers.safety_filter.xǁECBFSafetyWrapperǁ__init____mutmut_123":
+        "the upper action bound kept in the action space's dtype: SafetyQP and BackupCertificate, its only users, "
+        "convert it to float64, which holds a float32 exactly",
+    "wrappers.safety_filter.xǁECBFSafetyWrapperǁ__init____mutmut_118":
+        "the lower action bound kept in the action space's dtype: SafetyQP and BackupCertificate, its only users, "
+        "convert it to float64, which holds a float32 exactly",
+    "wrappers.qp.xǁSafetyQPǁ_projection__mutmut_21":
+        "the rows kept in their own dtype: integer rows only meet float64 arrays in products and divisions, "
+        "which give the same float64 numbers",
+    "wrappers.certificate.xǁBackupCertificateǁplan_barriers__mutmut_44":
+        "an integer action handed to the compiled kernel as int64 (numba compiles a second specialisation): its "
+        "arithmetic promotes it to float64, so the plan is the same",
     "wrappers.safety_filter.xǁECBFSafetyWrapperǁpropose__mutmut_85":
         "passes the nominal array as the list `free`: a safe nominal then comes back as an equal copy rather than "
         "the array itself (same values, only `is` tells them apart)",
@@ -98,7 +119,7 @@ COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "muta
 def _mutmut_config(tests) -> str:
     """The [tool.mutmut] table of the scratch copy."""
     strings = lambda items: "[" + ", ".join(json.dumps(str(i)) for i in items) + "]"  # noqa: E731
-    args = ["-p", "no:cacheprovider", *(f"--deselect={i}" for i in SLOW_IDS), "-k", f"not ({' or '.join(SLOW)})"]
+    args = ["-p", "no:cacheprovider", *(f"--deselect={i}" for i in SLOW_IDS), "-k", f"not ({' or '.join(SLOW + TRAMPOLINE_BLIND)})"]
     return "\n".join(["[tool.mutmut]", 'source_paths = ["wrappers"]', f"only_mutate = {strings(MODULES)}",
                       'also_copy = ["safe_envs/", "agents/"]', f"pytest_add_cli_args_test_selection = {strings(tests)}",
                       f"pytest_add_cli_args = {strings(args)}", ""])

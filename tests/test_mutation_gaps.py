@@ -5,6 +5,7 @@ against is named in its docstring (mutmut's names, ``docs/reliability.md``).
 """
 
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import wrappers.certificate as certificate_module
 from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
 from wrappers.certificate import BackupCertificate, BackupWarning, _cache_directory, _Printer
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
+from wrappers.filter_parts import build_barriers
 from wrappers.lie_derivatives import lie_derivatives
 
 CART_POLES = (-0.12 * np.arange(10, 16)).tolist()  # the paper's p_b (Sec. IV.A)
@@ -72,6 +74,19 @@ def test_reset_passes_the_seed_to_the_environment():
     np.testing.assert_array_equal(draws[0], reference.unwrapped.np_random.random(4))
     np.testing.assert_array_equal(draws[0], draws[1])
     assert not np.array_equal(draws[0], draws[2])  # the seed is what makes them equal
+
+
+def test_the_default_poles_are_chosen_over_the_initial_box():
+    """``ECBFSafetyWrapper.__init____mutmut_93``: ``initial_box`` not passed on, so the default poles were chosen at
+    the current state (the slowest, -1 [1, 1.1, ...], hold at rest) rather than over the box, from whose moving
+    corners Corollary 2 needs -4 [1, 1.1, ...] (as :func:`wrappers.filter_parts.build_barriers` chooses them)."""
+    box = (np.array([2.0, 2.0, 2.0, 0.0, 0.0, 0.0]), np.array([2.5, 2.5, 2.5, 0.3, 0.3, 0.3]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"), initial_box=box, backup=None)
+        reference = build_barriers(safe.plant, initial_box=box)[0].poles
+    np.testing.assert_array_equal(safe.certificates[0].poles, reference)
+    assert reference[0] < -1.0  # faster than the choice at rest: the box is what decided
 
 
 def test_certified_without_a_backup_is_membership_of_the_safe_set():
@@ -167,6 +182,24 @@ def test_the_corollary2_warning_points_at_the_callers_reset():
     assert record[0].filename == __file__
 
 
+def test_the_gains_are_the_exact_polynomial_where_python_controls_placement_drifts():
+    """``ExponentialCBF.__init____mutmut_62`` (found in the fresh sample): the fallback to the exact gains tested
+    with an absolute tolerance of 1, which keeps python-control's placement wherever the gains are below about
+    1e9. Four carts (relative degree 8) with the paper's pole pattern: python-control's gains are 3e-8 off in
+    relative terms, and K_b must be the coefficients of prod_i (s - p_i), here expanded in rational arithmetic."""
+    from fractions import Fraction
+
+    plant = gym.make("CartSpring-v0", n_carts=4).unwrapped.plant
+    poles = (-1.2 * (1.0 + 0.1 * np.arange(8))).tolist()
+    ecbf = ExponentialCBF(plant, plant.barrier, poles)
+    coefficients = [Fraction(1)]  # of prod (s - p_i), highest power first
+    for pole in poles:
+        shifted = coefficients + [Fraction(0)]
+        coefficients = [c - Fraction(pole) * (coefficients[i - 1] if i > 0 else 0) for i, c in enumerate(shifted)]
+    exact = np.array([float(c) for c in coefficients[1:][::-1]])  # K_b = [k_0, ..., k_{r-1}]
+    np.testing.assert_allclose(ecbf.gains, exact, rtol=1e-13, atol=0.0)
+
+
 def test_an_output_exactly_at_minus_the_tolerance_is_not_a_failure():
     """``ExponentialCBF.corollary2_failures__mutmut_5``: ``<=`` for ``<``; the docstring says *below* -tolerance.
 
@@ -208,6 +241,30 @@ def test_a_bound_beyond_the_box_gives_one_least_violating_input_however_far():
     for b, answer in zip((2.5, 60.0), answers):
         assert answer.status == "relaxed" and not answer.feasible
         np.testing.assert_allclose(answer.hard_slack, b - a @ answer.u, rtol=1e-12)
+
+
+def test_an_unpickled_qp_still_solves_the_relaxed_problem():
+    """``SafetyQP.__setstate____mutmut_3`` (found in the fresh sample): the relaxed solver not rebuilt after
+    unpickling, so a filter sent to a subprocess (SubprocVecEnv, Ray) failed on its first infeasible step."""
+    import pickle
+
+    qp = SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0], closed_form=False)
+    a, b = np.array([[1.0, 1e-7]]), np.array([2.5])  # no input in the box meets the row
+    reference = qp.solve(np.eye(2), np.array([0.2, -0.3]), hard_a=a, hard_b=b)
+    answer = pickle.loads(pickle.dumps(qp)).solve(np.eye(2), np.array([0.2, -0.3]), hard_a=a, hard_b=b)
+    assert reference.status == answer.status == "relaxed"
+    np.testing.assert_allclose(answer.u, reference.u, rtol=1e-9, atol=1e-12)
+
+
+def test_a_minimiser_within_the_rounding_allowance_of_a_row_is_returned_as_it_is():
+    """``SafetyQP.solve__mutmut_210``: ``>`` for ``>=`` in the test that the cost's minimiser meets every row. A
+    minimiser exactly the allowance (1e-12 for an input of size 1) short of its row meets it, and comes back bit
+    for bit, as the filter's own polished answers must when filtered again."""
+    from wrappers.qp import _MINIMISER_ROUNDING
+
+    qp = SafetyQP(1, 1, u_min=[-5.0], u_max=[5.0], closed_form=False)  # the closed form has no allowance
+    result = qp.solve(np.eye(1), np.zeros(1), hard_a=np.array([[1.0]]), hard_b=np.array([_MINIMISER_ROUNDING]))
+    assert result.u.tolist() == [0.0] and result.feasible
 
 
 def test_batch_projection_keeps_an_inert_row_infeasible_beside_a_relaxed_one():
@@ -292,6 +349,48 @@ def test_a_backup_horizon_that_is_not_a_positive_time_is_named():
     for horizon in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match=r"horizon must be a positive finite time \[s\]; got"):
             cart_filter(backup_horizon=horizon)
+
+
+def test_a_horizon_of_one_period_plans_one_backup_period():
+    """``BackupCertificate.__init____mutmut_58`` (found in the fresh sample): at least two backup periods, where a
+    horizon of one control period asks for one. The plan is the action's period, then one backup period."""
+    base = gym.make("CartSpring-v0").unwrapped
+    certificate = BackupCertificate(base.plant, base.sampled_model, base.backup, [base.plant.barrier], [-5.0], [5.0],
+                                    horizon=base.dt)
+    plan = certificate.plan_barriers(np.zeros(6), np.zeros(1), anchor=certificate.plan(np.zeros(6))[1])
+    assert plan.shape == (2, 1)
+
+
+def test_a_backup_that_is_nan_in_one_environment_of_a_batch_is_flagged_there_only():
+    """``BackupCertificate.decide_batch__mutmut_46``: the backup actions' finiteness taken over the whole batch, so
+    one environment whose backup law is nan flagged every refused environment invalid. Here the law is nan at
+    x1 > 2 m (environment 0) and finite at x1 = 1.5 m (environment 1); both proposals are refused."""
+    from tests.test_certificate import _BackupNanFarOut
+
+    env = gym.make("CartSpring-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        certificate = ECBFSafetyWrapper(env, poles=CART_POLES, backup=_BackupNanFarOut(env.unwrapped)).backup_certificate
+    states = np.array([[2.5, 2.5, 2.5, 1.0, 1.0, 1.0], [1.5, 2.6, 3.0, 0.4, 0.4, 0.6]])
+    anchors = np.array([[2.5], certificate.plan(states[1])[1]])
+    u, backup, _, invalid, _, _, _ = certificate.decide_batch(states, np.array([[5.0], [5.0]]), anchors.copy(),
+                                                              np.array([True, True]))
+    assert invalid.tolist() == [True, False] and backup.tolist() == [False, True]
+    expected = certificate._kernel.saturated_law(states[1], anchors[1], certificate._centre, certificate._half,
+                                                 certificate._fraction)
+    np.testing.assert_array_equal(u[1], expected)
+
+
+def test_an_uncertified_start_warns_with_the_whole_message():
+    """``ECBFSafetyWrapper.reset__mutmut_25``: the warning's text garbled. It names the state and what the filter
+    does from it, in full."""
+    safe = cart_filter()
+    with pytest.warns(BackupWarning) as record:
+        safe.reset(options={"state": np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])})
+    messages = [str(w.message) for w in record if issubclass(w.category, BackupWarning)]
+    assert any(re.fullmatch(r"the initial state \[.*\] has no certified backup trajectory: the filter cannot "
+                            r"guarantee safety from it \(the backup brakes, and the proposal is applied once it is "
+                            r"certified\)", m, flags=re.S) for m in messages), messages
 
 
 def test_the_certificate_refuses_a_push_at_the_edge_and_accepts_a_brake():
