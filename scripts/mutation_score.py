@@ -259,7 +259,15 @@ def rows_of(result: dict) -> list[dict]:
 
 
 def write_docs(path: Path, runs: dict) -> None:
-    """The table of every stored run between the ``mutation-score`` markers of the page ``path``."""
+    """The table of every stored run between the ``mutation-score`` markers of the page ``path``: each drawn
+    sample followed by its reruns, then the mutants still surviving the last run of each sample."""
+    ordered = []
+    for root in [r for r in runs.values() if not r.get("rerun_of")]:
+        chain = [root]
+        while rerun := next((r for r in runs.values() if r.get("rerun_of") == chain[-1]["label"]), None):
+            chain.append(rerun)
+        ordered += chain
+    runs = {r["label"]: r for r in ordered + [r for r in runs.values() if r not in ordered]}
     lines = []
     for result in runs.values():
         tests = ", ".join(Path(t).name for t in result["tests"])
@@ -273,10 +281,11 @@ def write_docs(path: Path, runs: dict) -> None:
     if equivalent:
         lines += ["", "Judged equivalent (no input tells them from the original; left out of the share):", ""]
         lines += [f"- `{name}`: {why}" for name, why in sorted(equivalent.items())]
-    last = list(runs.values())[-1]
-    left = [n for n in last["mutants"] if last["mutants"][n] in ("survived", "no tests") and n not in EQUIVALENT]
-    if left:
-        lines += ["", f"Still surviving in `{last['label']}`: " + ", ".join(f"`{n}`" for n in left) + "."]
+    reran = {r.get("rerun_of") for r in runs.values()}
+    for last in [r for r in runs.values() if r["label"] not in reran]:
+        left = [n for n in last["mutants"] if last["mutants"][n] in ("survived", "no tests") and n not in EQUIVALENT]
+        if left:
+            lines += ["", f"Still surviving in `{last['label']}`: " + ", ".join(f"`{n}`" for n in left) + "."]
     write_block(path, "mutation-score", lines)
 
 
