@@ -119,18 +119,20 @@ COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "muta
 def _mutmut_config(tests) -> str:
     """The [tool.mutmut] table of the scratch copy."""
     strings = lambda items: "[" + ", ".join(json.dumps(str(i)) for i in items) + "]"  # noqa: E731
-    args = ["-p", "no:cacheprovider", *(f"--deselect={i}" for i in SLOW_IDS), "-k", f"not ({' or '.join(SLOW + TRAMPOLINE_BLIND)})"]
+    left_out = " or ".join(SLOW + TRAMPOLINE_BLIND)
+    args = ["-p", "no:cacheprovider", *(f"--deselect={i}" for i in SLOW_IDS), "-k", f"not ({left_out})"]
     return "\n".join(["[tool.mutmut]", 'source_paths = ["wrappers"]', f"only_mutate = {strings(MODULES)}",
-                      'also_copy = ["safe_envs/", "agents/"]', f"pytest_add_cli_args_test_selection = {strings(tests)}",
+                      'also_copy = ["safe_envs/", "agents/", "benchmarks/"]',
+                      f"pytest_add_cli_args_test_selection = {strings(tests)}",
                       f"pytest_add_cli_args = {strings(args)}", ""])
 
 
 def prepare(copy: Path, tests) -> None:
-    """A scratch project at ``copy``: the three packages, the chosen tests with their conftest, a pyproject."""
+    """A scratch project at ``copy``: the four packages, the chosen tests with their conftest, a pyproject."""
     if copy.exists():
         shutil.rmtree(copy)
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
-    for package in ("wrappers", "safe_envs", "agents"):
+    for package in ("wrappers", "safe_envs", "agents", "benchmarks"):  # benchmarks: a gap test's exact gains
         shutil.copytree(ROOT / package, copy / package, ignore=ignore)
     (copy / "tests").mkdir()
     for name in ["tests/conftest.py", *tests]:

@@ -186,18 +186,14 @@ def test_the_gains_are_the_exact_polynomial_where_python_controls_placement_drif
     """``ExponentialCBF.__init____mutmut_62`` (found in the fresh sample): the fallback to the exact gains tested
     with an absolute tolerance of 1, which keeps python-control's placement wherever the gains are below about
     1e9. Four carts (relative degree 8) with the paper's pole pattern: python-control's gains are 3e-8 off in
-    relative terms, and K_b must be the coefficients of prod_i (s - p_i), here expanded in rational arithmetic."""
-    from fractions import Fraction
+    relative terms, and K_b must be the coefficients of prod_i (s - p_i), expanded in rational arithmetic by the
+    growth benchmark's reference."""
+    from benchmarks.growth import exact_gains
 
     plant = gym.make("CartSpring-v0", n_carts=4).unwrapped.plant
     poles = (-1.2 * (1.0 + 0.1 * np.arange(8))).tolist()
     ecbf = ExponentialCBF(plant, plant.barrier, poles)
-    coefficients = [Fraction(1)]  # of prod (s - p_i), highest power first
-    for pole in poles:
-        shifted = coefficients + [Fraction(0)]
-        coefficients = [c - Fraction(pole) * (coefficients[i - 1] if i > 0 else 0) for i, c in enumerate(shifted)]
-    exact = np.array([float(c) for c in coefficients[1:][::-1]])  # K_b = [k_0, ..., k_{r-1}]
-    np.testing.assert_allclose(ecbf.gains, exact, rtol=1e-13, atol=0.0)
+    np.testing.assert_allclose(ecbf.gains, exact_gains(poles), rtol=1e-13, atol=0.0)
 
 
 def test_an_output_exactly_at_minus_the_tolerance_is_not_a_failure():
@@ -370,7 +366,8 @@ def test_a_backup_that_is_nan_in_one_environment_of_a_batch_is_flagged_there_onl
     env = gym.make("CartSpring-v0")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        certificate = ECBFSafetyWrapper(env, poles=CART_POLES, backup=_BackupNanFarOut(env.unwrapped)).backup_certificate
+        safe = ECBFSafetyWrapper(env, poles=CART_POLES, backup=_BackupNanFarOut(env.unwrapped))
+    certificate = safe.backup_certificate
     states = np.array([[2.5, 2.5, 2.5, 1.0, 1.0, 1.0], [1.5, 2.6, 3.0, 0.4, 0.4, 0.6]])
     anchors = np.array([[2.5], certificate.plan(states[1])[1]])
     u, backup, _, invalid, _, _, _ = certificate.decide_batch(states, np.array([[5.0], [5.0]]), anchors.copy(),
