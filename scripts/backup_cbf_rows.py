@@ -127,6 +127,10 @@ def run(env_ids, gammas, horizons, policy_names) -> list[dict]:
         probe = make(env_id, None, horizons[env_id], None)
         poles = [c.poles.tolist() for c in probe.certificates]
         policies = battery(probe)
+        for gamma in (None, *gammas[:1]):  # compile (or load) the rollout kernels before any episode is timed
+            warm = make(env_id, gamma, horizons[env_id], poles)
+            warm.reset(seed=0)
+            warm.step(np.zeros(warm.action_space.shape, dtype=warm.action_space.dtype))
         for name in policy_names or list(policies):
             for gamma in (None, *gammas):
                 safe = make(env_id, gamma, horizons[env_id], poles)
