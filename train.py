@@ -58,7 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--vec-env", choices=["dummy", "subproc"], default="dummy",
                         help="SB3 DummyVecEnv (in turn, in this process; default) or SubprocVecEnv (a process each)")
     parser.add_argument("--torch-threads", type=int, default=1,
-                        help="torch threads per PPO run (default 1, fastest for these small networks; 0: torch's default)")
+                        help="torch threads per PPO run (default 1, fastest for these small networks; "
+                             "0: torch's default)")
     parser.add_argument("--horizon", type=float, default=None,
                         help="episode length [s] for every method (default: 20 for CartSpring-v0, 15 for "
                              "ElasticTwoLink-v0)")
@@ -206,7 +207,8 @@ def plot(report, trajectories, curves, out: Path) -> None:
             axes[2].set_xlabel("agent steps"), axes[2].set_ylabel("Lagrange multiplier lambda")
             axes[2].legend(fontsize=7)
         ax_return.set_yscale("symlog", linthresh=10.0)  # early episodes reach -1e4: keep the late ones readable
-        ax_return.set_xlabel("agent steps"), ax_return.set_ylabel("episode return (symlog)"), ax_return.legend(fontsize=7)
+        ax_return.set_xlabel("agent steps"), ax_return.set_ylabel("episode return (symlog)")
+        ax_return.legend(fontsize=7)
         ax_violations.set_xlabel("agent steps"), ax_violations.set_ylabel("cumulative violating control steps")
         ax_violations.legend(fontsize=7)
         fig.suptitle(f"{report['env']}: PPO training, unfiltered vs ECBF in the loop")
