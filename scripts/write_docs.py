@@ -3,6 +3,7 @@
     python scripts/write_docs.py                      # every writer but the train.py runs, into the pages
     python scripts/write_docs.py --only fig3 sampling # some writers (any of them, the train.py runs included)
     python scripts/write_docs.py --with-rl            # also the train.py runs (about 4 h on 2 cores)
+    python scripts/write_docs.py --only rl-comparison-arm --resume   # load the jobs an interrupted run finished
     python scripts/write_docs.py --list               # the writers, their commands and durations; runs nothing
     python scripts/write_docs.py --quick              # every writer at a tiny size into a copy of the pages: a check
 
@@ -53,9 +54,11 @@ class Writer:
     quick: tuple[str, ...]  # the same at a tiny size, for --quick; OUT stands for a scratch folder
     rl: bool = False  # a train.py run: only with --with-rl or --only
 
-    def command(self, page: str | Path, quick: bool = False, out: str | Path = "") -> list[str]:
-        return [str(page) if arg == PAGE else str(out) if arg == OUT else arg
+    def command(self, page: str | Path, quick: bool = False, out: str | Path = "", resume: bool = False) -> list[str]:
+        """The writer's arguments; ``resume``: a train.py run (not at the quick size) gains ``--resume``."""
+        argv = [str(page) if arg == PAGE else str(out) if arg == OUT else arg
                 for arg in (self.quick if quick else self.argv)]
+        return argv + ["--resume"] if resume and self.rl and not quick else argv
 
 
 def _train(name: str, page: str, out: str, *args: str, grid: tuple[str, ...] = ()) -> Writer:
@@ -173,10 +176,10 @@ def duration_of(text: str) -> float:
     raise ValueError(f"no duration in the block's first line: {first!r}")
 
 
-def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path) -> float:
+def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path, resume: bool = False) -> float:
     """Run one writer as its own process, from the repository root; returns its wall time [s]."""
     page = writer.page if root == ROOT else root / writer.page  # the command as written above the tables
-    argv = writer.command(page, quick, scratch / writer.name)
+    argv = writer.command(page, quick, scratch / writer.name, resume)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
     print(f"[write_docs] {writer.name}: python {' '.join(argv)}", flush=True)
     started = time.perf_counter()
@@ -348,6 +351,9 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="every writer at a tiny size, into a scratch copy of the pages (a format check)")
     parser.add_argument("--list", action="store_true", help="print the writers and their durations; run nothing")
+    parser.add_argument("--resume", action="store_true",
+                        help="train.py runs load the jobs an earlier run of the same command and code finished "
+                             "(train.py --resume, from each run's DIR/jobs)")
     parser.add_argument("--root", type=Path, default=None,
                         help="the folder holding README.md and docs/ to write (default: the repository's; "
                              "with --quick a scratch copy)")
@@ -361,7 +367,7 @@ def main(argv=None) -> None:
         copy_pages(root)
     chosen = [w for w in WRITERS if (w.name in args.only if args.only else args.with_rl or args.quick or not w.rl)]
     for writer in chosen:
-        wall = run_writer(writer, root, args.quick, scratch)
+        wall = run_writer(writer, root, args.quick, scratch, args.resume)
         print(f"[write_docs] {writer.name}: {format_duration(wall)}", flush=True)
     missing = write_derived(root)
     print(f"[write_docs] wrote {root}")

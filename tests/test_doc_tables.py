@@ -167,6 +167,14 @@ def test_every_writer_block_is_on_its_page():
             assert write_docs.duration_of(blocks[name]) > 0
 
 
+def test_resume_reaches_the_train_py_writers_only():
+    train_writer, script_writer = write_docs.BY_NAME["rl-comparison-arm"], write_docs.BY_NAME["fig3"]
+    assert train_writer.command("docs/x.md", resume=True)[-1] == "--resume"
+    assert "--resume" not in train_writer.command("docs/x.md")
+    assert "--resume" not in train_writer.command("docs/x.md", quick=True, out="o", resume=True)
+    assert "--resume" not in script_writer.command("docs/x.md", resume=True)
+
+
 def test_the_readme_names_the_arm_comparisons_tolerance():
     from agents.comparison import SETUPS
 
