@@ -2,7 +2,7 @@
 
     python train.py                                   # CartSpring-v0, all seven methods, seed 0
     python train.py --seed 0 1 2 --timesteps 100000   # more seeds, a larger PPO budget
-    python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 300000 agent steps per PPO run
+    python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 150000 agent steps per PPO run
     python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
     python train.py --methods ppo ppo_lag ppo+ecbf --seed 0 1 2 3 4 --write-docs docs/rl_comparison.md
 
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
-from agents.grid import PPOSettings, code_digest, plan_jobs, run_grid
+from agents.grid import Job, PPOSettings, code_digest, plan_jobs, run_grid
 from agents.report import command_line, format_markdown, format_table, write_tables
 from agents.statistics import pareto_front
 
@@ -120,8 +120,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def run(args: argparse.Namespace, env_id: str, out: Path):
-    """The grid for one environment; returns (report, one evaluation trajectory per method, training curves)."""
+def plan(args: argparse.Namespace, env_id: str, out: Path) -> list[Job]:
+    """The grid's jobs for one environment (``out``: the run's folder, where TensorBoard writes)."""
     ppo = PPOSettings(
         timesteps=args.timesteps or SETUPS[env_id].timesteps, n_envs=args.n_envs, vec_env=args.vec_env,
         device=args.device,
@@ -131,8 +131,13 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
         tracking_penalty=args.tracking_penalty,
     )
-    jobs = plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
+    return plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
                      backup_blend_steps=args.backup_blend_steps)
+
+
+def run(args: argparse.Namespace, env_id: str, out: Path):
+    """The grid for one environment; returns (report, one evaluation trajectory per method, training curves)."""
+    jobs = plan(args, env_id, out)
     results = run_grid(jobs, backend=args.backend, address=args.ray_address, workers=args.workers,
                        checkpoint=out / "jobs", resume=args.resume)
     per_method = {method: [] for method in args.methods}
@@ -148,11 +153,11 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
     report = {
         "env": env_id,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "setup": {"timesteps": ppo.timesteps, "action_repeat": setup.action_repeat,
+        "setup": {"timesteps": jobs[0].ppo.timesteps, "action_repeat": setup.action_repeat,
                   "action_fraction": setup.action_fraction,
                   "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
                   "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
-                  "tracking_penalty": setup.tracking_penalty,
+                  "tracking_penalty": setup.tracking_penalty, "start_jitter": setup.start_jitter,
                   "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
                   **{f"{name}_filter": _describe(settings) for name, settings in
                      (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},

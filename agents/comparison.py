@@ -80,11 +80,28 @@ class EnvSetup:
     timesteps: int = 50_000  # train.py's default budget of agent steps per PPO run
     # An episode "reached" the goal when |y| <= this over its last second (agents.comparison.tracking_error_final)
     reach_tolerance: float | None = None
+    # Every method's evaluation for seed s starts from the default start plus this times a standard normal per state
+    # entry, drawn from default_rng(s) (:meth:`evaluation_options`). Where the closed loop is chaotic over the episode
+    # (the arm), one exact start would score every seed of a controller by the same run, and by one machine's
+    # rounding; the seeds' own starts make the interval over seeds say how robust the result is. 0: the default start.
+    start_jitter: float = 0.0
 
     def make(self, filter_settings: FilterSettings | None) -> gym.Env:
         """The control-rate environment, under the filter when settings are given."""
         env = gym.make(self.env_id, **self.env_kwargs)
         return env if filter_settings is None else filter_settings.wrap(env)
+
+    def evaluation_options(self, env: gym.Env, seed: int | None) -> dict | None:
+        """The reset options of the evaluation episode for ``seed`` on ``env``: None (the environment's default start)
+        without :attr:`start_jitter`, else ``{"state": x0}``, x0 the default start (``env.unwrapped.initial_state``)
+        plus ``start_jitter`` times a standard normal per entry from ``numpy.random.default_rng(seed)``."""
+        if not self.start_jitter:
+            return None
+        if seed is None:
+            raise ValueError(f"{self.env_id} evaluates each seed from its own start (start_jitter="
+                             f"{self.start_jitter:g}): seed must be an integer; got None")
+        start = np.asarray(env.unwrapped.initial_state, dtype=float)
+        return {"state": start + self.start_jitter * np.random.default_rng(seed).standard_normal(start.shape)}
 
     def rl_options(self) -> dict:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
@@ -192,8 +209,9 @@ def evaluate(trajectory: Trajectory, plant=None, tolerance: float | None = None)
     }
 
 
-def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, float]:
-    """Evaluate one of the paper's controllers; returns (metrics, trajectory, wall seconds)."""
+def run_controller(method: str, setup: EnvSetup, seed: int | None = None) -> tuple[dict, Trajectory, float]:
+    """Evaluate one of the paper's controllers from ``seed``'s start (:meth:`EnvSetup.evaluation_options`; the
+    default start without start jitter); returns (metrics, trajectory, wall seconds)."""
     start = time.perf_counter()
     settings = setup.controller_filter
     env = setup.make(settings if method == "clf_qp+ecbf" else None)
@@ -203,7 +221,7 @@ def run_controller(method: str, setup: EnvSetup) -> tuple[dict, Trajectory, floa
                                backup_blend_steps=settings.backup_blend_steps)
     else:
         controller = CLFQP(env)
-    trajectory = rollout(env, controller)
+    trajectory = rollout(env, controller, options=setup.evaluation_options(env, seed))
     return evaluate(trajectory, env.unwrapped.plant, setup.reach_tolerance), trajectory, time.perf_counter() - start
 
 
@@ -277,7 +295,11 @@ SETUPS = {
                                             max_offset=1.0, angle_indices=(2, 3), velocity_indices=(6, 7)),
         # Initial exploration std exp(-1) = 0.37 rad of target offset; PPO's other settings are SB3's defaults.
         ppo_kwargs={"policy_kwargs": {"log_std_init": -1.0}},
-        timesteps=300_000,  # 12 million control steps; at 150,000 PPO hovers near theta_d (docs/rl_comparison.md)
+        # PPO trains on the reward minus |y|_1 per second: without it PPO hovers near theta_d at 150,000 agent steps
+        # (6 million control steps) and needs 300,000 (docs/rl_comparison.md, "Training reward")
+        tracking_penalty=1.0,
+        timesteps=150_000,
         reach_tolerance=0.1,
+        start_jitter=1e-6,  # [rad, rad/s]: far below any physical tolerance, far above the rounding that splits runs
     ),
 }

@@ -3,7 +3,8 @@
 One job is one unit of work that shares nothing with the others:
 
 - ``Job(env_id, "clf_qp", seed=None)`` (and ``"clf_qp+ecbf"``, ``"ecbf_clf_qp"``): evaluate a controller. They are
-  deterministic, so one evaluation serves every seed;
+  deterministic, so one evaluation serves every seed; where the setup starts each seed's evaluation from its own
+  state (``EnvSetup.start_jitter``, the arm) there is one job per seed;
 - ``Job(env_id, "ppo", seed)``: train PPO without the filter and evaluate it bare (``ppo``) and under the filter
   (``ppo@ecbf``), whichever of the two were asked for;
 - ``Job(env_id, "ppo+ecbf", seed)``: train PPO with the filter in the loop and evaluate it filtered;
@@ -99,7 +100,9 @@ def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | N
     """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
     ppo = ppo or PPOSettings()
     common = dict(horizon=horizon, ppo=ppo, bare_ecbf=bare_ecbf, backup_blend_steps=backup_blend_steps)
-    jobs = [Job(env_id, method, None, (method,), **common) for method in methods if method in CONTROLLERS]
+    controller_seeds = [int(seed) for seed in seeds] if SETUPS[env_id].start_jitter else [None]
+    jobs = [Job(env_id, method, seed, (method,), **common)
+            for method in methods if method in CONTROLLERS for seed in controller_seeds]
     unfiltered = tuple(m for m in ("ppo", "ppo@ecbf") if m in methods)
     for seed in seeds:
         if unfiltered:
@@ -115,7 +118,7 @@ def run_job(job: Job) -> JobResult:
     """Run one job in this process."""
     setup = job.setup()
     if job.kind in CONTROLLERS:
-        metrics, trajectory, wall = run_controller(job.kind, setup)
+        metrics, trajectory, wall = run_controller(job.kind, setup, job.seed)
         return JobResult(job, {job.kind: {**metrics, "wall_s": wall}}, {job.kind: trajectory})
     from agents.ppo import train_ppo  # the rl extra: imported only when PPO runs
 
@@ -145,7 +148,7 @@ def run_job(job: Job) -> JobResult:
         start, cpu_start = time.perf_counter(), time.process_time()
         env = setup.make(setup.learning_filter if method in ("ppo+ecbf", "ppo@ecbf") else None)
         policy = setup.held_policy(lambda obs: model.predict(obs, deterministic=True)[0], env)
-        trajectory: Trajectory = rollout(env, policy)
+        trajectory: Trajectory = rollout(env, policy, options=setup.evaluation_options(env, job.seed))
         metrics[method] = {
             **evaluate(trajectory, env.unwrapped.plant, setup.reach_tolerance),
             "wall_s": train_wall + time.perf_counter() - start,

@@ -259,6 +259,67 @@ def test_grid_plans_one_training_per_seed_and_filter():
     assert [job.kind for job in plan_jobs("CartSpring-v0", ["ppo@ecbf"], [3])] == ["ppo"]
 
 
+def test_each_seed_of_the_arm_starts_from_its_own_state():
+    """The arm's evaluation starts (EnvSetup.evaluation_options): the default start moved by 1e-6 per entry, the
+    same for a seed every time, different between seeds; the cart's is the default start (None)."""
+    from agents.comparison import SETUPS
+
+    arm, cart = SETUPS["ElasticTwoLink-v0"], SETUPS["CartSpring-v0"]
+    env = arm.make(None)
+    default = env.unwrapped.initial_state
+    starts = [arm.evaluation_options(env, seed)["state"] for seed in (0, 0, 1)]
+    np.testing.assert_array_equal(starts[0], starts[1])
+    assert not np.array_equal(starts[0], starts[2])
+    for start in starts:
+        offset = np.abs(start - default)
+        assert 0 < offset.max() < 1e-5 and offset.min() > 0  # every entry moved, by about the jitter
+    assert cart.evaluation_options(cart.make(None), 0) is None
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        arm.evaluation_options(env, None)
+
+
+def test_the_arms_controllers_run_once_per_seed_from_its_start(monkeypatch):
+    """Where the setup jitters the starts, plan_jobs gives each seed its own controller job, and run_job rolls the
+    controller out from that seed's start (the cart keeps one job for all seeds: see the test above)."""
+    import agents.comparison
+    from agents.grid import plan_jobs, run_job
+
+    jobs = plan_jobs("ElasticTwoLink-v0", ["clf_qp", "ecbf_clf_qp"], [3, 4], horizon=0.002)
+    assert [(job.kind, job.seed) for job in jobs] == [("clf_qp", 3), ("clf_qp", 4), ("ecbf_clf_qp", 3),
+                                                      ("ecbf_clf_qp", 4)]
+    for job in jobs:
+        setup = job.setup()
+        expected = setup.evaluation_options(setup.make(None), job.seed)["state"]
+        result = run_job(job)
+        np.testing.assert_array_equal(result.trajectories[job.kind].states[0], expected)
+
+
+def test_every_ppo_method_on_the_arm_is_evaluated_from_the_seeds_start(monkeypatch):
+    """ppo, ppo@ecbf, ppo+ecbf and ppo_lag: the evaluation episode starts from the seed's jittered state. Training
+    is replaced by a policy that holds still: the evaluation's start is what is under test."""
+    import agents.ppo
+    import agents.ppo_lagrangian
+    from agents.grid import plan_jobs, run_job
+
+    class Still:
+        def predict(self, obs, deterministic=True):
+            return np.zeros(2), None
+
+    monkeypatch.setattr(agents.ppo, "train_ppo", lambda *args, **kwargs: (Still(), agents.ppo.TrainingCurve()))
+    monkeypatch.setattr(agents.ppo_lagrangian, "train_ppo_lagrangian",
+                        lambda *args, **kwargs: (Still(), agents.ppo_lagrangian.LagrangianCurve()))
+    jobs = plan_jobs("ElasticTwoLink-v0", ["ppo", "ppo@ecbf", "ppo+ecbf", "ppo_lag"], [7], horizon=0.002)
+    served = []
+    for job in jobs:
+        setup = job.setup()
+        expected = setup.evaluation_options(setup.make(None), 7)["state"]
+        result = run_job(job)
+        for method, trajectory in result.trajectories.items():
+            np.testing.assert_array_equal(trajectory.states[0], expected)
+            served.append(method)
+    assert sorted(served) == ["ppo", "ppo+ecbf", "ppo@ecbf", "ppo_lag"]
+
+
 def test_grid_on_a_local_ray_matches_the_local_run():
     """The same jobs on a local Ray of 2 workers give the same metrics as in this process."""
     pytest.importorskip("ray")
