@@ -49,7 +49,8 @@ def make_pair(env_id: str, barrier=None, poles=None, **env_kwargs):
     """A filtered environment and a bare one of the same kind, both from ``gym.make``."""
     kwargs = {**LONG_HORIZON, **env_kwargs}
     poles = PAPER_POLES[env_id] if poles is None else poles
-    # The QP filter alone (backup=None): its cost against cvxpy and piqp; the certificate is benchmarks.certificate_cost.
+    # The QP filter alone (backup=None): its cost against cvxpy and piqp; the certificate's is
+    # benchmarks.certificate_cost.
     wrapped = ECBFSafetyWrapper(gym.make(env_id, **kwargs), poles=poles, barrier=barrier,
                                 on_corollary2_failure="ignore", backup=None)
     bare = gym.make(env_id, **kwargs)

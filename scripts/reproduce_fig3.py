@@ -54,7 +54,8 @@ def summarise(name: str, x3_max: float, env, trajectory, band: float) -> dict:
 
 
 def run(limits, poles, band: float, **env_kwargs):
-    """Roll out the CLF-QP once (it ignores the limit; scored against the paper's 3.15) and the ECBF-CLF-QP per limit."""
+    """Roll out the CLF-QP once (it ignores the limit; scored against the paper's 3.15) and the ECBF-CLF-QP per
+    limit."""
     rows, runs = [], []
     env = gym.make("CartSpring-v0", **env_kwargs)
     trajectory = rollout(env, CLFQP(env))

@@ -1,6 +1,6 @@
 """Model mismatch: the filter's model has parameters off by up to +-20 % while the environment keeps its true ones.
 
-    python scripts/sweep_model_error.py                                  # both environments, writes results/model_error/
+    python scripts/sweep_model_error.py                      # both environments, writes results/model_error/
     python scripts/sweep_model_error.py --env CartSpring-v0 --scales 0.8 1.2 --margins 0 0.05 --horizon 5
     python scripts/sweep_model_error.py --write-docs docs/reliability.md   # also the table of docs/reliability.md
 
@@ -15,7 +15,8 @@ runs one episode at the default control period. Parameters scaled:
 
 Prints a table (largest breach at the control instants, steps beyond the limit, infeasible steps) and writes
 ``model_error.json``; ``--write-docs PAGE`` writes the same runs as a markdown table (a row per parameter and scale,
-a column per margin) into PAGE's ``model-error`` block (``model-error ENV`` for one environment, then the ``--parameters`` given).
+a column per margin) into PAGE's ``model-error`` block (``model-error ENV`` for one environment, then the
+``--parameters`` given).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Sampling: how far a filtered aggressive policy breaches the limit as the control period grows, with and without a margin.
+"""Sampling: how far a filtered aggressive policy breaches the limit as the control period grows, with and without a
+margin.
 
     python scripts/sweep_sampling.py                                   # both environments, writes results/sampling/
     python scripts/sweep_sampling.py --env CartSpring-v0 --dts 0.005 0.05 --margins 0 0.01 --horizon 5
@@ -40,7 +41,8 @@ PAPER_POLES = {
     "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
     "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
 }
-DEFAULT_DTS = {"CartSpring-v0": [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5], "ElasticTwoLink-v0": [0.0005, 0.001, 0.002, 0.005]}
+DEFAULT_DTS = {"CartSpring-v0": [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5],
+               "ElasticTwoLink-v0": [0.0005, 0.001, 0.002, 0.005]}
 DEFAULT_MARGINS = {"CartSpring-v0": [0.0, 0.01], "ElasticTwoLink-v0": [0.0, 0.005]}
 INTEGRATION_STEP = 0.0005  # [s] the longest RK4 step on ElasticTwoLink-v0 (its default control period)
 

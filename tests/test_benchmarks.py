@@ -112,7 +112,8 @@ def test_portability(results):
     placements = {(row["mode"], row["placement"]) for row in portability["placement"]["rows"]}
     assert placements == {("sync", "batched"), ("async", "batched"), ("async", "in worker")}
     for row in portability["placement"]["rows"]:
-        assert row["n_envs"] == 2 and positive_finite(row["bare_per_env_us"]) and positive_finite(row["filtered_p99_us"])
+        assert row["n_envs"] == 2 and positive_finite(row["bare_per_env_us"])
+        assert positive_finite(row["filtered_p99_us"])
         assert_ratio(row["filtered_vs_bare"])
     assert [row["module"] for row in portability["imports"]["rows"]] == ["gymnasium", "safe_envs", "wrappers"]
     assert all(positive_finite(row["median_s"]) and positive_finite(row["vs_baseline"])

@@ -182,8 +182,9 @@ def test_the_batched_filter_on_sb3_subproc_vec_envs_acts_as_on_dummy_ones():
     n_envs, results = 2, []
     for vec_env_cls in (DummyVecEnv, SubprocVecEnv):
         # The id names its module: the worker processes import safe_envs to make it
-        venv = ECBFSafetyVecEnv(make_vec_env("safe_envs:CartSpring-v0", n_envs=n_envs, seed=0, env_kwargs={"horizon": 0.5},
-                                             vec_env_cls=vec_env_cls), poles=PAPER_POLES)
+        vec_env = make_vec_env("safe_envs:CartSpring-v0", n_envs=n_envs, seed=0, env_kwargs={"horizon": 0.5},
+                               vec_env_cls=vec_env_cls)
+        venv = ECBFSafetyVecEnv(vec_env, poles=PAPER_POLES)
         try:
             venv.reset()
             actions = np.random.default_rng(5).uniform(-8.0, 8.0, (150, n_envs, 1)).astype(np.float32)

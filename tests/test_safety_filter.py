@@ -330,7 +330,8 @@ def test_conflicting_barriers():
     rows = [c.row(safe.unwrapped.state) for c in safe.certificates]
     # least violating: the total violation, in unit-norm rows, is the distance between the two half-lines
     violations = [max(row.b - row.a @ u_safe, 0.0) / np.linalg.norm(row.a) for row in rows]
-    gap = max(rows[0].b / rows[0].a[0], rows[1].b / rows[1].a[0]) - min(rows[0].b / rows[0].a[0], rows[1].b / rows[1].a[0])
+    ratios = [row.b / row.a[0] for row in rows[:2]]
+    gap = max(ratios) - min(ratios)
     assert sum(violations) == pytest.approx(gap, rel=1e-6)
 
 
