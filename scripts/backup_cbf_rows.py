@@ -127,7 +127,9 @@ def run(env_ids, gammas, horizons, policy_names) -> list[dict]:
         probe = make(env_id, None, horizons[env_id], None)
         poles = [c.poles.tolist() for c in probe.certificates]
         policies = battery(probe)
-        for gamma in (None, *gammas[:1]):  # compile (or load) the rollout kernels before any episode is timed
+        # Compile (or load) the rollout kernels before any episode is timed: the plain certificate's and the rows'.
+        # One gamma suffices: gamma is a Python number of the rows' filter, not part of the compiled source.
+        for gamma in (None, *gammas[:1]):
             warm = make(env_id, gamma, horizons[env_id], poles)
             warm.reset(seed=0)
             warm.step(np.zeros(warm.action_space.shape, dtype=warm.action_space.dtype))
