@@ -583,12 +583,15 @@ def test_square_and_singular_cost_matrices_give_their_exact_minimisers():
 
 
 def test_one_row_walk_matches_the_batch_projection():
-    """The float closed form (a walk along the multiplier) against the numpy batch closed form (a search over all
-    kinks at once), two implementations of the same KKT solution: 3000 random problems with m up to 5, zero and
-    tiny row entries, infinite bounds and infeasible rows."""
+    """The float closed form (a walk along the multiplier) and its compiled batch (project_onto_halfspace_box)
+    against a second algorithm for the same KKT solution, a numpy search over all kinks at once
+    (tests/kink_search.py): 3000 random problems with m up to 5, zero and tiny row entries, infinite bounds and
+    infeasible rows; then the same problems as one batch."""
+    from kink_search import kink_search
     from wrappers import project_onto_halfspace_box
 
     rng = np.random.default_rng(SEED)
+    problems = []
     for _ in range(3000):
         m = int(rng.integers(1, 6))
         u_min = rng.uniform(-3.0, 0.0, m)
@@ -599,17 +602,31 @@ def test_one_row_walk_matches_the_batch_projection():
         a[rng.random(m) < 0.2] = 0.0
         a *= 1e-6 if rng.random() < 0.1 else 1.0
         single = SafetyQP(m, 1, u_min=u_min, u_max=u_max).project_one_row(reference.tolist(), a.tolist(), float(b))
-        batch = project_onto_halfspace_box(reference[None], a[None], np.array([b]), u_min, u_max)
-        assert single.status == batch.status[0] and single.feasible == bool(batch.feasible[0])
-        np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-12)
+        u, feasible, status, _ = kink_search(reference[None], a[None], np.array([b]), u_min, u_max)
+        assert single.status == status[0] and single.feasible == bool(feasible[0])
+        np.testing.assert_allclose(single.u, u[0], rtol=1e-12, atol=1e-12)
         if single.feasible and np.linalg.norm(a) > 0:
             assert a @ single.u >= b - 1e-12 * np.linalg.norm(a) * (1.0 + np.abs(single.u).max())
+        batch = project_onto_halfspace_box(reference[None], a[None], np.array([b]), u_min, u_max)
+        assert batch.status[0] == single.status and bool(batch.feasible[0]) == single.feasible
+        np.testing.assert_allclose(batch.u[0], single.u, rtol=1e-12, atol=1e-12)
+        problems.append((m, u_min, u_max, reference, a, b, single))
+    for m in range(1, 6):  # one batch per input count: the compiled loop over rows, against the walk row by row
+        rows = [problem for problem in problems if problem[0] == m]
+        for u_min, u_max in {(tuple(p[1]), tuple(p[2])) for p in rows[:3]}:
+            same_box = [p for p in rows if tuple(p[1]) == u_min and tuple(p[2]) == u_max]
+            batch = project_onto_halfspace_box(np.array([p[3] for p in same_box]), np.array([p[4] for p in same_box]),
+                                               np.array([p[5] for p in same_box]), np.array(u_min), np.array(u_max))
+            for k, problem in enumerate(same_box):
+                assert batch.status[k] == problem[6].status
+                np.testing.assert_allclose(batch.u[k], problem[6].u, rtol=1e-12, atol=1e-12)
 
 
 def test_relaxed_row_whose_penalty_kink_comes_before_the_bounds():
     """A box so wide (1e9) that the relaxed problem's slack takes over (its kink at lam = rho' = 1e6 max(1, |r|))
     before the entries reach their bounds: no vertex shortcut, the walk stops inside the box; it agrees with the
-    batch closed form and is not a vertex."""
+    kink search (tests/kink_search.py) and with the compiled batch, and is not a vertex."""
+    from kink_search import kink_search
     from wrappers import project_onto_halfspace_box
 
     rng = np.random.default_rng(SEED + 1)
@@ -619,8 +636,10 @@ def test_relaxed_row_whose_penalty_kink_comes_before_the_bounds():
         b = 2.0 * np.abs(a).sum() * 1e9  # beyond the row's reach over the box
         single = SafetyQP(m, 1, u_min=u_min, u_max=u_max).project_one_row(reference.tolist(), a.tolist(), float(b))
         batch = project_onto_halfspace_box(reference[None], a[None], np.array([b]), u_min, u_max)
-        assert single.status == batch.status[0] == "relaxed"
-        np.testing.assert_allclose(single.u, batch.u[0], rtol=1e-12, atol=1e-3)
+        u, _, status, _ = kink_search(reference[None], a[None], np.array([b]), u_min, u_max)
+        assert single.status == batch.status[0] == status[0] == "relaxed"
+        np.testing.assert_allclose(single.u, u[0], rtol=1e-12, atol=1e-3)
+        np.testing.assert_allclose(batch.u[0], single.u, rtol=1e-12, atol=1e-12)
         assert np.all(np.abs(single.u) < 1e9)  # stopped short of the vertex, as the exact penalty says
 
 

@@ -255,24 +255,27 @@ class BatchSafetyFilter:
             reference = np.where(nominal_invalid[:, None], 0.0, u_nominal)
 
         rows = [certificate.rows(states) for certificate in self.certificates]
-        a = np.stack([row.a for row in rows], axis=1)  # (N, n_barriers, m)
-        b = np.stack([row.b for row in rows], axis=1)  # (N, n_barriers)
         if self.closed_form:
-            # The closed form is for finite rows; a state whose row is not finite goes to SafetyQP, which takes
-            # it as an infeasible row (the single wrapper does the same).
-            broken = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
-            solution = project_onto_halfspace_box(reference, np.where(broken[:, None], 0.0, a[:, 0]),
-                                                  np.where(broken, -1.0, b[:, 0]), self.u_min, self.u_max,
+            # One barrier: its rows as they come (N, m) and (N,), without stacking (each array operation costs
+            # about a microsecond at any N). The closed form is for finite rows; a state whose row is not finite
+            # goes to SafetyQP, which takes it as an infeasible row (the single wrapper does the same).
+            a, b = rows[0].a, rows[0].b
+            broken = ~(np.isfinite(a).all(axis=1) & np.isfinite(b))
+            if broken.any():
+                a, b = np.where(broken[:, None], 0.0, a), np.where(broken, -1.0, b)
+            solution = project_onto_halfspace_box(reference, a, b, self.u_min, self.u_max,
                                                   relaxation_penalty=self._qp.relaxation_penalty)
             u_safe, feasible, status, slack = solution.u, solution.feasible, solution.status, solution.slack[:, None]
             if broken.any():
                 identity = np.eye(self.plant.n_inputs)
                 for k in np.flatnonzero(broken):
-                    result = self._qp.solve(identity, reference[k], hard_a=a[k], hard_b=b[k],
-                                            cost_minimiser=reference[k])
+                    result = self._qp.solve(identity, reference[k], hard_a=rows[0].a[k, None],
+                                            hard_b=rows[0].b[k, None], cost_minimiser=reference[k])
                     u_safe[k], feasible[k], status[k], slack[k] = (result.u, result.feasible, result.status,
                                                                    result.hard_slack)
         else:
+            a = np.stack([row.a for row in rows], axis=1)  # (N, n_barriers, m)
+            b = np.stack([row.b for row in rows], axis=1)  # (N, n_barriers)
             u_safe, feasible, status, slack = self._solve_each(states, reference, a, b)
         backup = certified = backup_invalid = share = None
         if self.backup_certificate is not None:
@@ -288,7 +291,7 @@ class BatchSafetyFilter:
             status=np.asarray(status, dtype=object),
             nominal_invalid=nominal_invalid,
             barrier_slack=slack,
-            barriers=np.stack([row.eta[:, 0] for row in rows], axis=1),
+            barriers=rows[0].eta[:, :1] if len(rows) == 1 else np.stack([row.eta[:, 0] for row in rows], axis=1),
             backup=backup,
             certified=certified,
             backup_invalid=backup_invalid,
