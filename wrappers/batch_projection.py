@@ -8,8 +8,8 @@ multiplier as :meth:`wrappers.SafetyQP.project_one_row` (the single wrapper's cl
 compiled loop over the batch; the answers equal the single wrapper's to rounding (the row's norm is computed by
 C's ``hypot`` here and by Python's ``math.hypot`` there).
 
-Compiled on first use and cached by numba beside this file (or in numba's user cache where that is not writable),
-so later processes load it.
+Compiled on the first batch (about 7 s on a loaded 2-core machine) and cached by numba beside this file, or in
+numba's user cache where that is not writable, so that later processes load it (about 1 s with numba's import).
 """
 
 from __future__ import annotations
