@@ -77,7 +77,8 @@ class CLFQP:
         self.clf = RESCLF(self.plant, **settings)
         self.certificates = list(certificates)
         if on_corollary2_failure not in ("warn", "raise", "ignore"):
-            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
+            raise ValueError("on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got "
+                             f"{on_corollary2_failure!r}")
         self.on_corollary2_failure = on_corollary2_failure
         space = env.action_space
         self._qp = SafetyQP(

@@ -40,7 +40,8 @@ try:
 except ImportError as error:  # pragma: no cover - only without the extra
     raise ImportError('agents.ppo needs stable-baselines3 and torch: pip install -e ".[rl]"') from error
 
-__all__ = ["ActionRange", "ActionRepeat", "InterventionPenalty", "SafetyStatsCallback", "TrainingCurve", "make_rl_env", "train_ppo"]
+__all__ = ["ActionRange", "ActionRepeat", "InterventionPenalty", "SafetyStatsCallback", "TrainingCurve", "make_rl_env",
+           "train_ppo"]
 
 
 class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):

@@ -45,7 +45,8 @@ def validated_poles(poles, relative_degree: int, name: str = "barrier") -> np.nd
     try:
         array = np.asarray(poles)
     except (TypeError, ValueError) as error:
-        raise ValueError(f"poles for {name} must be a sequence of {relative_degree} real numbers; got {poles!r}") from error
+        raise ValueError(f"poles for {name} must be a sequence of {relative_degree} real numbers; got "
+                         f"{poles!r}") from error
     if array.ndim != 1 or array.shape[0] != relative_degree:
         raise ValueError(
             f"poles for {name} must have {relative_degree} entries, one per derivative of the barrier "

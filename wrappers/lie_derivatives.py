@@ -186,7 +186,8 @@ def lie_derivatives(plant: ControlAffinePlant, expression, name: str = "h") -> L
     unknown = expression.free_symbols - set(plant.state_symbols)
     if unknown:
         raise ValueError(
-            f"{name} may depend only on the state symbols {plant.state_symbols}; it also uses {sorted(map(str, unknown))}"
+            f"{name} may depend only on the state symbols {plant.state_symbols}; it also uses "
+            f"{sorted(map(str, unknown))}"
         )
     per_plant = _CACHE.setdefault(plant, {})
     if expression in per_plant:

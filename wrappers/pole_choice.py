@@ -88,8 +88,9 @@ class PoleChoice:
         Their scale s [1/s], a grid value.
     smallest_scale : float
         The smallest s (bisected between ``scale`` and the next grid value below it, relative tolerance 1e-9; the
-        first grid value when that one already works) at which Corollary 2 still holds: poles -s' shape work for s' in [smallest_scale, scale], and on the grid for
-        every value from ``scale`` up to the largest tried (``largest_scale``).
+        first grid value when that one already works) at which Corollary 2 still holds: poles -s' shape work for s'
+        in [smallest_scale, scale], and on the grid for every value from ``scale`` up to the largest tried
+        (``largest_scale``).
     largest_scale : float
         The largest grid scale tried.
     n_states : int
