@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -165,6 +166,9 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         "code_digest": code_digest(),
         "jobs": len(jobs),
         "jobs_loaded": sum(result.loaded for result in results),  # --resume: from DIR/jobs, not run by this call
+        # Each job once: a job that trains one policy and evaluates it twice (ppo, ppo@ecbf) reports the training in
+        # both methods' wall times, so its longest method's stands for it (short by the other evaluation).
+        "jobs_wall_s": sum(max(metrics["wall_s"] for metrics in result.metrics.values()) for result in results),
         "methods": {method: summarise_runs(runs) for method, runs in per_method.items()},
     }
     return report, trajectories, curves
@@ -304,15 +308,27 @@ def main(argv=None) -> dict:
         print(format_table(rows, table_columns(report)))
         (out / "report.json").write_text(json.dumps(report, indent=2))
         if args.write_docs is not None:
-            command = command_line("python train.py", sys.argv[1:] if argv is None else argv)
-            notes = [] if not report["jobs_loaded"] else [
-                f"{report['jobs_loaded']} of the {report['jobs']} jobs were loaded from {out.as_posix()}/jobs "
-                "(--resume): an earlier run of the same code finished them. The time above is this run's; the wall "
-                "column is each method's own jobs'."]
-            write_docs(args.write_docs, out.as_posix(), command, report["elapsed_s"],
-                       format_markdown(rows, table_columns(report)), notes)
+            # The command that reproduces the table: --resume only changes where the jobs' results come from.
+            command = command_line("python train.py", [a for a in (sys.argv[1:] if argv is None else argv)
+                                                       if a != "--resume"])
+            wall_s, notes = report["elapsed_s"], []
+            if report["jobs_loaded"]:
+                # This call's own time says nothing of what the table cost: the jobs' wall times do.
+                wall_s = report["jobs_wall_s"]
+                notes = [f"{report['jobs_loaded']} of the {report['jobs']} jobs were loaded from "
+                         f"{out.as_posix()}/jobs (--resume): earlier calls of the same command on the same code ran "
+                         "them. The time above is the sum of the jobs' own wall times; the wall column is each "
+                         "method's jobs'."]
+            write_docs(args.write_docs, out.as_posix(), command, wall_s, format_markdown(rows, table_columns(report)),
+                       notes)
         if not args.no_plot:
             plot(report, trajectories, curves, out)
+            if args.write_docs is not None:  # the figures that the page or a page beside it shows, there
+                pages = "".join(page.read_text() for page in args.write_docs.parent.glob("*.md"))
+                for name in ("learning_curves", "evaluation", "pareto"):
+                    figure = f"{out.name}_{name}.png"  # <DIR's name>_<plot>.png
+                    if (out / f"{name}.png").exists() and f"({figure})" in pages:
+                        shutil.copyfile(out / f"{name}.png", args.write_docs.parent / figure)
         print(f"wrote {out / 'report.json'}")
         reports[env_id] = report
     return reports[args.env[0]] if len(args.env) == 1 else reports

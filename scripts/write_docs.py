@@ -12,8 +12,8 @@ its JSON, between the ``<!-- name:begin -->`` and ``<!-- name:end -->`` markers 
 command and the time it took (``agents.report.write_tables``). After the writers, the tables derived from theirs are
 written from the pages themselves: the README's headline tables, the summary of the PPO-Lagrangian sweep, and the
 list of writers with their durations (``write-docs`` in docs/performance.md). The durations listed are the ones
-each writer measured and wrote above its tables; for the train.py runs, which are not timed as a whole, the sum of
-the jobs' wall times in their report.json, as their blocks say.
+each writer measured and wrote above its tables: for a train.py run its wall time, or, when earlier calls ran its
+jobs (loaded with ``--resume``), the sum of its jobs' wall times, as its block says.
 """
 
 from __future__ import annotations
@@ -288,8 +288,7 @@ def readme_headline(root: Path) -> list[str]:
         "**Speed** (ratios measured in one process each):", "",
         format_markdown(speed, [("what", "measure", "s"), ("value", "ratio", "s"), ("page", "page", "s")]), "",
         f"Regenerating these pages' tables (`python scripts/write_docs.py`) took {format_duration(totals(root)[0])} "
-        f"of wall time on a shared 2-core machine, the train.py runs aside ({format_duration(totals(root)[1])} of "
-        "jobs); "
+        f"of wall time on a shared 2-core machine, the train.py runs aside ({format_duration(totals(root)[1])} more); "
         "[docs/performance.md](docs/performance.md#regenerating-the-docs-tables) lists every writer.",
     ]
 
@@ -307,13 +306,13 @@ def listing(root: Path) -> list[str]:
         seconds = duration_of(block(root, writer.page, writer.blocks[0]))
         command = command_line("python", writer.command(writer.page))
         rows.append({"name": writer.name, "page": writer.page, "command": f"`{command}`",
-                     "duration": format_duration(seconds) + (" (jobs' wall times)" if writer.rl else "")})
+                     "duration": format_duration(seconds)})
     return ["Written by `python scripts/write_docs.py` from the first line of each writer's blocks.", "",
             format_markdown(rows, [("name", "writer", "s"), ("page", "page", "s"), ("command", "command", "s"),
                                    ("duration", "duration", "s")]), "",
             f"All but the train.py runs: {format_duration(totals(root)[0])} (`python scripts/write_docs.py`); the "
-            f"train.py runs (`--with-rl`): {format_duration(totals(root)[1])} of jobs' wall times, less on two Ray "
-            "workers.",
+            f"train.py runs (`--with-rl`): {format_duration(totals(root)[1])}, as their blocks give it (a run's wall "
+            "time; for a run whose jobs earlier calls ran, loaded with `--resume`, the sum of its jobs' wall times).",
             "The derived tables (the README's headline, the multiplier sweep's summary and this list) take well "
             "under a second. The durations are wall times on a 2-core machine shared with other work, as each "
             "writer measured them (several ran side by side, under load averages of 6 to 14), so an idle machine "

@@ -429,15 +429,21 @@ def test_code_digest_follows_the_source(tmp_path, monkeypatch):
 
 
 def test_train_resumes_from_the_jobs_an_earlier_run_kept(report, tmp_path):
-    """train.py --resume on the fixture's kept jobs loads them all and reports the same methods; the page says so."""
+    """train.py --resume on the fixture's kept jobs loads them all and reports the same methods; the page says so,
+    gives the command without --resume and the jobs' own wall times (not this call's), and gets the figure it
+    shows (and only that one) beside it."""
     import shutil
+
+    from agents.comparison import CONTROLLERS
+    from agents.report import format_duration, read_blocks
 
     data, out = report
     shutil.copytree(out / "jobs", tmp_path / "jobs")
-    (tmp_path / "page.md").write_text("# Results\n")
+    shown = f"{tmp_path.name}_evaluation.png"
+    (tmp_path / "page.md").write_text(f"# Results\n\n![the evaluation]({shown})\n")
     subprocess.run(
         [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--seed", "0", "1", "--horizon", "6",
-         "--no-progress", "--no-plot", "--resume", "--out", str(tmp_path), "--write-docs", str(tmp_path / "page.md")],
+         "--no-progress", "--resume", "--out", str(tmp_path), "--write-docs", str(tmp_path / "page.md")],
         capture_output=True, text=True, timeout=300, check=True,
     )
     resumed = json.loads((tmp_path / "report.json").read_text())
@@ -445,4 +451,18 @@ def test_train_resumes_from_the_jobs_an_earlier_run_kept(report, tmp_path):
     for method, metrics in data["methods"].items():
         assert resumed["methods"][method]["returns"] == metrics["returns"]
         assert resumed["methods"][method]["violations_train"] == metrics["violations_train"]
-    assert f"{data['jobs']} of the {data['jobs']} jobs were loaded from" in (tmp_path / "page.md").read_text()
+    page = (tmp_path / "page.md").read_text()
+    assert f"{data['jobs']} of the {data['jobs']} jobs were loaded from" in page
+    first_line = read_blocks(page)[f"train.py {tmp_path.as_posix()}"].lstrip().splitlines()[0]
+    assert "--resume" not in first_line
+    # Each job once, from the first run: ppo and ppo@ecbf share a job per seed (its longest method's wall time
+    # stands for it), and on the cart a controller runs once for every seed.
+    per_job = {}
+    for method, metrics in data["methods"].items():
+        for seed, wall in zip(metrics["seeds"], metrics["wall_s_per_seed"]):
+            job = (method,) if method in CONTROLLERS else ("ppo" if method == "ppo@ecbf" else method, seed)
+            per_job[job] = max(per_job.get(job, 0.0), wall)
+    assert resumed["jobs_wall_s"] == pytest.approx(sum(per_job.values()))
+    assert f"({format_duration(resumed['jobs_wall_s'])} on " in first_line
+    assert (tmp_path / shown).exists() and (tmp_path / "evaluation.png").exists()
+    assert not (tmp_path / f"{tmp_path.name}_pareto.png").exists() and (tmp_path / "pareto.png").exists()
