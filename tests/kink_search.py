@@ -1,8 +1,8 @@
 """An independent reference for the closed-form projection onto a halfspace and a box, for the tests.
 
 The package solves ``min ||u - reference||^2`` s.t. ``a . u >= b``, ``u_min <= u <= u_max`` by a walk along the
-multiplier lam, kink by kink (``SafetyQP.project_one_row``, and compiled over a batch in
-``wrappers.batch_projection``). This is a second algorithm for the same KKT solution: every kink of
+multiplier lam, kink by kink (``wrappers.row_projection``: one row for ``SafetyQP.project_one_row``, and a
+batch for ``project_onto_halfspace_box``). This is a second algorithm for the same KKT solution: every kink of
 u(lam) = clip(reference + lam a) at once, sorted, and the segment that crosses b found by a vectorised search
 (with the relaxed problem's slack kink at lam = rho' = rho max(1, max |reference|) where no input meets the row).
 Returns (u, feasible, status, slack) as ``wrappers.BatchProjection`` holds them.

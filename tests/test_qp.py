@@ -583,10 +583,10 @@ def test_square_and_singular_cost_matrices_give_their_exact_minimisers():
 
 
 def test_one_row_walk_matches_the_batch_projection():
-    """The float closed form (a walk along the multiplier) and its compiled batch (project_onto_halfspace_box)
-    against a second algorithm for the same KKT solution, a numpy search over all kinks at once
-    (tests/kink_search.py): 3000 random problems with m up to 5, zero and tiny row entries, infinite bounds and
-    infeasible rows; then the same problems as one batch."""
+    """The single wrapper's closed form (project_one_row: the compiled walk along the multiplier, on a row
+    normalised in Python) and the compiled batch (project_onto_halfspace_box) against a second algorithm for the
+    same KKT solution, a numpy search over all kinks at once (tests/kink_search.py): 3000 random problems with m up
+    to 5, zero and tiny row entries, infinite bounds and infeasible rows; then the same problems as one batch."""
     from kink_search import kink_search
     from wrappers import project_onto_halfspace_box
 

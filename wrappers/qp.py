@@ -32,6 +32,8 @@ from typing import NamedTuple
 import numpy as np
 import piqp
 
+from wrappers.row_projection import project_rows, project_unit_row
+
 __all__ = ["BatchProjection", "QPResult", "SafetyQP", "project_onto_halfspace_box"]
 
 _ROW_SCALE_FLOOR = 1e-12  # below this norm a row has no input direction: it holds or fails as it stands
@@ -130,6 +132,7 @@ class SafetyQP:
         self.closed_form = bool(closed_form) and self.n_hard == 1 and self.n_soft == 0
         self._identity = np.eye(m)
         self._bounds = list(zip(self.u_min.tolist(), self.u_max.tolist()))
+        self._walk_scratch = (np.empty(m), np.empty(2 * m + 1), np.empty(2 * m + 1))  # project_unit_row's
         self._solver = self._new_solver()
         self._relaxed_solver = self._new_solver()
         self._is_set_up = False
@@ -343,12 +346,16 @@ class SafetyQP:
 
     def project_one_row(self, reference: list, a: list, b: float, free: list | None = None,
                         minimiser: np.ndarray | None = None) -> QPResult:
-        """The closed form of ``min ||u - reference||^2`` s.t. ``a . u >= b`` and the bounds, on Python floats.
+        """The closed form of ``min ||u - reference||^2`` s.t. ``a . u >= b`` and the bounds, for one problem.
 
         What :meth:`solve` does for one hard row in the identity metric after checking its arguments; a caller
         that has checked them (m finite entries each, ``b`` finite) calls it directly, as the wrapper does every
         step. ``free`` is the cost's minimiser as a list (default ``reference``), and ``minimiser`` the array
         returned, unchanged, when it already meets the row (default: a new array of ``free``).
+
+        The test that ``free`` meets the row and the bounds (most steps) is made here; otherwise the row is solved by
+        the compiled walk that the vector filters' batch also runs (:func:`wrappers.row_projection.project_unit_row`),
+        on the row normalised here.
         """
         free = reference if free is None else free
         bounds = self._bounds
@@ -365,29 +372,17 @@ class SafetyQP:
         # would not change this test: it is made on the raw bound, and the reach computed only when needed.
         if inside and _dot(a_unit, free) >= b_unit:
             u = np.array(free) if minimiser is None else minimiser
-            u_list, feasible, status = free, True, "unconstrained"
+            feasible, status = True, "unconstrained"
         else:
-            reach_low = reach_high = 0.0
-            for entry, (low, high) in zip(a_unit, bounds):
-                if entry > 0:
-                    reach_low, reach_high = reach_low + entry * low, reach_high + entry * high
-                elif entry < 0:
-                    reach_low, reach_high = reach_low + entry * high, reach_high + entry * low
-            b_unit = min(max(b_unit, reach_low - 1.0), reach_high + 1.0)
-            u_list = [min(max(entry, low), high) for entry, (low, high) in zip(reference, bounds)]
-            infeasible = reach_high < b_unit
-            if _dot(a_unit, u_list) < b_unit:
-                # A hard row where the box can meet it, the relaxed problem's exact penalty where it cannot.
-                penalty = self.relaxation_penalty * max(1.0, max(map(abs, reference))) if infeasible else math.inf
-                vertex = _best_vertex_within(reference, a_unit, bounds, penalty) if infeasible else None
-                u_list = vertex or _projection_onto_row(reference, a_unit, b_unit, bounds, penalty)
-            feasible = not infeasible or b_unit - _dot(a_unit, u_list) <= _RELAXED_FEASIBILITY_TOLERANCE
+            u = np.empty(self.n_inputs)
+            feasible = project_unit_row(np.array(reference, dtype=float), np.array(a_unit), b_unit, self.u_min,
+                                        self.u_max, self.relaxation_penalty, _RELAXED_FEASIBILITY_TOLERANCE, u,
+                                        *self._walk_scratch)
             status = "solved" if feasible else "relaxed"
-            u = np.array(u_list)
         feasible = feasible and not (inert and b > 0)
         # hard_slack: a new array each time, never a shared one: users keep what ends up in info (Gymnasium's
         # checker). Positional: a named tuple is made faster so, and this runs every control period.
-        hard_slack = np.zeros(1) if feasible else np.array([max(b - _dot(a, u_list), 0.0)])
+        hard_slack = np.zeros(1) if feasible else np.array([max(b - _dot(a, u.tolist()), 0.0)])
         return QPResult(u, _NO_SLACK, hard_slack, feasible, status, 0)
 
     def _relaxed(self, p, c, g, h_u, x_l, x_u, hard_a, hard_b, first_status) -> QPResult:
@@ -550,11 +545,9 @@ def project_onto_halfspace_box(reference, a, b, u_min, u_max, relaxation_penalty
     scaled to unit norm first, the normalised bound is clipped to just outside the row's range over the box, and a
     row with (numerically) no input direction is ignored by the projection and reported infeasible when it fails.
 
-    Each problem is solved by :meth:`SafetyQP.project_one_row`'s walk, compiled over the batch
-    (:func:`wrappers.batch_projection.project_rows`): the same answers as the single wrapper's, to rounding.
+    Each problem is solved by the walk that :meth:`SafetyQP.project_one_row` runs, in one compiled loop over the
+    batch (:func:`wrappers.row_projection.project_rows`): the same answers as the single wrapper's, to rounding.
     """
-    from wrappers.batch_projection import project_rows  # numba: imported on the first batch
-
     reference = np.ascontiguousarray(reference, dtype=float)
     u, feasible, status_code, slack = project_rows(
         reference, np.ascontiguousarray(a, dtype=float), np.ascontiguousarray(b, dtype=float),
@@ -573,91 +566,6 @@ def _bounds_of(bound, shape) -> np.ndarray:
 
 def _dot(a, u) -> float:
     return sum(map(operator.mul, a, u))
-
-
-def _best_vertex_within(reference, a, bounds, penalty) -> list | None:
-    """The relaxed problem's usual answer, or None: where every entry the row uses reaches the bound it points to at
-    a multiplier lam below the penalty's kink, :func:`_projection_onto_row`'s walk ends past all of them, at the box
-    vertex that maximises a . u (entries the row ignores keep the clipped reference). The same answer, to the bit,
-    without the walk."""
-    vertex = []
-    for r, a_i, (low, high) in zip(reference, a, bounds):
-        if a_i == 0:
-            vertex.append(min(max(r, low), high))
-            continue
-        toward = high if a_i > 0 else low
-        if not (r - toward) / a_i >= -penalty:  # reached only past the penalty's kink (or an unbounded side)
-            return None
-        vertex.append(toward)
-    return vertex
-
-
-def _projection_onto_row(reference, a, b, bounds, penalty) -> list:
-    """:func:`_on_row` for one problem, in Python floats (lists ``reference``, ``a``; ``bounds`` of (low, high)):
-    clip(reference + lam a) at the lam > 0 where a . u(lam) + max(0, (lam - penalty) / 2) = b.
-
-    One walk along lam: the left side is piecewise linear with slope sum(a_i^2) over the entries inside their
-    bounds (plus 1/2 past the penalty), so it is followed kink by kink, from its value at lam = 0, to the segment
-    where it reaches b; there lam is one division.
-    """
-    # The usual case first: the projection onto the row's hyperplane, lam = (b - a . reference) / |a|^2, already
-    # inside the box. Then it is the answer (the walk would end on the segment where every entry is free, with
-    # this same division), and no bound is touched.
-    lam = (b - _dot(a, reference)) / _dot(a, a)
-    if lam > 0:
-        u = [r + lam * a_i for r, a_i in zip(reference, a)]
-        if all(low <= entry <= high for entry, (low, high) in zip(u, bounds)):
-            return u
-    value, slope, events = 0.0, 0.0, []  # events: (lam, change of slope)
-    for r, a_i, (low, high) in zip(reference, a, bounds):
-        if a_i == 0:
-            continue
-        weight = a_i * a_i
-        # The entry moves from its start toward `toward` (the bound a_i points to) and stops there.
-        start, toward = (low, high) if a_i > 0 else (high, low)
-        if (r - start) * a_i < 0:  # below the box on a_i's side: enters it at lam = (start - r) / a_i
-            value += a_i * start
-            events.append(((start - r) / a_i, weight))
-        elif (r - toward) * a_i < 0:  # inside the box: moves from lam = 0
-            value += a_i * r
-            slope += weight
-        else:  # already at (or past) the far bound: stays there
-            value += a_i * toward
-            continue
-        leave = (toward - r) / a_i
-        if math.isfinite(leave):
-            events.append((leave, -weight))
-    if math.isfinite(penalty):
-        events.append((penalty, 0.5))
-    events.sort()
-    lam, end = 0.0, math.inf
-    for kink, change in events:
-        if kink > lam:
-            reached = value + slope * (kink - lam)
-            if reached >= b:
-                end = kink
-                break
-            value, lam = reached, kink
-        slope += change
-    # The segment [lam, end] crosses b. The walk's running sums carry rounding from every kink before it, so the
-    # line on the segment is recomputed from the entries: which move with lam there (and the slack, past its
-    # kink), and what the others contribute.
-    probe = 0.5 * (lam + end) if end < math.inf else lam + 1.0
-    fixed_part, gain = 0.0, 0.0
-    for r, a_i, (low, high) in zip(reference, a, bounds):
-        if a_i != 0:
-            moved = r + probe * a_i
-            if low < moved < high:
-                fixed_part += a_i * r
-                gain += a_i * a_i
-            else:
-                fixed_part += a_i * min(max(moved, low), high)
-    if probe > penalty:
-        fixed_part -= 0.5 * penalty
-        gain += 0.5
-    # No gain is left only past every kink of a row the box meets exactly at its best vertex: that vertex.
-    lam = (b - fixed_part) / gain if gain > 0 else lam
-    return [min(max(r + lam * a_i, low), high) for r, a_i, (low, high) in zip(reference, a, bounds)]
 
 
 _ACTIVE_TOLERANCE = 1e-5  # a row or bound this close to tight at piqp's answer is taken as active
