@@ -1,6 +1,10 @@
 """SafetyQP checked against scipy (SLSQP, linprog), the KKT conditions and closed forms."""
 
 import itertools
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -680,3 +684,27 @@ def test_unconstrained_agrees_with_solve():
         assert np.array_equal(fast.u, general.u) and fast.u.base is target  # a view of the minimiser, as solve's
         assert np.array_equal(fast.hard_slack, general.hard_slack) and fast.soft_slack.shape == (0,)
     assert answered > 300 and handed_over > 300  # both outcomes were tried
+
+
+def test_the_closed_form_is_compiled_when_the_qp_is_built_not_in_a_control_period():
+    """numba compiles on a function's first call: SafetyQP compiles the walk when it is built for the closed form, for
+    the argument types that project_one_row and the batch pass, so an active row later adds no signature (a first
+    call inside a control loop would stall that period by seconds). In a fresh process: nothing compiled before."""
+    code = """
+import numpy as np
+from wrappers import project_onto_halfspace_box, row_projection
+from wrappers.qp import SafetyQP
+counts = lambda: (len(row_projection.project_unit_row.signatures), len(row_projection.project_rows.signatures))
+before = counts()
+SafetyQP(2, 1, u_min=[-1.0, -1.0], u_max=[1.0, 1.0], closed_form=False)
+unused = counts()
+qp = SafetyQP(2, 1, u_min=[-1.0, -2.0], u_max=[1.0, 2.0])
+built = counts()
+result = qp.project_one_row([0.0, 0.0], [1.0, 1.0], 1.5)
+project_onto_halfspace_box(np.zeros((3, 2)), np.ones((3, 2)), np.ones(3), -np.ones(2), np.ones(2))
+import json
+print(json.dumps([before, unused, built, counts(), result.status]))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout
+    assert json.loads(out) == [[0, 0], [0, 0], [1, 1], [1, 1], "solved"]

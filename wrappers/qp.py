@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 import piqp
 
-from wrappers.row_projection import project_rows, project_unit_row
+from wrappers.row_projection import compile_now, project_rows, project_unit_row
 
 __all__ = ["BatchProjection", "QPResult", "SafetyQP", "project_onto_halfspace_box"]
 
@@ -133,6 +133,8 @@ class SafetyQP:
         self._identity = np.eye(m)
         self._bounds = list(zip(self.u_min.tolist(), self.u_max.tolist()))
         self._walk_scratch = (np.empty(m), np.empty(2 * m + 1), np.empty(2 * m + 1))  # project_unit_row's
+        if self.closed_form:
+            compile_now()  # here, not in the first control period whose row is active
         self._solver = self._new_solver()
         self._relaxed_solver = self._new_solver()
         self._is_set_up = False

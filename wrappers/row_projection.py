@@ -7,19 +7,21 @@ closed form every control period, and :func:`wrappers.qp.project_onto_halfspace_
 which runs it over the rows in one compiled loop (:func:`project_rows`). The two normalise the row themselves (the
 single wrapper by Python's ``math.hypot``, the batch by C's ``hypot``), so their answers agree to rounding.
 
-Compiled on the first call and cached by numba beside this file, or in numba's user cache where that is not
-writable, so that later processes load it: about 4 s for the first row and 1.3 s more for the first batch on a
-2-core machine with other work running, 0.4 s in all from the cache.
+Compiled by :func:`compile_now` (which :class:`wrappers.SafetyQP` calls when it is built for the closed form, so that
+no control period pays for it) and cached by numba beside this file, or in numba's user cache where that is not
+writable, so that later processes load it: about 5 s cold on a 2-core machine with other work running, a fraction of
+a second from the cache.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 from numba import njit
 
-__all__ = ["SOLVED", "UNCONSTRAINED", "RELAXED", "project_rows", "project_unit_row"]
+__all__ = ["SOLVED", "UNCONSTRAINED", "RELAXED", "compile_now", "project_rows", "project_unit_row"]
 
 SOLVED, UNCONSTRAINED, RELAXED = 0, 1, 2  # status codes, indices into wrappers.qp's status names
 _JIT = dict(cache=True, nogil=True, error_model="numpy")  # numpy's error model: x / 0 gives inf, as in Python's walk
@@ -213,3 +215,14 @@ def project_rows(reference, a, b, u_min, u_max, relaxation_penalty, row_scale_fl
         if not ok:
             slack[k] = max(b[k] - _dot(a[k], out), 0.0)
     return u, feasible, status, slack
+
+
+@functools.cache
+def compile_now() -> None:
+    """Compile both entry points (or load them from numba's cache) for the argument types their callers pass, once
+    per process: numba compiles on the first call, and a first call inside a control loop would stall that period
+    by seconds."""
+    reference, a = np.zeros(1), np.ones(1)
+    bounds, scratch = (np.full(1, -1.0), np.ones(1)), (np.empty(1), np.empty(3), np.empty(3))
+    project_unit_row(reference, a, 0.5, *bounds, 1e6, 1e-9, np.empty(1), *scratch)
+    project_rows(reference[None], a[None], np.full(1, 0.5), *bounds, 1e6, 1e-12, 1e-9)
