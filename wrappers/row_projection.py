@@ -24,7 +24,7 @@ from numba import njit
 __all__ = ["SOLVED", "UNCONSTRAINED", "RELAXED", "compile_now", "project_rows", "project_unit_row"]
 
 SOLVED, UNCONSTRAINED, RELAXED = 0, 1, 2  # status codes, indices into wrappers.qp's status names
-_JIT = dict(cache=True, nogil=True, error_model="numpy")  # numpy's error model: x / 0 gives inf, as in Python's walk
+_JIT = dict(cache=True, nogil=True, error_model="numpy")  # numpy's error model: x / 0 gives inf (a kink never met)
 
 
 @njit(**_JIT)
@@ -99,7 +99,7 @@ def _projection_onto_row(reference, a, b, u_min, u_max, penalty, out, kinks, cha
     if math.isfinite(penalty):
         kinks[count], changes[count] = penalty, 0.5
         count += 1
-    # Sorted as Python sorts the (kink, change) pairs: by kink, then by change. Insertion sort: at most 2 m + 1.
+    # Sorted by kink, then by change (at a shared kink the slope's losses first). Insertion sort: at most 2 m + 1.
     for j in range(1, count):
         kink, change = kinks[j], changes[j]
         i = j - 1
