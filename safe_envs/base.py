@@ -42,8 +42,8 @@ class PlantEnv(gym.Env):
     about 40 lines: ``examples/double_integrator.py`` (``docs/custom_plant.md``).
 
     ``info`` carries ``barrier`` (B(x) after the step; >= 0 is safe), ``cost`` (1.0 when B < 0, the
-    Safety-Gymnasium convention) and ``time`` [s], plus :meth:`_extra_info`. The episode is truncated at
-    ``horizon``; leaving the safe set terminates it only with ``terminate_on_violation``.
+    Safety-Gymnasium convention) and ``time`` [s], each a ``numpy.float64``, plus :meth:`_extra_info`. The episode
+    is truncated at ``horizon``; leaving the safe set terminates it only with ``terminate_on_violation``.
     """
 
     def transition(self, state, action) -> np.ndarray:
@@ -99,8 +99,10 @@ class PlantEnv(gym.Env):
         return self.state.copy(), float(reward), bool(terminated), bool(truncated), info
 
     def _info(self) -> dict:
-        barrier = self.plant.evaluate_barrier(self.state)
-        return {"barrier": barrier, "cost": float(barrier < 0.0), "time": self.time, **self._extra_info()}
+        # numpy scalars, not Python floats: tensor clients (torchrl's info readers) ask every value for its dtype.
+        barrier = np.float64(self.plant.evaluate_barrier(self.state))
+        return {"barrier": barrier, "cost": np.float64(barrier < 0.0), "time": np.float64(self.time),
+                **self._extra_info()}
 
     def _on_reset(self) -> None:
         """Hook after the state is reset (for example to clear the last action drawn)."""

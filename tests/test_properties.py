@@ -292,20 +292,21 @@ def test_the_properties_catch_a_broken_filter(breakage, caught_by, monkeypatch):
     original = ECBFSafetyWrapper._propose  # the QP's answer, which filter() and propose() both take
 
     def broken(self, action, state):
-        u, report = original(self, action, state)
+        u, _, report = original(self, action, state)  # no action wrappers here: the action is the plant's input
         if breakage == "passes the nominal through":
             u = np.clip(np.asarray(action, float), self.action_space.low, self.action_space.high)
         elif report["intervened"] and report["feasible"]:
             # Full force along the rows, itself filtered: an action that meets every row, but not the closest.
             a, _ = rows_at(self, self.unwrapped.state)
             full_force = np.where(a.sum(axis=0) >= 0, self.action_space.high, self.action_space.low).astype(float)
-            u, _ = original(self, full_force, state)
+            u, _, _ = original(self, full_force, state)
         # The broken filter reports as the real one does (feasible where the rows can be met, the slack of its own
         # action otherwise), so only the properties of its action can catch it.
         a, b = rows_at(self, self.unwrapped.state)
         slack = np.zeros(len(b)) if report["feasible"] else np.maximum(b - a @ u, 0.0)
-        report.update(u_safe=u.copy(), barrier_slack=slack, intervened=not np.array_equal(u, action))
-        return u, report
+        report.update(u_safe=u.copy(), plant_input=u.copy(), barrier_slack=slack,
+                      intervened=not np.array_equal(u, action))
+        return u, u, report
 
     monkeypatch.setattr(ECBFSafetyWrapper, "_propose", broken)
 

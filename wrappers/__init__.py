@@ -4,6 +4,7 @@
 >>> safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"), poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8])
 """
 
+from wrappers.action_map import ActionMap, ActionMapError, action_map_of
 from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
@@ -11,6 +12,7 @@ from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_de
 from wrappers.qp import QPResult, SafetyQP
 from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
 from wrappers.filter_parts import DefaultPolesWarning, StateReader, build_barriers, build_certificate
+from wrappers.filter_record import STATUS_CODES, numeric_record
 from wrappers.safety_filter import ECBFSafetyWrapper
 from wrappers.vector_filter import (
     BatchFilterReport,
@@ -21,6 +23,8 @@ from wrappers.vector_filter import (
 )
 
 __all__ = [
+    "ActionMap",
+    "ActionMapError",
     "BackupCertificate",
     "BackupWarning",
     "BatchFilterReport",
@@ -39,13 +43,16 @@ __all__ = [
     "QPResult",
     "RESCLF",
     "RelativeDegreeError",
+    "STATUS_CODES",
     "SafetyQP",
     "StateReader",
+    "action_map_of",
     "build_barriers",
     "build_certificate",
     "choose_poles",
     "feasibility_report",
     "lie_derivatives",
+    "numeric_record",
     "project_onto_halfspace_box",
 ]
 

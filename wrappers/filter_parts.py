@@ -175,6 +175,8 @@ def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", ho
     ------
     TypeError
         If a backup is to be used and there is no sampled model to predict with (the message names the ways out).
+    ValueError
+        If a backup is to be used and the input box ``[u_min, u_max]`` is not finite.
     """
     if backup is None:
         return None
@@ -196,6 +198,12 @@ def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", ho
                         "bare ECBF")
     if not isinstance(sampled_model, SampledModel):
         raise TypeError(f"sampled_model must be a safe_envs.SampledModel; got {type(sampled_model).__name__}")
+    if not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
+        # The backup laws saturate into the box, and the certificate's promise is "whatever the policy does within
+        # the bounds": neither means anything without them.
+        raise ValueError(f"a backup certificate needs finite action bounds; the plant's input box is [{u_min}, "
+                         f"{u_max}] (with ClipAction under the filter, put the filter directly on the environment "
+                         "and ClipAction above it; or give backup=None for the bare ECBF)")
     return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
                              horizon=horizon, margin=margin, blend_steps=blend_steps,
                              check_between_samples=between_samples)

@@ -17,7 +17,9 @@ import numpy as np
 
 from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
+from wrappers.action_map import action_map_of
 from wrappers.certificate import BackupWarning
+from wrappers.filter_record import numeric_record, reset_record
 from wrappers.filter_parts import StateReader, build_barriers, build_certificate, filter_plant, output_chains
 from wrappers.pole_choice import FeasibilityReport, feasibility_report
 from wrappers.qp import SafetyQP
@@ -36,7 +38,10 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         Any environment with a Box action space (the bounds enter the QP). One of :mod:`safe_envs` (a
         :class:`safe_envs.PlantEnv`) reveals its model as ``env.unwrapped.plant``; for any other, give the model as
         ``plant=`` and, when ``env.unwrapped`` keeps no ``state`` attribute, a reader of the state as ``state=``
-        (``docs/custom_plant.md``).
+        (``docs/custom_plant.md``). Action wrappers between the filter and ``env.unwrapped`` are read off when the
+        filter is built (:func:`wrappers.action_map.action_map_of`): ``RescaleAction`` is composed into the
+        filter's bounds and units, ``ClipAction`` is the box below it, and any other wrapper that changes actions
+        raises :class:`wrappers.ActionMapError` (put it above the filter; ``docs/frameworks.md``).
     poles : sequence of float, or list of them, optional
         ECBF poles, one list per barrier; omitted, the filter picks the slowest poles -s [1, 1.1, ...] that satisfy
         Corollary 2 at the environment's current state (or over ``initial_box``) and says which
@@ -89,16 +94,23 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         Also certify each period between its samples, by the Hermite interpolant of every barrier through its
         values and rates at the period's ends (default False: the margin covers it under a bound on |B''|; see
         :class:`wrappers.BackupCertificate`, ``check_between_samples``).
+    flat_info : bool, keyword-only
+        Put the record in ``info`` flat, as numpy values with a dtype (``safety_filter_<field>``, the status as an
+        integer code: :func:`wrappers.numeric_record`), in place of the nested ``info["safety_filter"]``; for tensor
+        clients such as torchrl. Default False.
 
     Notes
     -----
-    The filter works in the action space's physical units. ``info["safety_filter"]`` holds ``u_nominal``,
-    ``u_safe`` (the action applied), ``intervened`` (the applied action differs from the nominal), ``feasible``
+    The filter works in the plant's input units. ``info["safety_filter"]`` holds ``u_nominal``,
+    ``u_safe`` (the action applied; both in the units of the actions this filter is handed), ``plant_input``
+    (``u_safe`` as the plant receives it, through the action wrappers below the filter), ``intervened`` (the applied action differs from the nominal), ``feasible``
     (every ECBF row held), ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by
     zero before filtering), ``barrier_slack`` (violation of each row, 0 when feasible), ``barriers`` (B_i at the
     state filtered), ``backup`` (the backup action replaced the QP's answer), ``certified`` (a certified backup
     trajectory stands behind the applied action), ``backup_invalid`` (the backup action was not finite) and
     ``proposal_share`` (where the applied action lies from the backup action, 0, to the QP's answer, 1).
+    ``reset`` puts a record there too (:func:`wrappers.filter_record.reset_record`: status ``"reset"``, nothing
+    applied, and whether the start is certified), so vector environments' infos carry the key at every step.
 
     Guarantee: with a backup, if :meth:`certified` holds after ``reset``, every state at a control instant keeps
     every barrier >= ``certificate_margin``, whatever the nominal actions, on the model (``plant``) within the
@@ -141,14 +153,19 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sampled_model: SampledModel | None = None,
         backup_blend_steps: int = 0,
         certificate_between_samples: bool = False,
+        *,
+        flat_info: bool = False,
     ):
         gym.utils.RecordConstructorArgs.__init__(
             self, poles=poles, barrier=barrier, margin=margin, metric=metric,
             on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
             backup_horizon=backup_horizon, certificate_margin=certificate_margin, state=state,
             sampled_model=sampled_model, backup_blend_steps=backup_blend_steps,
-            certificate_between_samples=certificate_between_samples,
+            certificate_between_samples=certificate_between_samples, flat_info=flat_info,
         )
+        if not isinstance(flat_info, (bool, np.bool_)):
+            raise TypeError(f"flat_info must be a bool; got {flat_info!r}")
+        self.flat_info = bool(flat_info)
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if not isinstance(env.action_space, gym.spaces.Box):
@@ -168,8 +185,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.on_corollary2_failure = on_corollary2_failure
         self.metric = metric
         self._output_chains = output_chains(self.plant, metric)
-        low = np.asarray(env.action_space.low, dtype=float)
-        high = np.asarray(env.action_space.high, dtype=float)
+        # The rows, the box and the certificate are in the plant's input units; the action wrappers between this
+        # filter and the plant (RescaleAction, ClipAction) map the actions it is handed there, anything else is
+        # refused.
+        self.action_map = action_map_of(env, owner="ECBFSafetyWrapper")
+        self._plant_units = self.action_map.identity
+        low, high = self.action_map.low, self.action_map.high
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
         self._action_shape, self._action_dtype = env.action_space.shape, env.action_space.dtype
@@ -184,10 +205,14 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         x0 = np.asarray(self._read_state(), dtype=float)
         for certificate in self.certificates:
             certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
-        if self.backup_certificate is not None and not self.backup_certificate.reset(x0):
+        certified = None if self.backup_certificate is None else self.backup_certificate.reset(x0)
+        if certified is False:
             warnings.warn(f"the initial state {x0} has no certified backup trajectory: the filter cannot guarantee "
                           "safety from it (the backup brakes, and the proposal is applied once it is certified)",
                           BackupWarning, stacklevel=2)
+        x_list = x0.tolist()
+        record = reset_record(self.plant.n_inputs, [c.lie.values(x_list)[0] for c in self.certificates], certified)
+        self._put_record(info, record)
         return obs, info
 
     def certified(self, state=None) -> bool:
@@ -207,25 +232,30 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                   n_samples=n_samples, seed=seed)
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
-        """The safe action for the environment's current state, and the diagnostics put in ``info``."""
+        """The safe action for the environment's current state [units of the action this filter is handed], and
+        the diagnostics put in ``info``."""
         state = self._read_state()  # once: a state= function is called once per control period
-        u_proposal, report = self._propose(action, state)
+        u_action, u_plant, report = self._propose(action, state)
         if self.backup_certificate is None:
-            return u_proposal, report
-        decision = self.backup_certificate.decide(state, u_proposal)
+            return u_action, report
+        decision = self.backup_certificate.decide(state, u_plant)
         if decision.proposal_share < 1.0:  # the backup action, or a certified blend of it with the proposal
-            report["u_safe"] = decision.u.copy()
+            u_action = decision.u if self._plant_units else self.action_map.to_action(decision.u)
+            report["u_safe"] = u_action.copy()
+            report["plant_input"] = decision.u.copy()
             report["intervened"] = True
         report["backup"], report["certified"] = decision.backup, decision.certified
         report["backup_invalid"] = decision.backup_invalid
         report["proposal_share"] = decision.proposal_share
-        return decision.u, report
+        return u_action, report
 
     def propose(self, action) -> tuple[np.ndarray, dict]:
         """The ECBF QP's answer for the environment's current state (the paper's filter, before the certificate)."""
-        return self._propose(action, self._read_state())
+        u_action, _, report = self._propose(action, self._read_state())
+        return u_action, report
 
-    def _propose(self, action, state) -> tuple[np.ndarray, dict]:
+    def _propose(self, action, state) -> tuple[np.ndarray, np.ndarray, dict]:
+        """(u_safe [action units], u_safe [plant units], report): the QP's answer, before the certificate."""
         shape = self._action_shape
         if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
             u_nominal = action  # what a policy in physical units passes every step: nothing to convert or check
@@ -240,17 +270,19 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
         reference_list = u_nominal.tolist()
         nominal_invalid = not all(map(math.isfinite, reference_list))
-        reference = u_nominal
+        reference = u_nominal if self._plant_units else self.action_map.to_plant(u_nominal)
         if nominal_invalid:
             if not self._warned_invalid:
                 warnings.warn(
-                    f"the nominal action {u_nominal} is not finite; the filter uses 0 as the nominal instead "
-                    "(reported as info['safety_filter']['nominal_invalid']; this warning is shown once)",
+                    f"the nominal action {u_nominal} is not finite; the filter uses the plant input 0 as the nominal "
+                    "instead (reported as info['safety_filter']['nominal_invalid']; this warning is shown once)",
                     RuntimeWarning,
                     stacklevel=3,
                 )
                 self._warned_invalid = True
             reference = np.zeros(shape)
+            reference_list = reference.tolist()
+        elif not self._plant_units:
             reference_list = reference.tolist()
 
         x_list = state.tolist() if isinstance(state, np.ndarray) else np.asarray(state, dtype=float).tolist()
@@ -261,7 +293,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if math.isfinite(b) and all(map(math.isfinite, a)):
                 return self._report(
                     u_nominal, self._qp.project_one_row(reference_list, a, b, reference_list, reference),
-                    nominal_invalid, [chain[0]], reference_list)
+                    nominal_invalid, [chain[0]], reference_list, reference)
             rows = [row]
         else:
             rows = [certificate.row_values(x_list) for certificate in self.certificates]  # (a, b, chain), floats
@@ -272,7 +304,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             result = self._qp.unconstrained(reference_list, [row[0] for row in rows], [row[1] for row in rows],
                                             reference)
             if result is not None:
-                return self._report(u_nominal, result, nominal_invalid, barriers, reference_list)
+                return self._report(u_nominal, result, nominal_invalid, barriers, reference_list, reference)
         if self._output_chains is None:
             metric = self._identity
         else:
@@ -283,18 +315,24 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             hard_a, hard_b = np.array([row[0] for row in rows]), np.array([row[1] for row in rows])
         result = self._qp.solve(metric, metric @ reference, hard_a=hard_a, hard_b=hard_b, cost_minimiser=reference)
-        return self._report(u_nominal, result, nominal_invalid, barriers, reference_list)
+        return self._report(u_nominal, result, nominal_invalid, barriers, reference_list, reference)
 
-    @staticmethod
-    def _report(u_nominal, result, nominal_invalid, barriers, nominal_list):
-        """``(u_safe, info["safety_filter"])`` from the QP's result; ``nominal_list`` is ``u_nominal.tolist()``."""
-        u_safe = result.u
-        return u_safe, {
+    def _report(self, u_nominal, result, nominal_invalid, barriers, reference_list, reference):
+        """``(u_safe [action units], u_safe [plant units], info["safety_filter"])`` from the QP's result;
+        ``reference`` is the QP's nominal [plant units] and ``reference_list`` its ``tolist()``."""
+        u_plant = result.u
+        # Entry by entry, as np.array_equal would (the QP's u has the action's shape), on floats: cheaper; and not at
+        # all when the QP handed the nominal itself back.
+        intervened = nominal_invalid or (u_plant is not reference and u_plant.tolist() != reference_list)
+        if self._plant_units:
+            u_action = u_plant
+        else:  # the nominal itself when nothing changed: no rounding through the map and back
+            u_action = self.action_map.to_action(u_plant) if intervened else u_nominal
+        return u_action, u_plant, {
             "u_nominal": u_nominal.copy(),
-            "u_safe": u_safe.copy(),
-            # Entry by entry, as np.array_equal would (the QP's u has the action's shape), on floats: cheaper; and
-            # not at all when the QP handed the nominal itself back.
-            "intervened": nominal_invalid or (u_safe is not u_nominal and u_safe.tolist() != nominal_list),
+            "u_safe": u_action.copy(),
+            "plant_input": u_plant.copy(),
+            "intervened": intervened,
             "feasible": result.feasible,
             "status": result.status,
             "nominal_invalid": nominal_invalid,
@@ -307,5 +345,12 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # The report holds its own copy of u_safe: the plant may take this one as it is.
         obs, reward, terminated, truncated, info = self.env.step(
             u_safe if u_safe.dtype == self._action_dtype else u_safe.astype(self._action_dtype))
-        info["safety_filter"] = report  # in place, as Gymnasium's own wrappers add theirs
+        self._put_record(info, report)
         return obs, reward, terminated, truncated, info
+
+    def _put_record(self, info: dict, record: dict) -> None:
+        # In place, as Gymnasium's own wrappers add theirs.
+        if self.flat_info:
+            info.update(numeric_record(record))
+        else:
+            info["safety_filter"] = record

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from wrappers.action_map import ActionMap, action_map_of
+
 __all__ = ["InProcessSubEnvs", "WorkerSubEnvs", "gymnasium_sub_envs", "sb3_sub_envs"]
 
 NO_STATE_HELP = ("the vector filters read each sub-environment's env.unwrapped.state (after reset); for an "
@@ -32,7 +34,19 @@ class InProcessSubEnvs:
     """
 
     def __init__(self, envs):
+        self.envs = list(envs)
         self.bases = [env.unwrapped for env in envs]
+
+    def action_map(self, owner: str) -> ActionMap:
+        """The map from the vector environment's actions to the plants' inputs, read off each sub-environment's
+        wrappers (:func:`wrappers.action_map.action_map_of`): one for all, or a ValueError."""
+        maps = [action_map_of(env, owner=owner) for env in self.envs]
+        for index, other in enumerate(maps[1:], start=1):
+            if not all(np.array_equal(getattr(other, name), getattr(maps[0], name))
+                       for name in ("scale", "offset", "low", "high")):
+                raise ValueError(f"{owner} filters every sub-environment with one action map: sub-environment "
+                                 f"{index}'s action wrappers map actions otherwise than sub-environment 0's")
+        return maps[0]
 
     def snapshots(self) -> list:
         """The unwrapped sub-environments (those of :mod:`safe_envs` have ``plant``, ``state`` and ``unwrapped``)."""
@@ -78,6 +92,11 @@ class WorkerSubEnvs:
         asking ``get_attr`` for a missing attribute closes Gymnasium's ``AsyncVectorEnv`` and ends a
         stable-baselines3 worker.
     """
+
+    def action_map(self, owner: str) -> None:
+        """None: the workers' wrappers cannot be seen from here, and the actions are taken as the plants' inputs
+        (an action wrapper belongs above the vector filter, see ``docs/frameworks.md``)."""
+        return None
 
     def __init__(self, get_attr: Callable, owner: str, num_envs: int, has_attr: Callable):
         self._get_attr, self._has_attr = get_attr, has_attr

@@ -56,6 +56,9 @@ class BatchFilterReport:
     ----------
     u_nominal, u_safe : ndarray, shape (N, m)
         The actions asked for and applied [action units].
+    plant_input : ndarray, shape (N, m)
+        The applied inputs in the plant's units (``u_safe`` itself unless action wrappers between the filter and the
+        plants rescale; see :mod:`wrappers.action_map`).
     intervened : ndarray of bool, shape (N,)
         The applied action differs from the nominal one.
     feasible : ndarray of bool, shape (N,)
@@ -77,6 +80,7 @@ class BatchFilterReport:
 
     u_nominal: np.ndarray
     u_safe: np.ndarray
+    plant_input: np.ndarray
     intervened: np.ndarray
     feasible: np.ndarray
     status: np.ndarray
@@ -88,12 +92,29 @@ class BatchFilterReport:
     backup_invalid: np.ndarray | None = None
     proposal_share: np.ndarray | None = None
 
+    @classmethod
+    def at_reset(cls, n_inputs: int, barriers: np.ndarray, certified: np.ndarray | None) -> BatchFilterReport:
+        """The record at reset, per environment that of :func:`wrappers.filter_record.reset_record`: nothing
+        applied (the action fields NaN), status ``"reset"``, ``barriers`` (N, n_barriers) at the starts and, with a
+        certificate, ``certified``."""
+        n_batch = len(barriers)
+        nan = np.full((n_batch, n_inputs), np.nan)
+        no = np.zeros(n_batch, dtype=bool)
+        return cls(u_nominal=nan, u_safe=nan.copy(), plant_input=nan.copy(), intervened=no, feasible=~no,
+                   status=np.full(n_batch, "reset", dtype=object), nominal_invalid=no.copy(),
+                   barrier_slack=np.zeros(barriers.shape), barriers=np.asarray(barriers, dtype=float),
+                   backup=None if certified is None else no.copy(),
+                   certified=None if certified is None else np.asarray(certified, dtype=bool),
+                   backup_invalid=None if certified is None else no.copy(),
+                   proposal_share=None if certified is None else np.full(n_batch, np.nan))
+
     def for_env(self, index: int) -> dict:
         """Environment ``index``'s entry, the same dict (types included) as the single wrapper's
         ``info["safety_filter"]``."""
         entry = {
             "u_nominal": self.u_nominal[index].copy(),
             "u_safe": self.u_safe[index].copy(),
+            "plant_input": self.plant_input[index].copy(),
             "intervened": bool(self.intervened[index]),
             "feasible": bool(self.feasible[index]),
             "status": str(self.status[index]),
@@ -286,6 +307,7 @@ class BatchSafetyFilter:
         return u_safe, BatchFilterReport(
             u_nominal=u_nominal.copy(),
             u_safe=u_safe.copy(),
+            plant_input=u_safe.copy(),
             intervened=nominal_invalid | (u_safe != u_nominal).any(axis=1),
             feasible=np.asarray(feasible, dtype=bool),
             status=np.asarray(status, dtype=object),
@@ -338,10 +360,11 @@ class BatchSafetyFilter:
 
 def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box,
                  backup="auto", backup_horizon=None, certificate_margin=1e-4, sampled_model=None,
-                 backup_blend_steps=0, certificate_between_samples=False):
+                 backup_blend_steps=0, certificate_between_samples=False, action_map=None):
     """The unwrapped sub-environments, and the batched filter built on ``plant`` or, by default, on their plant
     (checked to be one), with default poles chosen at the first sub-environment's state as the single wrapper
-    chooses them at its own."""
+    chooses them at its own. With an ``action_map`` (:class:`wrappers.action_map.ActionMap`) the filter works in
+    the plants' units, on its box."""
     bases = [env.unwrapped for env in envs]
     env_plants = [getattr(base, "plant", None) for base in bases]
     if plant is None and any(other is None for other in env_plants):
@@ -362,6 +385,9 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
                              f"different plant from sub-environment 0 ({other.name!r} vs {env_plant.name!r}); "
                              "give the model to filter with as plant=")
     model = filter_plant(plant, env_plant, action_space, owner=owner)
+    if action_map is not None and not (action_map.identity and np.array_equal(action_map.low, action_space.low)
+                                       and np.array_equal(action_map.high, action_space.high)):
+        action_space = gym.spaces.Box(action_map.low, action_map.high, dtype=np.float64)
     first_state = getattr(bases[0], "state", None)  # none before the first reset, on some environments
     batch_filter = BatchSafetyFilter(model, action_space, poles=poles, barrier=barrier, margin=margin, metric=metric,
                                      x0=None if first_state is None else np.asarray(first_state, dtype=float),
@@ -370,6 +396,18 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
                                      backup_blend_steps=backup_blend_steps,
                                      certificate_between_samples=certificate_between_samples)
     return bases, batch_filter
+
+
+def _filter_in_action_units(batch_filter: BatchSafetyFilter, action_map, states, actions):
+    """``batch_filter.filter`` for actions in the units of the vector environment's actions, mapped to the plants'
+    inputs and back by ``action_map`` (None or the identity: the actions are the inputs)."""
+    if action_map is None or action_map.identity:
+        return batch_filter.filter(states, actions)
+    u_nominal = batch_filter._validated_actions(actions, len(states))
+    u_plant, report = batch_filter.filter(states, action_map.to_plant(u_nominal))
+    # An action the filter left alone goes down as it came, with no rounding through the map and back.
+    u_safe = np.where(report.intervened[:, None], action_map.to_action(u_plant), u_nominal)
+    return u_safe, dataclasses.replace(report, u_nominal=u_nominal.copy(), u_safe=u_safe.copy())
 
 
 def _validated_on_failure(on_corollary2_failure: str) -> str:
@@ -443,11 +481,13 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         gym.vector.VectorWrapper.__init__(self, env)
         self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
         self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
+        self.action_map = self._sub_envs.action_map("ECBFSafetyVectorWrapper")
         self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
                                                       "ECBFSafetyVectorWrapper",
                                                       poles, barrier, margin, metric, plant, initial_box, backup,
                                                       backup_horizon, certificate_margin, sampled_model,
-                                                      backup_blend_steps, certificate_between_samples)
+                                                      backup_blend_steps, certificate_between_samples,
+                                                      self.action_map)
         self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
@@ -463,14 +503,20 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
 
     def filter(self, actions) -> tuple[np.ndarray, BatchFilterReport]:
         """The safe actions for the sub-environments' current states, and the diagnostics."""
-        return self.batch_filter.filter(self.states(), actions)
+        return _filter_in_action_units(self.batch_filter, self.action_map, self.states(), actions)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._reset_next_step[:] = False
         states = self.states()
         self.batch_filter.check_initial_states(states, self.on_corollary2_failure)
-        self.batch_filter.start(states)
+        certified = self.batch_filter.start(states)
+        barriers = np.stack([certificate.rows(states).eta[:, 0] for certificate in self.certificates], axis=1)
+        record = BatchFilterReport.at_reset(self.batch_filter.plant.n_inputs, barriers,
+                                            None if self.batch_filter.backup_certificate is None else certified)
+        info = dict(info)
+        info["safety_filter"] = record.vector_info()
+        info["_safety_filter"] = np.ones(self.num_envs, dtype=bool)
         return obs, info
 
     def step(self, actions):
@@ -569,11 +615,13 @@ def _sb3_vec_env_class():
             super().__init__(venv)
             self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
             self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
+            self.action_map = self._sub_envs.action_map("ECBFSafetyVecEnv")
             self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
                                                           "ECBFSafetyVecEnv", poles,
                                                           barrier, margin, metric, plant, initial_box, backup,
                                                           backup_horizon, certificate_margin, sampled_model,
-                                                          backup_blend_steps, certificate_between_samples)
+                                                          backup_blend_steps, certificate_between_samples,
+                                                          self.action_map)
             self._report: BatchFilterReport | None = None
 
         # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:
@@ -600,7 +648,7 @@ def _sb3_vec_env_class():
             return obs
 
         def step_async(self, actions: np.ndarray) -> None:
-            u_safe, self._report = self.batch_filter.filter(self.states(), actions)
+            u_safe, self._report = _filter_in_action_units(self.batch_filter, self.action_map, self.states(), actions)
             self.venv.step_async(u_safe.astype(self.action_space.dtype))
 
         def step_wait(self):
