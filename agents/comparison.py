@@ -30,6 +30,7 @@ from agents.observations import angle_features
 from agents.rollout import Trajectory, rollout
 from agents.statistics import bootstrap_ci
 from safe_envs.elastic_two_link import ElasticTwoLinkParams
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper
 
 __all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate",
@@ -266,12 +267,12 @@ def summarise_runs(runs: list[dict]) -> dict:
     }
 
 
-CART_SPRING_FILTER = FilterSettings(poles=(-0.12 * np.arange(10, 16)).tolist())  # the paper's (Sec. IV.A)
+CART_SPRING_FILTER = FilterSettings(poles=list(CART_SPRING_POLES))  # the paper's (Sec. IV.A)
 # The elastic arm (docs/reliability.md, "What we noticed"): around the CLF-QP the paper's poles with the output
 # metric and the 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster
 # and two motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m,
 # see agents.ppo.ActionRange), the filter keeps the whole 600 N m.
-ARM_CONTROLLER_FILTER = FilterSettings(poles=[-5.0, -5.5, -6.0, -10.0], margin=0.005, metric="output")
+ARM_CONTROLLER_FILTER = FilterSettings(poles=list(ELASTIC_TWO_LINK_POLES), margin=0.005, metric="output")
 ARM_LEARNING_FILTER = FilterSettings(
     barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
     poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]],

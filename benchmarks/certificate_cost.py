@@ -22,11 +22,12 @@ import safe_envs  # noqa: F401
 from agents import CLFQP
 from agents.adversaries import ConstantPolicy, HeldRandomPolicy
 from benchmarks.timing import summary
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 
 __all__ = ["certificate_cost", "compile_times"]
 
-POLES = {"CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(), "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0]}
+POLES = {"CartSpring-v0": list(CART_SPRING_POLES), "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES)}
 
 
 def _policies(env):

@@ -29,6 +29,7 @@ import piqp
 
 import safe_envs  # noqa: F401  (registers the environments)
 from benchmarks.timing import cpu_clock, ratio, summary
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper
 
 __all__ = [
@@ -37,8 +38,8 @@ __all__ = [
 ]
 
 PAPER_POLES = {
-    "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
-    "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
+    "CartSpring-v0": list(CART_SPRING_POLES),  # Sec. IV.A
+    "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES),  # Sec. IV.B
 }
 OUTCOMES = {"passes": ("unconstrained",), "active": ("solved",), "infeasible": ("relaxed",)}
 # Unbounded episodes: the benchmarks set states directly and step far beyond one horizon.

@@ -293,23 +293,23 @@ def rollout_compilers(steps: int = 2000, repeats: int = 7, numpy_steps: int = 20
 def _numba_cold_version(certificate):
     """The certificate's kernel generated and compiled anew, in an empty cache (numba's on-disk cache skips the
     compilation in later processes): what the first use costs, like the C and casadi versions' builds."""
-    from wrappers import certificate as certificate_module
+    from wrappers import kernel_cache
 
     with tempfile.TemporaryDirectory() as cache:
         previous = os.environ.get("ECBF_CACHE_DIR")
         os.environ["ECBF_CACHE_DIR"] = cache
-        saved = dict(certificate_module._MODULES)
-        certificate_module._MODULES.clear()
+        saved = dict(kernel_cache._MODULES)
+        kernel_cache._MODULES.clear()
         try:
-            kernel = certificate_module._compiled_module(certificate._source())
+            kernel = kernel_cache.compiled_module(certificate._source())
             n, m = certificate.plant.n_states, certificate.plant.n_inputs
             never = np.full(len(certificate.margins), -np.inf)
             kernel.rollout_with(START, START[:2], -np.inf, never, 2, certificate._centre, certificate._half,
                                 certificate._fraction, False, np.empty(n), np.empty(n), np.empty((5, n)),
                                 np.empty(m), np.empty((4, len(never))))
         finally:
-            certificate_module._MODULES.clear()
-            certificate_module._MODULES.update(saved)
+            kernel_cache._MODULES.clear()
+            kernel_cache._MODULES.update(saved)
             if previous is None:
                 del os.environ["ECBF_CACHE_DIR"]
             else:

@@ -10,14 +10,18 @@ from gymnasium.envs.registration import register
 from safe_envs.base import PlantEnv, SampledModel
 from safe_envs.cart_spring import CartSpringEnv, CartSpringParams, cart_spring_plant
 from safe_envs.elastic_two_link import ElasticTwoLinkEnv, ElasticTwoLinkParams, elastic_two_link_plant
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES, PAPER_POLES
 from safe_envs.plant import ControlAffinePlant
 
 __all__ = [
+    "CART_SPRING_POLES",
     "CartSpringEnv",
     "CartSpringParams",
     "ControlAffinePlant",
+    "ELASTIC_TWO_LINK_POLES",
     "ElasticTwoLinkEnv",
     "ElasticTwoLinkParams",
+    "PAPER_POLES",
     "PlantEnv",
     "SampledModel",
     "cart_spring_plant",

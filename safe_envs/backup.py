@@ -21,7 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import sympy
 
-from safe_envs.elastic_two_link import arm_terms
+from safe_envs.elastic_two_link_model import arm_terms
 from safe_envs.plant import ControlAffinePlant, zoh_matrices
 
 __all__ = ["BackupController", "CartSpringBackup", "ElasticTwoLinkBackup", "UnsupportedBarrierError",

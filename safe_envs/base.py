@@ -7,9 +7,13 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_vector
 
-__all__ = ["PlantEnv", "SampledModel"]
+__all__ = ["PlantEnv", "SAMPLED_MODEL_KINDS", "SampledModel"]
+
+#: How an environment can step its plant, for :class:`SampledModel`.
+SAMPLED_MODEL_KINDS = ("zoh-linear", "rk4")
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,17 @@ class SampledModel:
     dt: float
     substeps: int = 1
 
+    def __post_init__(self):
+        if self.kind not in SAMPLED_MODEL_KINDS:
+            raise ValueError(f"kind must be one of {SAMPLED_MODEL_KINDS}; got {self.kind!r}")
+        if isinstance(self.dt, bool) or not (isinstance(self.dt, (int, float, np.floating, np.integer))
+                                             and np.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive finite control period [s]; got {self.dt!r}")
+        if isinstance(self.substeps, bool) or int(self.substeps) != self.substeps or self.substeps < 1:
+            raise ValueError(f"substeps must be a positive integer; got {self.substeps!r}")
+        if self.kind == "zoh-linear" and self.substeps != 1:
+            raise ValueError(f"substeps must be 1 for kind 'zoh-linear' (an exact step); got {self.substeps!r}")
+
 
 class PlantEnv(gym.Env):
     """A Gymnasium environment stepping a :class:`safe_envs.ControlAffinePlant` with a held input.
@@ -45,6 +60,37 @@ class PlantEnv(gym.Env):
     Safety-Gymnasium convention) and ``time`` [s], each a ``numpy.float64``, plus :meth:`_extra_info`. The episode
     is truncated at ``horizon``; leaving the safe set terminates it only with ``terminate_on_violation``.
     """
+
+    # The contract, declared: what a subclass sets in __init__ ...
+    plant: ControlAffinePlant
+    dt: float  # control period [s]
+    horizon: float  # episode length [s]
+    terminate_on_violation: bool = False
+    render_mode: str | None = None
+    _render_every: int = 1  # human mode draws every _render_every steps
+    #: What a certificate needs (the safety filter reads both): how :meth:`_advance_from` steps the plant, and the
+    #: backup controller to fall back on. None: the filter predicts nothing and is the bare ECBF. Subclasses set
+    #: them, or define properties.
+    sampled_model: SampledModel | None = None
+    backup = None
+
+    # ... and what it defines.
+    def _default_state(self) -> np.ndarray:
+        """The state a reset without ``options["state"]`` starts from."""
+        raise NotImplementedError(f"{type(self).__name__} must define _default_state()")
+
+    def _validated_action(self, action) -> np.ndarray:
+        """``action`` as the plant's input: a finite array of the input's shape, clipped to the action box; else a
+        ValueError (raised before anything changes)."""
+        raise NotImplementedError(f"{type(self).__name__} must define _validated_action(action)")
+
+    def _reward(self, u: np.ndarray) -> float:
+        """The reward of the step about to be taken with input ``u`` from the current state."""
+        raise NotImplementedError(f"{type(self).__name__} must define _reward(u)")
+
+    def _advance_from(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The state one control period after ``state`` with ``u`` held, by the environment's integrator."""
+        raise NotImplementedError(f"{type(self).__name__} must define _advance_from(state, u)")
 
     def transition(self, state, action) -> np.ndarray:
         """The state one control period after ``state`` with ``action`` held, by the environment's own integrator.

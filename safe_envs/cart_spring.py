@@ -12,7 +12,7 @@ from safe_envs import rendering
 from safe_envs.backup import CartSpringBackup
 from safe_envs.base import PlantEnv, SampledModel
 from safe_envs.plant import ControlAffinePlant, zoh_matrices
-from safe_envs.validation import clipped_symmetric, validated_vector
+from safe_envs.validation import clipped_symmetric, validated_flag, validated_vector, validated_weight
 
 __all__ = ["CartSpringParams", "CartSpringEnv", "cart_spring_plant"]
 
@@ -191,8 +191,8 @@ class CartSpringEnv(PlantEnv):
         self.dt = float(dt)
         self.horizon = float(horizon)
         self.max_force = float(max_force)
-        self.action_cost = float(action_cost)
-        self.terminate_on_violation = bool(terminate_on_violation)
+        self.action_cost = validated_weight(action_cost, "action_cost")
+        self.terminate_on_violation = validated_flag(terminate_on_violation, "terminate_on_violation")
         # Human mode draws every `_render_every` steps, so that frames come at render_fps of simulated time.
         self._render_every = rendering.steps_per_frame(self.metadata["render_fps"], self.dt)
         self._render_layout = rendering.CartSpringLayout(self.params.n_carts, self.params.x3_max, self.params.x3_target)

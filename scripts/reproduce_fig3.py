@@ -23,8 +23,9 @@ import numpy as np
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
 from agents.report import command_line, format_markdown, format_table, write_tables
+from safe_envs.paper import CART_SPRING_POLES
 
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()  # p_b = -0.12 [10 11 12 13 14 15] (Sec. IV.A)
+PAPER_POLES = list(CART_SPRING_POLES)  # p_b = -0.12 [10 11 12 13 14 15] (Sec. IV.A)
 
 
 def settling_time(times: np.ndarray, x3: np.ndarray, target: float, band: float) -> float:

@@ -30,8 +30,9 @@ import numpy as np
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
 from agents.report import command_line, format_markdown, format_table, write_tables
+from safe_envs.paper import ELASTIC_TWO_LINK_POLES
 
-PAPER_POLES = [-5.0, -5.5, -6.0, -10.0]  # p_b = -[5 5.5 6 10] (Sec. IV.B)
+PAPER_POLES = list(ELASTIC_TWO_LINK_POLES)  # p_b = -[5 5.5 6 10] (Sec. IV.B)
 
 
 def summarise(name: str, p2y_min: float, env, trajectory) -> dict:

@@ -35,11 +35,12 @@ import scipy.linalg
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, rollout
 from agents.report import command_line, format_markdown, format_table, write_tables
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper
 
 PAPER_POLES = {
-    "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
-    "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
+    "CartSpring-v0": list(CART_SPRING_POLES),  # Sec. IV.A
+    "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES),  # Sec. IV.B
 }
 DEFAULT_DTS = {"CartSpring-v0": [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5],
                "ElasticTwoLink-v0": [0.0005, 0.001, 0.002, 0.005]}

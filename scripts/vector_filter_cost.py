@@ -26,11 +26,12 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.report import command_line, format_markdown, write_tables
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 
 PAPER_POLES = {
-    "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
-    "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
+    "CartSpring-v0": list(CART_SPRING_POLES),  # Sec. IV.A
+    "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES),  # Sec. IV.B
 }
 
 

@@ -2,13 +2,14 @@
 
 import os
 
-import numpy as np
 import pytest
+
+from safe_envs.paper import CART_SPRING_POLES
 
 # check_env renders every mode in metadata, "human" included: keep pygame off any real display.
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()  # p_b of Sec. IV.A
+PAPER_POLES = list(CART_SPRING_POLES)  # p_b of Sec. IV.A
 
 
 @pytest.fixture

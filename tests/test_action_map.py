@@ -16,12 +16,13 @@ from gymnasium.wrappers import ClipAction, RescaleAction, StickyAction, Transfor
 
 import safe_envs  # noqa: F401 - registers the environments
 import wrappers.safety_filter as safety_filter
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 from wrappers.action_map import ActionMap, ActionMapError, action_map_of
 from wrappers.filter_record import STATUS_CODES, STATUS_NAMES, numeric_record, status_code
 
-CART_POLES = (-0.12 * np.arange(10, 16)).tolist()
-ARM_POLES = [-5.0, -5.5, -6.0, -10.0]
+CART_POLES = list(CART_SPRING_POLES)
+ARM_POLES = list(ELASTIC_TWO_LINK_POLES)
 
 
 def lowest_barrier(env, action, steps: int) -> float:
@@ -38,9 +39,12 @@ def blind_to_wrappers(monkeypatch):
     monkeypatch.setattr(safety_filter, "action_map_of", identity)
 
 
+@pytest.mark.slow
 def test_rescale_action_under_the_filter_is_composed_and_holds_where_ignoring_it_breaches(monkeypatch):
     # The issue's case: +-10 is 5 N; a filter that reads it as newtons brakes with half the force it plans with.
-    make = lambda: ECBFSafetyWrapper(RescaleAction(gym.make("CartSpring-v0"), -10.0, 10.0), poles=CART_POLES)
+    def make():
+        return ECBFSafetyWrapper(RescaleAction(gym.make("CartSpring-v0"), -10.0, 10.0), poles=CART_POLES)
+
     safe = make()
     assert np.array_equal(safe.action_map.scale, [0.5]) and safe.action_map.wrappers == ("RescaleAction",)
     assert lowest_barrier(safe, [10.0], 3000) >= 0.0
@@ -54,6 +58,7 @@ def test_rescale_action_under_the_filter_is_composed_and_holds_where_ignoring_it
 
 
 @pytest.mark.parametrize("backup", ["auto", None], ids=["certified", "bare"])
+@pytest.mark.slow
 def test_an_untouched_action_goes_down_exactly_as_the_policy_gave_it(backup):
     safe = ECBFSafetyWrapper(RescaleAction(gym.make("ElasticTwoLink-v0"), -1.0, 1.0), poles=ARM_POLES,
                              backup=backup)
@@ -65,6 +70,7 @@ def test_an_untouched_action_goes_down_exactly_as_the_policy_gave_it(backup):
     np.testing.assert_array_equal(info["safety_filter"]["plant_input"], 600.0 * action)
 
 
+@pytest.mark.slow
 def test_clip_action_under_the_filter_is_the_box_and_holds_where_the_bare_ecbf_falls():
     # ClipAction's space is Box(-inf, inf): the filter must still project into the arm's +-600 N m.
     certified = ECBFSafetyWrapper(ClipAction(gym.make("ElasticTwoLink-v0")), poles=ARM_POLES)
@@ -147,7 +153,9 @@ def test_rescale_action_above_the_filter_is_harmless_and_the_same_push_unfiltere
 
 
 def test_the_vector_filter_composes_the_sub_environments_rescaling_as_the_single_filter_does():
-    make = lambda: RescaleAction(gym.make("CartSpring-v0"), -1.0, 1.0)
+    def make():
+        return RescaleAction(gym.make("CartSpring-v0"), -1.0, 1.0)
+
     vector = ECBFSafetyVectorWrapper(gym.vector.SyncVectorEnv([make, make]), poles=CART_POLES)
     single = ECBFSafetyWrapper(make(), poles=CART_POLES)
     vector.reset(seed=0)
@@ -159,11 +167,14 @@ def test_the_vector_filter_composes_the_sub_environments_rescaling_as_the_single
                                rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(info["safety_filter"]["plant_input"], 5.0 * info["safety_filter"]["u_safe"])
     assert info["safety_filter"]["intervened"].all() and (info["barrier"] >= 0.0).all()
-    different = lambda: RescaleAction(gym.make("CartSpring-v0", max_force=4.0), -1.0, 1.0)  # same outer space
+    def different():  # the same outer space over another box
+        return RescaleAction(gym.make("CartSpring-v0", max_force=4.0), -1.0, 1.0)
+
     with pytest.raises(ValueError, match="one action map"):
         ECBFSafetyVectorWrapper(gym.vector.SyncVectorEnv([make, different]), poles=CART_POLES)
 
 
+@pytest.mark.slow
 def test_infos_are_numpy_scalars_and_the_flat_record_has_a_dtype_everywhere():
     safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=ARM_POLES)
     _, reset_info = safe.reset(seed=0)
@@ -215,7 +226,9 @@ def test_the_record_at_reset_has_the_fields_shapes_and_types_of_a_step(backup):
 
 @pytest.mark.parametrize("mode", [gym.vector.AutoresetMode.NEXT_STEP, gym.vector.AutoresetMode.SAME_STEP])
 def test_vector_infos_keep_the_record_across_autoresets(mode):
-    make = lambda: ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=0.02), poles=CART_POLES)
+    def make():
+        return ECBFSafetyWrapper(gym.make("CartSpring-v0", horizon=0.02), poles=CART_POLES)
+
     envs = gym.vector.SyncVectorEnv([make, make, make], autoreset_mode=mode)
     _, infos = envs.reset(seed=0)
     assert (infos["safety_filter"]["status"] == "reset").all()
@@ -241,6 +254,7 @@ def test_the_vector_filter_reports_at_reset_too():
         assert np.shape(infos["safety_filter"][field]) == np.shape(value), field
 
 
+@pytest.mark.slow
 def test_torchrl_reads_cost_and_barrier_of_the_filtered_environment():
     """The issue's call: torchrl's default reader on the nested record (it reads only the keys it is given)."""
     pytest.importorskip("torchrl")

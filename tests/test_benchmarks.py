@@ -42,11 +42,13 @@ def results(tmp_path_factory):
     return json.loads((out / "benchmarks.json").read_text())
 
 
+@pytest.mark.slow
 def test_sections_and_machine(results):
     assert set(bench.SECTIONS) <= set(results)
     assert positive_finite(results["machine"]["nproc"]) and results["machine"]["cpu"]
 
 
+@pytest.mark.slow
 def test_filter_cost(results):
     rows = results["filter"]["rows"]
     assert {row["env"] for row in rows} == {"CartSpring-v0", "ElasticTwoLink-v0"}
@@ -58,6 +60,7 @@ def test_filter_cost(results):
             assert_ratio(row[key])
 
 
+@pytest.mark.slow
 def test_certificate_cost(results):
     section = results["certificate"]
     assert {row["env"] for row in section["policies"]} == {"CartSpring-v0", "ElasticTwoLink-v0"}
@@ -67,6 +70,7 @@ def test_certificate_cost(results):
     assert positive_finite(section["compile"]["cold cache"]) and positive_finite(section["compile"]["warm cache"])
 
 
+@pytest.mark.slow
 def test_env_step(results):
     rows = results["env"]["rows"]
     assert {(row["env"], row["baseline"]) for row in rows} == {("CartSpring-v0", "CartPole-v1"),
@@ -78,6 +82,7 @@ def test_env_step(results):
     assert all(results["env"]["profiles"][env_id]["functions"] for env_id in ("CartSpring-v0", "ElasticTwoLink-v0"))
 
 
+@pytest.mark.slow
 def test_growth(results):
     growth = results["growth"]
     assert [row["barriers"] for row in growth["barriers"]["rows"]] == [1, 2]
@@ -97,6 +102,7 @@ def test_growth(results):
             assert_ratio(row[f"loop_vs_{name}"])
 
 
+@pytest.mark.slow
 def test_ppo_and_stability(results):
     ppo = results["ppo"]
     assert all(positive_finite(ppo[key]) for key in ("unfiltered_s", "filtered_s", "ratio"))
@@ -107,6 +113,7 @@ def test_ppo_and_stability(results):
     assert math.isfinite(stability["rss_growth_bytes"]) and math.isfinite(stability["traced_growth_bytes"])
 
 
+@pytest.mark.slow
 def test_portability(results):
     portability = results["portability"]
     placements = {(row["mode"], row["placement"]) for row in portability["placement"]["rows"]}
@@ -123,6 +130,7 @@ def test_portability(results):
         assert all(positive_finite(row[key]) for key in ("first_load_s", "second_load_s", "build_s", "pickle_bytes"))
 
 
+@pytest.mark.slow
 def test_write_docs_puts_each_section_in_its_block(results, tmp_path):
     """--write-docs: every section's markdown tables in its block of the page, the prose around kept, the numbers
     those of the JSON."""

@@ -12,12 +12,13 @@ import safe_envs  # noqa: F401
 from agents import ECBFCLFQP, rollout
 from agents.adversaries import ConstantPolicy, SquareWavePolicy
 from safe_envs.backup import CartSpringBackup, UnsupportedBarrierError, soft_saturation
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from safe_envs.plant import zoh_matrices
 from wrappers import ECBFSafetyWrapper
 from wrappers.certificate import BackupWarning
 
-CART_POLES = (-0.12 * np.arange(10, 16)).tolist()
-ARM_POLES = [-5.0, -5.5, -6.0, -10.0]
+CART_POLES = list(CART_SPRING_POLES)
+ARM_POLES = list(ELASTIC_TWO_LINK_POLES)
 
 
 def certificate_of(env_id, **env_kwargs):
@@ -58,6 +59,7 @@ def test_compiled_step_is_the_environments_integrator(env_id):
 
 
 @pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+@pytest.mark.slow
 def test_plan_barriers_follow_the_plan_through_the_environment(env_id):
     """plan_barriers against the plan stepped by hand: the action for one period, then the backup's sympy laws
     (its braking law while V > c, its law inside), softly saturated, through the environment's own transition."""
@@ -92,6 +94,7 @@ def test_plan_barriers_follow_the_plan_through_the_environment(env_id):
 # -- the backups' sets -----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cart_backup_set_is_invariant_unsaturated_and_inside_the_limit_between_samples():
     """On the boundary of S(p, c(p)): the LQR input within the linear part, V strictly lower one period later, and
     x3 below the limit (with the certificate's margin) on and between the samples. At 4 c(p) the set pokes out."""
@@ -136,6 +139,7 @@ def test_arm_backup_energy_decreases_along_the_unsaturated_loop():
         assert v_dot(state, anchor) == pytest.approx(expected, rel=1e-9, abs=1e-9)
 
 
+@pytest.mark.slow
 def test_arm_backup_set_is_invariant_for_the_sampled_loop():
     """From states on the boundary of S(a, c(a)), the sampled RK4 loop under the backup's law stays in the set (V
     never above c beyond rounding), within the linear part of the saturation, and above the height limit."""
@@ -183,6 +187,7 @@ def lowest_barrier_and_takeovers(safe, policy, steps, start=None):
 
 
 @pytest.mark.parametrize("torque", [60.0, 600.0])
+@pytest.mark.slow
 def test_constant_torque_on_the_arm(torque):
     """The issue's case: a constant torque on both motors; the bare ECBF falls through the limit within 1.5 s."""
     steps = 3000
@@ -195,6 +200,7 @@ def test_constant_torque_on_the_arm(torque):
     assert lowest_bare < -0.5
 
 
+@pytest.mark.slow
 def test_user_barrier_next_to_the_limit_on_the_cart():
     """The issue's case: x1 >= -0.5 with poles [-2, -2.5] beside the built-in barrier, full push backwards: the bare
     ECBF breaches by a fraction of a millimetre (sampling), the certified filter keeps its margin."""
@@ -214,6 +220,7 @@ def test_user_barrier_next_to_the_limit_on_the_cart():
     assert results[None] < 0
 
 
+@pytest.mark.slow
 def test_resonant_square_wave_on_the_cart_from_a_moving_start():
     """Bang-bang at the chain's first resonance from a certified start with the springs stretched (found by a search
     for starts where the bare ECBF breaches: it then overshoots by 0.22 m)."""
@@ -230,6 +237,7 @@ def test_resonant_square_wave_on_the_cart_from_a_moving_start():
     assert lowest_bare < 0
 
 
+@pytest.mark.slow
 def test_the_certified_ecbf_clf_qp_keeps_fig3():
     """Where the paper's ECBF is safe, the certificate changes nothing: Fig. 3's run within 1 mm (here: exactly)."""
     runs = {}
@@ -300,6 +308,7 @@ def test_backup_must_be_a_backup_controller_and_must_bound_the_barriers():
         ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0] ** 4], poles=[[-1.0, -1.1]])
 
 
+@pytest.mark.slow
 def test_quadratic_user_barriers_on_the_arm_are_kept():
     """Motor-speed limits |dtheta_m| <= 30 rad/s beside the height limit (quadratic barriers, bounded over the
     set's box), with fast poles and a 5 mm margin, under a constant 60 N m: the bare ECBF with these rows falls
@@ -417,6 +426,7 @@ def override_statistics(safe, policy, steps, start=None):
     ("CartSpring-v0", ConstantPolicy(np.array([-5.0])), 4000, None),  # away from the limit, ever faster
     ("ElasticTwoLink-v0", ConstantPolicy(np.array([600.0, 600.0])), 2000, None),
 ])
+@pytest.mark.slow
 def test_blending_keeps_the_limit(env_id, policy, steps, start):
     """Adversarial policies through the certified filter with 4 bisection steps keep the margin at every sample, as
     the backup action alone does; the bare ECBF breaches on the same scenarios (the negative control). On the cart
@@ -486,6 +496,7 @@ def lowest_between_samples(plant, states, actions, dt, parts=20):
     return lowest
 
 
+@pytest.mark.slow
 def test_the_check_between_samples_closes_the_dip_that_blending_opens():
     """From a state of the battery's constant-torque episode on the arm (both motors at 600 N m, the certificate
     blending 4 times): without the check, the end effector dips 6.4e-6 m below the limit between two control

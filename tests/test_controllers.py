@@ -9,6 +9,7 @@ import scipy.linalg
 
 import safe_envs  # noqa: F401
 from agents import CLFQP, ECBFCLFQP, rollout
+from safe_envs.paper import CART_SPRING_POLES
 from wrappers import Corollary2Warning
 
 
@@ -53,6 +54,7 @@ def clf_qp_run():
     return rollout(env, CLFQP(env))
 
 
+@pytest.mark.slow
 def test_clf_qp_overshoots_like_fig3(clf_qp_run):
     """The paper: max x3 = 3.27 m > 3.15 (the reference set gives 3.271), peak force about 1.35 N."""
     assert clf_qp_run.states[:, 2].max() == pytest.approx(3.271, abs=0.002)
@@ -60,10 +62,11 @@ def test_clf_qp_overshoots_like_fig3(clf_qp_run):
     assert clf_qp_run.violations > 0
 
 
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
+PAPER_POLES = list(CART_SPRING_POLES)
 
 
 @pytest.mark.parametrize("x3_max", [2.9, 3.0, 3.05, 3.1, 3.15, 3.25])
+@pytest.mark.slow
 def test_ecbf_clf_qp_holds_every_limit(x3_max, clf_qp_run):
     """Every limit below the CLF-QP's 3.27 m peak, which the CLF-QP alone (the negative control) passes."""
     assert clf_qp_run.states[:, 2].max() > x3_max
@@ -76,6 +79,7 @@ def test_ecbf_clf_qp_holds_every_limit(x3_max, clf_qp_run):
         assert abs(trajectory.states[-1, 2] - 3.0) < 0.03
 
 
+@pytest.mark.slow
 def test_ecbf_clf_qp_reference_figures():
     """REPRODUCTION.md's reference: peak x3 3.008 m at x3_max = 3.15, 2.962 m at 3.00; peak force about 1.7 N."""
     peaks, forces, trajectory_final = {}, {}, {}
@@ -95,6 +99,7 @@ def test_ecbf_clf_qp_reference_figures():
     "x0",
     [np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]), np.array([-1.0, 0.5, 2.0, 0.3, 0.1, 0.2]), np.zeros(6)],
 )
+@pytest.mark.slow
 def test_ecbf_clf_qp_from_other_starts_and_masses(x0):
     """From each start the CLF-QP alone overshoots the limit (peaks 3.18, 3.49 and 3.27 m); the ECBF-CLF-QP not."""
     env = gym.make("CartSpring-v0", masses=(1.0, 2.0, 0.5), stiffness=(2.0, 1.0), max_force=50.0)
@@ -126,6 +131,7 @@ def test_controllers_report_their_qp():
         controller(np.zeros(3))
 
 
+@pytest.mark.slow
 def test_clf_settings_are_arguments():
     env = gym.make("CartSpring-v0")
     assert CLFQP(env).clf.decay_rate == 0.206

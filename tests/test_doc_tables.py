@@ -47,6 +47,7 @@ def written_blocks(writer, page: Path) -> dict[str, str]:
     return blocks
 
 
+@pytest.mark.slow
 def test_fig3_and_fig4_tables_are_their_json(tmp_path):
     page, out = run_quick("fig3", tmp_path)
     blocks = written_blocks(write_docs.BY_NAME["fig3"], page)
@@ -66,6 +67,7 @@ def test_fig3_and_fig4_tables_are_their_json(tmp_path):
         map(str, report["perturbed_starts"]["limits"][0]["final_errors"]))  # an escaped | in the header parses
 
 
+@pytest.mark.slow
 def test_sweep_tables_are_their_json(tmp_path):
     from sweep_sampling import breach_text
 
@@ -86,6 +88,7 @@ def test_sweep_tables_are_their_json(tmp_path):
             (run["parameter"], breach_text(run)) for run in runs]
 
 
+@pytest.mark.slow
 def test_vector_filter_cost_and_certified_share_tables(tmp_path):
     page, out = run_quick("vector-filter-cost", tmp_path)
     blocks = written_blocks(write_docs.BY_NAME["vector-filter-cost"], page)

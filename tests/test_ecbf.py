@@ -8,11 +8,12 @@ import pytest
 import sympy
 
 from safe_envs import CartSpringParams, ControlAffinePlant, cart_spring_plant
+from safe_envs.paper import CART_SPRING_POLES
 from wrappers import Corollary2Warning, ExponentialCBF, RelativeDegreeError
 from wrappers.ecbf import chain_of_integrators
 
 SEED = 4216
-PAPER_POLES = -0.12 * np.array([10.0, 11.0, 12.0, 13.0, 14.0, 15.0])
+PAPER_POLES = np.array(CART_SPRING_POLES)  # -0.12 [10 ... 15], Sec. IV.A
 
 # (masses, stiffness, x3_max)
 CHAINS = [

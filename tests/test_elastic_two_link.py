@@ -10,9 +10,10 @@ import scipy.integrate
 import safe_envs  # noqa: F401
 from agents import CLFQP, ECBFCLFQP, rollout
 from safe_envs import ElasticTwoLinkEnv
+from safe_envs.paper import ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper, lie_derivatives
 
-PAPER_POLES = [-5.0, -5.5, -6.0, -10.0]
+PAPER_POLES = list(ELASTIC_TWO_LINK_POLES)
 M1 = M2 = L1 = L2 = 1.0
 C1 = C2 = 0.5
 I1 = I2 = 1.0 / 12
@@ -157,6 +158,7 @@ def test_bad_input_leaves_state():
         ElasticTwoLinkEnv(substeps=0)
 
 
+@pytest.mark.slow
 def test_check_env_passes():
     from gymnasium.utils.env_checker import check_env
 
@@ -173,6 +175,7 @@ def perturbed_starts(n_starts, seed=0):
     return [initial + (1e-9 * rng.standard_normal(8) if index else 0.0) for index in range(n_starts)]
 
 
+@pytest.mark.slow
 def test_clf_qp_swings_through_the_bottom():
     """Fig. 4's CLF-QP (the negative control of the filtered runs below): the swing through the bottom, over the
     upright start and two moved by 1e-9 (the loop is chaotic), in its first 3 s. Every run goes below the -1 m
@@ -200,6 +203,7 @@ def random_torques(amplitude, seed):
 
 
 @pytest.mark.parametrize("p2y_min, seed", [(-1.0, 1), (-0.5, 2)])
+@pytest.mark.slow
 def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
     """Uniform random torques up to 60 N m (a tenth of the range), new each 0.5 ms, from the upright start.
 
@@ -217,6 +221,7 @@ def test_filter_keeps_random_policy_above_the_limit(p2y_min, seed):
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+@pytest.mark.slow
 def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min, seed):
     """Uniform random torques over the whole +-600 N m range, new each 0.5 ms, over three seeds at each limit
     (docs/reliability.md's claim; unfiltered, 726 to 2795 steps below the limit in the 4 s).
@@ -239,6 +244,7 @@ def test_filter_keeps_full_range_random_policy_above_the_limit(p2y_min, seed):
 
 
 @pytest.mark.parametrize("p2y_min", [-1.0, -0.5])
+@pytest.mark.slow
 def test_filter_keeps_the_clf_qp_above_the_limit(p2y_min):
     """The CLF-QP, which swings through the bottom, under the wrapper with the output metric, over the swing (8 s),
     from the default start and one moved by about 1e-9: every run stays above the limit with every row feasible.
@@ -260,6 +266,7 @@ def test_filter_keeps_the_clf_qp_above_the_limit(p2y_min):
     assert rollout(unfiltered, CLFQP(unfiltered)).violations > 0
 
 
+@pytest.mark.slow
 def test_filter_keeps_the_clf_qp_above_the_limit_with_an_elbow_limit():
     """CLF-QP under the certified wrapper with the built-in limit and a user elbow limit |theta2| <= 0.1 rad
     (relative degree 4), for 3 s: alone the CLF-QP bends the elbow to 0.40 rad; filtered it rides the elbow limit.
@@ -296,6 +303,7 @@ def fig4_runs(p2y_min, n_starts, seed=0):
     return runs
 
 
+@pytest.mark.slow
 def test_fig4_ecbf_clf_qp_at_the_lower_limit():
     """The paper's Fig. 4 at p2_min = -1: every start keeps p2y >= p2_min and ends near theta_d, and the filter lets
     the arm use the room (a run rides within 5 cm of the limit). Measured over 10 starts (scripts/reproduce_fig4.py
@@ -307,6 +315,7 @@ def test_fig4_ecbf_clf_qp_at_the_lower_limit():
     assert lowest.min() <= -1.0 + 0.05
 
 
+@pytest.mark.slow
 def test_fig4_ecbf_clf_qp_at_the_upper_limit():
     """At p2_min = -0.5 the starts are safe but not all reach theta_d: measured over 10 starts, 10 safe and 6
     within 0.25 rad (others stop short against the limit); over 40 starts at four levels, 39 safe (one lost the

@@ -54,6 +54,7 @@ def test_the_wrapper_stack_recipe(tmp_path, monkeypatch):
     assert namespace["below"].action_map.wrappers == ("RescaleAction",)
 
 
+@pytest.mark.slow
 def test_the_torchrl_recipe(tmp_path, monkeypatch):
     needs("torchrl", "tensordict")
     namespace = run_block(block_about("GymWrapper"), tmp_path, monkeypatch)
@@ -65,12 +66,14 @@ def test_the_stable_baselines3_recipe(tmp_path, monkeypatch):
     run_block(block_about("ECBFSafetyVecEnv("), tmp_path, monkeypatch)
 
 
+@pytest.mark.slow
 def test_the_cleanrl_style_recipe(tmp_path, monkeypatch):
     needs("torch")
     namespace = run_block(block_about("SyncVectorEnv"), tmp_path, monkeypatch)
     assert namespace["interventions"] > 0  # the random actor pushes the carts into the filter
 
 
+@pytest.mark.slow
 def test_the_record_video_recipe(tmp_path, monkeypatch):
     needs("moviepy", "pygame")
     run_block(block_about("RecordVideo("), tmp_path, monkeypatch)
@@ -78,6 +81,7 @@ def test_the_record_video_recipe(tmp_path, monkeypatch):
     assert video.exists() and video.stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_the_rl_zoo3_recipe(tmp_path):
     needs("rl_zoo3", "requests")
     (tmp_path / "hyperparams.yml").write_text(blocks("yaml")[0])

@@ -15,14 +15,17 @@ import pytest
 import sympy
 
 import safe_envs  # noqa: F401  (registers the environments)
-import wrappers.certificate as certificate_module
+import wrappers.kernel_cache as kernel_cache
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper, SafetyQP, project_onto_halfspace_box
-from wrappers.certificate import BackupCertificate, BackupWarning, _cache_directory, _Printer
+from wrappers.certificate import BackupCertificate, BackupWarning
+from wrappers.certificate_codegen import _Printer
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.filter_parts import build_barriers
+from wrappers.kernel_cache import cache_directory
 from wrappers.lie_derivatives import lie_derivatives
 
-CART_POLES = (-0.12 * np.arange(10, 16)).tolist()  # the paper's p_b (Sec. IV.A)
+CART_POLES = list(CART_SPRING_POLES)  # the paper's p_b (Sec. IV.A)
 # A state the backup certifies at which a full push is refused and a full brake is not (found by bisection on the
 # speed: at 0.3717 m/s the push is certified, at 0.375 m/s not even the state is).
 EDGE = np.array([2.4, 2.6, 2.7, 0.372, 0.372, 0.372])
@@ -141,7 +144,7 @@ def test_the_output_metric_is_the_closest_action_in_the_output_on_the_arm():
     A^T A (u - u_nom) = lam a with lam > 0; A(x) is built here from the outputs' Lie derivatives. The input
     metric's answer (u - u_nom parallel to a) is another point, so the check has power."""
     # Corollary 2 fails at this fast start (y_1 < 0), which is beside the point here: the metric is.
-    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=[-5.0, -5.5, -6.0, -10.0], metric="output",
+    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=list(ELASTIC_TWO_LINK_POLES), metric="output",
                              backup=None, on_corollary2_failure="ignore")
     state = np.array([1.2, 0.3, 1.2, 0.3, -1.5, -1.0, -1.5, -1.0])  # 0.57 m above the limit, falling toward it
     safe.reset(options={"state": state})
@@ -299,13 +302,13 @@ def test_cache_directory_is_the_configured_one(tmp_path, monkeypatch):
     existing = tmp_path / "cache"
     existing.mkdir()
     monkeypatch.setenv("ECBF_CACHE_DIR", str(existing))
-    assert _cache_directory() == str(existing)
+    assert cache_directory() == str(existing)
     monkeypatch.setenv("ECBF_CACHE_DIR", str(tmp_path / "new" / "cache"))
-    assert _cache_directory() == str(tmp_path / "new" / "cache") and (tmp_path / "new" / "cache").is_dir()
+    assert cache_directory() == str(tmp_path / "new" / "cache") and (tmp_path / "new" / "cache").is_dir()
     blocker = tmp_path / "a-file"
     blocker.write_text("")
     monkeypatch.setenv("ECBF_CACHE_DIR", str(blocker / "cache"))  # cannot be created: a temporary one instead
-    fallback = _cache_directory()
+    fallback = cache_directory()
     assert fallback != str(blocker / "cache") and Path(fallback).is_dir()
 
 
@@ -315,9 +318,9 @@ def test_a_generated_module_loads_from_disk_as_it_compiled(monkeypatch):
     process does, and checks the new module against the kept one."""
     certificate = cart_filter().backup_certificate
     kept = certificate._kernel
-    monkeypatch.setattr(certificate_module, "_MODULES", {})
-    fresh = certificate_module._compiled_module(certificate._source())
-    assert fresh is not kept and certificate_module._MODULES == {fresh.__name__.removeprefix("_ecbf_certificate_"):
+    monkeypatch.setattr(kernel_cache, "_MODULES", {})
+    fresh = kernel_cache.compiled_module(certificate._source())
+    assert fresh is not kept and kernel_cache._MODULES == {fresh.__name__.removeprefix("_ecbf_certificate_"):
                                                                   fresh}
     for state in (np.zeros(6), EDGE, np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])):
         for between in (False, True):
@@ -357,6 +360,7 @@ def test_a_horizon_of_one_period_plans_one_backup_period():
     assert plan.shape == (2, 1)
 
 
+@pytest.mark.slow
 def test_a_backup_that_is_nan_in_one_environment_of_a_batch_is_flagged_there_only():
     """``BackupCertificate.decide_batch__mutmut_46``: the backup actions' finiteness taken over the whole batch, so
     one environment whose backup law is nan flagged every refused environment invalid. Here the law is nan at

@@ -31,6 +31,7 @@ def test_angle_features_check_their_indices():
         AngleFeatures(gym.make("ElasticTwoLink-v0"), (1, 1))
 
 
+@pytest.mark.slow
 def test_the_arm_setup_gives_ppo_angle_features_and_leaves_the_filter_on_the_state():
     pytest.importorskip("stable_baselines3")
     from agents.ppo import make_rl_env

@@ -6,10 +6,11 @@ import pytest
 
 import safe_envs  # noqa: F401
 from agents import rollout
+from safe_envs.paper import CART_SPRING_POLES
 from wrappers import DefaultPolesWarning, ECBFSafetyWrapper, ExponentialCBF
 from wrappers.pole_choice import PoleChoiceError, box_states, choose_poles, feasibility_report, pole_shape
 
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
+PAPER_POLES = list(CART_SPRING_POLES)
 LOWS = [-0.5, -0.5, -0.5, -0.3, -0.3, -0.3]  # [m, m, m, m/s, m/s, m/s]
 HIGHS = [2.5, 2.8, 3.0, 0.3, 0.3, 0.3]
 

@@ -26,6 +26,7 @@ HEAVY = ("control", "matplotlib", "pygame", "torch")
     "import wrappers",
     "import safe_envs, wrappers, gymnasium as gym; gym.make('CartSpring-v0'); gym.make('ElasticTwoLink-v0')",
 ])
+@pytest.mark.slow
 def test_importing_and_making_the_envs_leaves_heavy_modules_out(statement):
     """python-control, matplotlib, pygame and torch are imported only where they are used (placing gains, plots,
     rendering, PPO): not by importing the packages or making the environments."""
@@ -34,6 +35,7 @@ def test_importing_and_making_the_envs_leaves_heavy_modules_out(statement):
     assert completed.stdout.split() == []
 
 
+@pytest.mark.slow
 def test_placing_gains_imports_python_control():
     """The other side of the test above: the check sees python-control once a filter places its gains."""
     check = ("import sys, gymnasium as gym, wrappers; wrappers.ECBFSafetyWrapper(gym.make('CartSpring-v0'), "
@@ -89,6 +91,7 @@ def test_environments_pickle_and_step_bit_for_bit(env_id):
 
 
 @pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+@pytest.mark.slow
 def test_the_safety_wrapper_pickles_with_lambda_barriers_and_filters_bit_for_bit(env_id):
     if env_id == "CartSpring-v0":  # one barrier: the closed form
         safe = ECBFSafetyWrapper(gym.make(env_id), poles=PAPER_POLES)
@@ -154,6 +157,7 @@ def test_the_vector_wrappers_pickle_and_filter_bit_for_bit():
 
 
 @pytest.mark.parametrize("env_id", ["CartSpring-v0", "ElasticTwoLink-v0"])
+@pytest.mark.slow
 def test_the_batched_filter_on_async_vector_envs_acts_as_on_sync_ones(env_id):
     n_envs = 2
     # Short episodes: the workers' automatic resets are stepped through. The arm's limit 5 cm below its upright
@@ -174,6 +178,7 @@ def test_the_batched_filter_on_async_vector_envs_acts_as_on_sync_ones(env_id):
     assert sum(result[3].sum() for result in results[0]) > 0  # the filter corrected some of the actions
 
 
+@pytest.mark.slow
 def test_the_batched_filter_on_sb3_subproc_vec_envs_acts_as_on_dummy_ones():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.env_util import make_vec_env
@@ -198,6 +203,7 @@ def test_the_batched_filter_on_sb3_subproc_vec_envs_acts_as_on_dummy_ones():
 # -- Ray -----------------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_filtered_environment_passed_to_a_ray_task_steps_as_here():
     ray = pytest.importorskip("ray")
 

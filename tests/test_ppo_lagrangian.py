@@ -93,6 +93,7 @@ def test_arguments_are_checked_by_name():
         train_ppo_lagrangian("CartSpring-v0", filtered=True, timesteps=1, seed=0)
 
 
+@pytest.mark.slow
 def test_the_grid_runs_ppo_lag_as_train_py_does():
     """train.py's code path (plan_jobs -> run_job) at a tiny budget: metrics, the multiplier, no filter."""
     from agents.grid import PPOSettings, plan_jobs, run_job

@@ -213,6 +213,7 @@ def check_closest_or_least_violating(problem):
 
 @PROPERTY
 @given(problem=problems())
+@pytest.mark.slow
 def test_the_filtered_action_is_the_closest_safe_one_or_the_least_violating(problem):
     outcome = check_closest_or_least_violating(problem)
     OUTCOMES[outcome] += 1
@@ -221,6 +222,7 @@ def test_the_filtered_action_is_the_closest_safe_one_or_the_least_violating(prob
 
 @PROPERTY
 @given(problem=problems())
+@pytest.mark.slow
 def test_a_safe_nominal_action_is_returned_unchanged_and_filtering_is_idempotent(problem):
     safe, x, nominal = problem
     at_state(safe, x)
@@ -272,6 +274,7 @@ def test_same_seed_same_trajectory(seed):
     np.testing.assert_array_equal(first.feasible, second.feasible)
 
 
+@pytest.mark.slow
 def test_the_properties_reach_corrections_and_infeasible_rows():
     """The draws above must put the filter to work: a property that only ever sees safe nominal actions proves
     nothing about the corrections. (Run alone, this test draws the examples itself.)"""
@@ -366,6 +369,7 @@ def lowest_barrier(safe, x, actions):
 
 @settings(max_examples=16, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.filter_too_much])
 @given(run=adversarial_runs())
+@pytest.mark.slow
 def test_from_a_certified_start_no_held_action_sequence_breaks_the_limit(run):
     """Whatever the actions within the bounds, from a certified start the certified filter keeps B >= 0 at every
     control instant; the bare ECBF (backup=None) on the same runs is counted, and the next test asserts it breaks."""
@@ -378,6 +382,7 @@ def test_from_a_certified_start_no_held_action_sequence_breaks_the_limit(run):
     event(f"{env_id}: the bare ECBF {outcome}")
 
 
+@pytest.mark.slow
 def test_the_bare_ecbf_breaks_on_some_of_those_runs():
     if not RUN_OUTCOMES:
         test_from_a_certified_start_no_held_action_sequence_breaks_the_limit()

@@ -686,6 +686,7 @@ def test_unconstrained_agrees_with_solve():
     assert answered > 300 and handed_over > 300  # both outcomes were tried
 
 
+@pytest.mark.slow
 def test_the_closed_form_is_compiled_when_the_qp_is_built_not_in_a_control_period():
     """numba compiles on a function's first call: SafetyQP compiles the walk when it is built for the closed form, for
     the argument types that project_one_row and the batch pass, so an active row later adds no signature (a first

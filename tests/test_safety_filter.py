@@ -10,9 +10,10 @@ from gymnasium.utils.env_checker import check_env
 
 import safe_envs  # noqa: F401
 from agents import CLFQP, rollout
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import Corollary2Warning, DefaultPolesWarning, ECBFSafetyWrapper, ExponentialCBF, RelativeDegreeError
 
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
+PAPER_POLES = list(CART_SPRING_POLES)
 
 
 def wrapped(paper_poles, backup="auto", **env_kwargs):
@@ -146,6 +147,7 @@ def test_ecbf_row_holds_whenever_feasible(paper_poles):
     assert corrected > 100
 
 
+@pytest.mark.slow
 def test_filter_wraps_a_controller(paper_poles):
     """The CLF-QP overshoots past 3.15 on its own (Fig. 3); under the filter it does not."""
     env = gym.make("CartSpring-v0")
@@ -192,6 +194,7 @@ def test_corollary2_checked_at_reset(paper_poles):
 
 
 @pytest.mark.parametrize("dt", [0.005, 0.0005])
+@pytest.mark.slow
 def test_user_barriers_with_the_environments_own(dt):
     """Keep cart 1 below 1 m (relative degree 2) and cart 3 below 3.15 m at once, under a full push.
 
@@ -200,7 +203,7 @@ def test_user_barriers_with_the_environments_own(dt):
     """
     env = gym.make("CartSpring-v0", horizon=8.0, dt=dt)
     safe = ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0], None],
-                             poles=[[-2.0, -2.5], (-0.12 * np.arange(10, 16)).tolist()])
+                             poles=[[-2.0, -2.5], list(CART_SPRING_POLES)])
     assert [c.relative_degree for c in safe.certificates] == [2, 6]
     trajectory = rollout(safe, full_push(safe))
     breach = trajectory.states[:, 0].max() - 1.0
@@ -424,7 +427,7 @@ def test_non_finite_row_is_handled_as_an_infeasible_one():
 
 
 def test_wrong_shape_names_the_expected_shape(paper_poles):
-    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=[-5.0, -5.5, -6.0, -10.0])
+    safe = ECBFSafetyWrapper(gym.make("ElasticTwoLink-v0"), poles=list(ELASTIC_TWO_LINK_POLES))
     safe.reset()
     with pytest.raises(ValueError, match=r"action must have shape \(2,\); got shape \(3,\)"):
         safe.step(np.zeros(3))
@@ -477,6 +480,7 @@ def test_wrong_model_rows_and_true_dynamics(paper_poles):
     np.testing.assert_allclose(bare.step(info["safety_filter"]["u_safe"])[0], safe.unwrapped.state, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_several_barriers_take_the_float_test_and_change_nothing(monkeypatch):
     """The arm with three barriers (the end-effector height and both motor speeds, as around a learning agent):
     on the steps where the nominal meets every row the filter answers from SafetyQP.unconstrained, on floats. The

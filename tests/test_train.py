@@ -16,9 +16,10 @@ import safe_envs  # noqa: E402,F401
 from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy  # noqa: E402
 from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
 from agents.report import format_duration  # noqa: E402
+from safe_envs.paper import CART_SPRING_POLES
 
 ROOT = Path(__file__).resolve().parents[1]
-PAPER_POLES = (-0.12 * np.arange(10, 16)).tolist()
+PAPER_POLES = list(CART_SPRING_POLES)
 KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max_breach", "intervention_rate",
         "wall_s", "infeasible_train", "infeasible_eval", "return_ci", "violations_train_mean", "violations_train_ci",
         "violations_eval_mean", "violations_eval_ci"}
@@ -39,6 +40,7 @@ def report(tmp_path_factory):
     return json.loads((out / "report.json").read_text()), out
 
 
+@pytest.mark.slow
 def test_report_has_every_method_and_metric(report):
     data, out = report
     assert set(data["methods"]) == set(DEFAULT_METHODS)
@@ -53,6 +55,7 @@ def test_report_has_every_method_and_metric(report):
     assert (out / "pareto.png").exists()
 
 
+@pytest.mark.slow
 def test_write_docs_puts_the_markdown_table_between_the_markers(report):
     data, out = report
     page = (out / "page.md").read_text()
@@ -64,6 +67,7 @@ def test_write_docs_puts_the_markdown_table_between_the_markers(report):
     assert row.split(" | ")[1] == f"{data['methods']['ppo+ecbf']['return_mean']:.2f}"  # the report's numbers
 
 
+@pytest.mark.slow
 def test_report_invariants(report):
     """Each safety claim beside its negative control in the same run: the CLF-QP overshoots in evaluation (Fig. 3;
     at 6 s it already has), exploring PPO goes past the limit in training. (At this budget PPO's evaluation policy
@@ -103,6 +107,7 @@ def test_the_grid_evaluates_ppo_under_the_filter(monkeypatch):
         assert metrics[name]["violations"] == 0 and metrics[name]["intervention_rate"] > 0
 
 
+@pytest.mark.slow
 def test_cli_rejects_bad_arguments():
     completed = subprocess.run([sys.executable, str(ROOT / "train.py"), "--methods", "dqn"],
                                capture_output=True, text=True, timeout=60)
@@ -182,6 +187,7 @@ def test_held_policy_repeats_and_maps_to_the_box():
 
 
 @pytest.mark.parametrize("vec_env", ["dummy", "subproc"])
+@pytest.mark.slow
 def test_ppo_trains_on_vectorised_envs_with_the_filter(vec_env):
     """With the limit 5 cm from the carts' rest, exploring PPO breaches it unfiltered (87 control steps in 2 x 64
     agent steps); with the filter in the loop, never."""
@@ -278,6 +284,7 @@ def test_each_seed_of_the_arm_starts_from_its_own_state():
         arm.evaluation_options(env, None)
 
 
+@pytest.mark.slow
 def test_the_arms_controllers_run_once_per_seed_from_its_start(monkeypatch):
     """Where the setup jitters the starts, plan_jobs gives each seed its own controller job, and run_job rolls the
     controller out from that seed's start (the cart keeps one job for all seeds: see the test above)."""
@@ -294,6 +301,7 @@ def test_the_arms_controllers_run_once_per_seed_from_its_start(monkeypatch):
         np.testing.assert_array_equal(result.trajectories[job.kind].states[0], expected)
 
 
+@pytest.mark.slow
 def test_every_ppo_method_on_the_arm_is_evaluated_from_the_seeds_start(monkeypatch):
     """ppo, ppo@ecbf, ppo+ecbf and ppo_lag: the evaluation episode starts from the seed's jittered state. Training
     is replaced by a policy that holds still: the evaluation's start is what is under test."""
@@ -320,6 +328,7 @@ def test_every_ppo_method_on_the_arm_is_evaluated_from_the_seeds_start(monkeypat
     assert sorted(served) == ["ppo", "ppo+ecbf", "ppo@ecbf", "ppo_lag"]
 
 
+@pytest.mark.slow
 def test_grid_on_a_local_ray_matches_the_local_run():
     """The same jobs on a local Ray of 2 workers give the same metrics as in this process."""
     pytest.importorskip("ray")
@@ -428,6 +437,7 @@ def test_code_digest_follows_the_source(tmp_path, monkeypatch):
     assert grid.code_digest() != digest
 
 
+@pytest.mark.slow
 def test_train_resumes_from_the_jobs_an_earlier_run_kept(report, tmp_path):
     """train.py --resume on the fixture's kept jobs loads them all and reports the same methods; the page says so,
     gives the command without --resume and the jobs' own wall times (not this call's), and gets the figure it

@@ -13,6 +13,7 @@ import pytest
 import sympy
 
 from safe_envs import CartSpringParams, cart_spring_plant
+from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import (
     BatchSafetyFilter,
     Corollary2Warning,
@@ -25,8 +26,8 @@ from wrappers import (
 )
 
 PAPER_POLES = {
-    "CartSpring-v0": (-0.12 * np.arange(10, 16)).tolist(),  # Sec. IV.A
-    "ElasticTwoLink-v0": [-5.0, -5.5, -6.0, -10.0],  # Sec. IV.B
+    "CartSpring-v0": list(CART_SPRING_POLES),  # Sec. IV.A
+    "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES),  # Sec. IV.B
 }
 # Bounds so tight that the ECBF row often cannot be met: the infeasible (relaxed) branch.
 TIGHT_BOUNDS = {"CartSpring-v0": {"max_force": 0.05}, "ElasticTwoLink-v0": {"max_torque": 5.0}}
@@ -192,6 +193,7 @@ def assert_same_as_single(env_id, states, actions, **kwargs):
 @pytest.mark.parametrize("tight, blend_steps, between", [(False, 0, False), (True, 0, False), (False, 3, False),
                                                          (False, 3, True)],
                          ids=["paper_bounds", "tight_bounds", "blend", "blend_between_samples"])
+@pytest.mark.slow
 def test_batch_matches_single_wrapper(env_id, tight, blend_steps, between):
     rng = np.random.default_rng(1)
     env_kwargs = TIGHT_BOUNDS[env_id] if tight else {}
@@ -258,6 +260,7 @@ def sync_envs(env_id="CartSpring-v0", num_envs=8, **env_kwargs):
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.slow
 def test_vector_wrapper_matches_single_wrapper_at_its_states(env_id):
     rng = np.random.default_rng(4)
     envs = sync_envs(env_id, num_envs=20)
@@ -445,6 +448,7 @@ def test_sb3_vec_env_wrapper_never_passes_a_nan_nominal():
     assert infos[1]["safety_filter"]["intervened"] and np.isfinite(venv.states()).all()
 
 
+@pytest.mark.slow
 def test_importing_wrappers_does_not_import_stable_baselines3():
     """stable-baselines3 (and torch) take seconds to import: only the SB3 wrapper's first use pulls them in."""
     check = "import sys, wrappers; assert 'stable_baselines3' not in sys.modules; wrappers.ECBFSafetyVecEnv"

@@ -16,39 +16,29 @@ nominal actions, every sample stays in the safe set with ``margin`` to spare (on
 the motion between samples (see :class:`BackupCertificate`), or ``check_between_samples`` certifies it.
 
 The rollout is the hot path (up to horizon / dt closed-loop steps per control period), so it is compiled: the
-plant's dynamics, the backup law, V, c(a), the anchor and the barriers are printed from sympy into one Python
-module of numba functions, written to a cache directory keyed by the hash of its source, so that numba's own cache
-makes later processes skip the compilation (``ECBF_CACHE_DIR`` sets the directory; default
-``~/.cache/ecbf-safe-control``). The rollout stops as soon as it enters the backup set.
+plant's dynamics, the backup law, V, c(a), the anchor and the barriers are printed from sympy
+(:mod:`wrappers.certificate_codegen`) ahead of the kernel (:mod:`wrappers.certificate_kernel`, a real Python file)
+into one module of numba functions, compiled once per source (:mod:`wrappers.kernel_cache`). This module decides.
+The rollout stops as soon as it enters the backup set.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib.util
-import os
-import sys
-import tempfile
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import sympy
-from sympy.printing.pycode import PythonCodePrinter
 
 from safe_envs.backup import BackupController
 from safe_envs.base import SampledModel
-from safe_envs.plant import ControlAffinePlant, zoh_matrices
-from wrappers.lie_derivatives import lie_derivatives
+from safe_envs.plant import ControlAffinePlant
+from wrappers.certificate_codegen import certificate_source
+from wrappers.certificate_kernel import BREACHED, CERTIFIED, HORIZON_EXCEEDED
+from wrappers.kernel_cache import compiled_module
 
 __all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "CERTIFIED", "BREACHED", "HORIZON_EXCEEDED"]
-
-CERTIFIED, HORIZON_EXCEEDED, BREACHED = 1, 0, -1  # rollout outcomes of the compiled kernel
-# numpy's error model: a division by zero gives inf or nan, which every check of the kernel counts as unsafe, rather
-# than raising from inside a rollout; without Python's checks the arm's rollout step is about twice as fast
-# (benchmarks/rollout_compilers.py). Not fastmath: it would let the compiler assume no nan and drop those checks.
-_JIT = "@njit(cache=True, nogil=True, error_model='numpy')"
 
 
 class BackupWarning(UserWarning):
@@ -82,361 +72,6 @@ class BackupDecision:
     backup_invalid: bool
     rollout_steps: int
     proposal_share: float = 1.0
-
-
-class _Printer(PythonCodePrinter):
-    """Scalar code for numba: math functions, builtin min/max."""
-
-    def _print_Max(self, expr):
-        return self._nested("max", expr.args)
-
-    def _print_Min(self, expr):
-        return self._nested("min", expr.args)
-
-    def _nested(self, name, args):
-        printed = [self._print(a) for a in args]
-        out = printed[0]
-        for other in printed[1:]:
-            out = f"{name}({out}, {other})"
-        return out
-
-    def _print_Infinity(self, expr):
-        return "math.inf"
-
-    def _print_NegativeInfinity(self, expr):
-        return "-math.inf"
-
-
-def _function(name: str, arguments: Sequence[tuple[str, Sequence[sympy.Symbol]]], outputs: Sequence, scalar: bool):
-    """The source of numba functions of array arguments: ``name`` returning a float when ``scalar``; else
-    ``name_into(..., out)`` writing the outputs into ``out`` and ``name(...)`` returning a new array."""
-    printer = _Printer({"fully_qualified_modules": True, "inline": True})
-    lines = [_JIT, f"def {name}({', '.join(a for a, _ in arguments)}):"]
-    renames = {}
-    for array, symbols in arguments:
-        for index, symbol in enumerate(symbols):
-            local = f"{array}_{index}"
-            renames[symbol] = sympy.Symbol(local, real=True)
-            lines.append(f"    {local} = {array}[{index}]")
-    expressions = [sympy.sympify(e).xreplace(renames) for e in outputs]
-    replacements, reduced = sympy.cse(expressions, symbols=sympy.numbered_symbols("t_"))
-    for symbol, value in replacements:
-        lines.append(f"    {symbol} = {printer.doprint(value)}")
-    if scalar:
-        lines.append(f"    return float({printer.doprint(reduced[0])})")
-    else:
-        for index, value in enumerate(reduced):
-            lines.append(f"    out[{index}] = {printer.doprint(value)}")
-    source = "\n".join(lines)
-    if scalar:
-        return source
-    # f_into(..., out) writes its result in place (no allocation in the rollout loop); f(...) allocates.
-    header = f"def {name}({', '.join(a for a, _ in arguments)}):"
-    into = source.replace(header, f"def {name}_into({', '.join(a for a, _ in arguments)}, out):")
-    wrapper = "\n".join([
-        _JIT, header, f"    out = np.empty({len(reduced)})",
-        f"    {name}_into({', '.join(a for a, _ in arguments)}, out)", "    return out"])
-    return into + "\n\n" + wrapper
-
-
-_KERNEL = '''
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def saturate_into(z, centre, half, fraction):
-    """safe_envs.backup.soft_saturation, in place."""
-    for i in range(z.shape[0]):
-        if math.isfinite(half[i]):
-            e = z[i] - centre[i]
-            knee = fraction * half[i]
-            if abs(e) > knee:
-                outer = knee + (half[i] - knee) * math.tanh((abs(e) - knee) / (half[i] - knee))
-                e = outer if e > 0 else -outer
-            z[i] = centre[i] + e
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def backup_law_into(x, a, c, out):
-    """The backup's law on its set S(a, c) = {V <= c}, its braking law outside."""
-    if lyapunov(x, a) <= c:
-        law_into(x, a, out)
-    else:
-        brake_into(x, a, out)
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def saturated_law(x, a, centre, half, fraction):
-    """The backup action at x for anchor a, through safe_envs.backup.soft_saturation."""
-    z = np.empty(centre.shape[0])
-    backup_law_into(x, a, level(a), z)
-    saturate_into(z, centre, half, fraction)
-    return z
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def hermite_minimum(b0, r0, b1, r1):
-    """The least value over one control period of the cubic Hermite interpolant of a barrier through its values b0,
-    b1 and rates r0, r1 [per s] at the period's ends (nan if any is not finite)."""
-    if not (math.isfinite(b0) and math.isfinite(b1) and math.isfinite(r0) and math.isfinite(r1)):
-        return math.nan
-    d0, d1 = DT * r0, DT * r1
-    # H(s) = b0 + d0 s + c2 s^2 + c3 s^3 on s in [0, 1]
-    c2 = 3.0 * (b1 - b0) - 2.0 * d0 - d1
-    c3 = 2.0 * (b0 - b1) + d0 + d1
-    lowest = min(b0, b1)
-    qa, qb, qc = 3.0 * c3, 2.0 * c2, d0  # H'(s) = qa s^2 + qb s + qc
-    if qa == 0.0:
-        roots = (-qc / qb if qb != 0.0 else -1.0, -1.0)
-    else:
-        disc = qb * qb - 4.0 * qa * qc
-        if disc < 0.0:
-            roots = (-1.0, -1.0)
-        else:
-            root = math.sqrt(disc)
-            roots = ((-qb - root) / (2.0 * qa), (-qb + root) / (2.0 * qa))
-    for s in roots:
-        if 0.0 < s < 1.0:
-            lowest = min(lowest, b0 + s * (d0 + s * (c2 + s * c3)))
-    return lowest
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def interval_clear(x, nxt, u, b0, b1, r0, r1):
-    """Whether every barrier's Hermite interpolant over the period from x to nxt under u stays >= 0 (b0, b1: the
-    barriers at x and nxt, given; r0, r1: scratch for their rates)."""
-    rates_into(x, u, r0)
-    rates_into(nxt, u, r1)
-    for i in range(b0.shape[0]):
-        if not (hermite_minimum(b0[i], r0[i], b1[i], r1[i]) >= 0.0):
-            return False
-    return True
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, between, x, nxt, work, u, b):
-    """(outcome, steps) of the backup from x0 for anchor a: CERTIFIED (1) once V <= c with every barrier >= its
-    margin at every sample so far (and, with ``between``, every interpolant between samples >= 0), BREACHED (-1) at
-    the first sample below a margin (nan counts) or period whose interpolant dips below 0, else HORIZON_EXCEEDED
-    (0). x, nxt, work, u and b (shape (4, number of barriers)) are scratch arrays (reused across a batch)."""
-    x[:] = x0
-    here, there, r0, r1 = b[0], b[1], b[2], b[3]
-    barriers_into(x, here)
-    for j in range(max_steps + 1):
-        for i in range(here.shape[0]):
-            if not (here[i] >= margins[i]):
-                return -1, j
-        if lyapunov(x, a) <= c:
-            return 1, j
-        if j == max_steps:
-            break
-        brake_into(x, a, u)  # V > c here: the braking law
-        saturate_into(u, centre, half, fraction)
-        step_into(x, u, nxt, work)
-        barriers_into(nxt, there)
-        if between and not interval_clear(x, nxt, u, here, there, r0, r1):
-            return -1, j + 1
-        x, nxt = nxt, x
-        here, there = there, here
-    return 0, max_steps
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def rollout(x0, a, c, margins, max_steps, centre, half, fraction, between):
-    """rollout_with, with its own scratch arrays."""
-    n = x0.shape[0]
-    return rollout_with(x0, a, c, margins, max_steps, centre, half, fraction, between, np.empty(n), np.empty(n),
-                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty((4, margins.shape[0])))
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def certify_state_with(x0, margins, max_steps, centre, half, fraction, between, candidates, a, x, nxt, work, u, b):
-    """(outcome, steps) of a plan that starts at x0 itself, its anchor written into a: the first candidate anchor
-    whose rollout is certified (steps summed over the candidates tried), else the first candidate."""
-    anchors_into(x0, candidates)
-    total = 0
-    outcome = 0
-    for k in range(N_CANDIDATES):
-        for i in range(N_ANCHOR):
-            a[i] = candidates[k * N_ANCHOR + i]
-        outcome, steps = rollout_with(x0, a, level(a), margins, max_steps, centre, half, fraction, between, x, nxt,
-                                      work, u, b)
-        total += steps
-        if outcome == 1:
-            return outcome, total
-    for i in range(N_ANCHOR):
-        a[i] = candidates[i]
-    return outcome, total
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def certify_state(x, margins, max_steps, centre, half, fraction, between):
-    """(outcome, steps, anchor) of a plan that starts at x itself."""
-    n = x.shape[0]
-    a = np.empty(N_ANCHOR)
-    outcome, steps = certify_state_with(x, margins, max_steps, centre, half, fraction, between,
-                                        np.empty(N_ANCHOR * N_CANDIDATES), a, np.empty(n), np.empty(n),
-                                        np.empty((5, n)), np.empty(centre.shape[0]), np.empty((4, margins.shape[0])))
-    return outcome, steps, a
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def first_period_clear(x, u, start, b):
-    """Whether the period from x to start = step(x, u) keeps every barrier's interpolant >= 0 (b: (4, nb) scratch)."""
-    barriers_into(x, b[0])
-    barriers_into(start, b[1])
-    return interval_clear(x, start, u, b[0], b[1], b[2], b[3])
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def certify_action(x, u, margins, max_steps, centre, half, fraction, between):
-    """(outcome, steps, anchor) of the plan that applies u at x, then the backup from the next state."""
-    start = step(x, u)
-    if between and not first_period_clear(x, u, start, np.empty((4, margins.shape[0]))):
-        return -1, 0, anchors(start)[:N_ANCHOR].copy()
-    return certify_state(start, margins, max_steps, centre, half, fraction, between)
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def certify_actions(states, actions, margins, max_steps, centre, half, fraction, between):
-    """certify_action for each row of states and actions, with one set of scratch arrays."""
-    count, n = states.shape
-    outcomes = np.empty(count, dtype=np.int64)
-    steps = np.empty(count, dtype=np.int64)
-    anchors = np.empty((count, N_ANCHOR))
-    candidates = np.empty(N_ANCHOR * N_CANDIDATES)
-    start, x, nxt, work = np.empty(n), np.empty(n), np.empty(n), np.empty((5, n))
-    u, b = np.empty(centre.shape[0]), np.empty((4, margins.shape[0]))
-    for k in range(count):
-        step_into(states[k], actions[k], start, work)
-        if between and not first_period_clear(states[k], actions[k], start, b):
-            outcomes[k], steps[k] = -1, 0
-            anchors_into(start, candidates)
-            anchors[k] = candidates[:N_ANCHOR]
-            continue
-        outcomes[k], steps[k] = certify_state_with(start, margins, max_steps, centre, half, fraction, between,
-                                                   candidates, anchors[k], x, nxt, work, u, b)
-    return outcomes, steps, anchors
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def plan_barriers(x, u, a, centre, half, fraction, out):
-    """The barriers at every sample of the plan that applies u at x, then the backup for anchor a (its braking law
-    outside S(a), its law inside) every period: out, shape (periods + 1, number of barriers), row 0 after u."""
-    n = x.shape[0]
-    y, nxt, work, v = np.empty(n), np.empty(n), np.empty((5, n)), np.empty(centre.shape[0])
-    step_into(x, u, y, work)
-    c = level(a)
-    barriers_into(y, out[0])
-    for j in range(out.shape[0] - 1):
-        backup_law_into(y, a, c, v)
-        saturate_into(v, centre, half, fraction)
-        step_into(y, v, nxt, work)
-        barriers_into(nxt, out[j + 1])
-        y, nxt = nxt, y
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def backup_actions(states, anchors, centre, half, fraction):
-    """The saturated backup action for each row of states and anchors."""
-    out = np.empty((states.shape[0], centre.shape[0]))
-    for k in range(states.shape[0]):
-        out[k] = saturated_law(states[k], anchors[k], centre, half, fraction)
-    return out
-'''
-
-
-def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
-    """``step_into(x, u, out, work)``: the environment's integrator over one control period, in numba (``work`` a
-    (5, n) scratch array), and ``step(x, u)`` returning a new array."""
-    n, m = plant.n_states, plant.n_inputs
-    allocating = "\n".join([
-        _JIT,
-        "def step(x, u):",
-        f"    out = np.empty({n})",
-        f"    step_into(x, u, out, np.empty((5, {n})))",
-        "    return out",
-    ])
-    if sampled.kind == "zoh-linear":
-        a, b = zoh_matrices(*plant.linear_matrices(), sampled.dt)
-        return "\n".join([
-            f"_AD = np.array({np.asarray(a).tolist()!r})",
-            f"_BD = np.array({np.asarray(b).tolist()!r})",
-            "",
-            _JIT,
-            "def step_into(x, u, out, work):",
-            f"    for i in range({n}):",
-            "        acc = 0.0",
-            f"        for j in range({n}):",
-            "            acc += _AD[i, j] * x[j]",
-            f"        for j in range({m}):",
-            "            acc += _BD[i, j] * u[j]",
-            "        out[i] = acc",
-            "", allocating,
-        ])
-    if sampled.kind == "rk4":
-        inputs = sympy.symbols(f"_u0:{m}", real=True)
-        closed = plant.drift + plant.input_matrix * sympy.Matrix(inputs)
-        h = float(sampled.dt) / int(sampled.substeps)
-        dynamics = _function("dynamics", [("x", plant.state_symbols), ("u", inputs)], list(closed), scalar=False)
-        # The same arithmetic, entry by entry, as ControlAffinePlant.rk4_step.
-        return dynamics + "\n\n" + "\n".join([
-            _JIT,
-            "def step_into(x, u, out, work):",
-            f"    h = {h!r}",
-            "    k1, k2, k3, k4, y = work[0], work[1], work[2], work[3], work[4]",
-            f"    for i in range({n}):",
-            "        out[i] = x[i]",
-            f"    for _ in range({int(sampled.substeps)}):",
-            "        dynamics_into(out, u, k1)",
-            f"        for i in range({n}):",
-            "            y[i] = out[i] + 0.5 * h * k1[i]",
-            "        dynamics_into(y, u, k2)",
-            f"        for i in range({n}):",
-            "            y[i] = out[i] + 0.5 * h * k2[i]",
-            "        dynamics_into(y, u, k3)",
-            f"        for i in range({n}):",
-            "            y[i] = out[i] + h * k3[i]",
-            "        dynamics_into(y, u, k4)",
-            f"        for i in range({n}):",
-            "            out[i] = out[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])",
-            "", allocating,
-        ])
-    raise ValueError(f"sampled_model.kind must be 'zoh-linear' or 'rk4'; got {sampled.kind!r}")
-
-
-def _cache_directory() -> str:
-    """Where the generated modules (and numba's cache beside them) live; a temporary directory if unwritable."""
-    directory = os.environ.get("ECBF_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache",
-                                                                  "ecbf-safe-control")
-    try:
-        os.makedirs(directory, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=directory, delete=True)
-        probe.close()
-        return directory
-    except OSError:
-        return tempfile.mkdtemp(prefix="ecbf-safe-control-")
-
-
-_MODULES: dict[str, object] = {}  # per process: generated source hash -> compiled module
-
-
-def _compiled_module(source: str):
-    """Import (compiling on first use, or loading numba's cache) the generated module of ``source``."""
-    key = hashlib.sha256(source.encode()).hexdigest()[:20]
-    if key in _MODULES:
-        return _MODULES[key]
-    path = os.path.join(_cache_directory(), f"certificate_{key}.py")
-    if not os.path.exists(path):
-        temporary = f"{path}.{os.getpid()}.tmp"
-        with open(temporary, "w") as handle:
-            handle.write(source)
-        os.replace(temporary, path)  # atomic: concurrent processes never import a half-written file
-    name = f"_ecbf_certificate_{key}"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    _MODULES[key] = module
-    return module
 
 
 class BackupCertificate:
@@ -514,7 +149,7 @@ class BackupCertificate:
         self._half = (u_max - u_min) / 2
         self._fraction = float(backup.linear_fraction)
         self.u_min, self.u_max = u_min, u_max
-        self._kernel = _compiled_module(self._source())
+        self._kernel = compiled_module(self._source())
         self._validate_backup()
         self._anchor: np.ndarray | None = None  # the anchor of the plan certified last; None: no plan
         self._warned_invalid = False
@@ -527,38 +162,10 @@ class BackupCertificate:
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._kernel = _compiled_module(self._source())
+        self._kernel = compiled_module(self._source())
 
     def _source(self) -> str:
-        x, a = self.plant.state_symbols, self.backup.anchor_symbols
-        margins = self.margins.tolist()
-        anchors = self.backup.anchors(self.barriers, margins)
-        candidates = [entry for anchor in anchors for entry in anchor]  # flattened, candidate after candidate
-        # dB/dt = L_f B + L_g B u under a held input (L_g B = 0 from relative degree 2): the ends' slopes of the
-        # interpolant between samples, from the barriers' Lie-derivative chains
-        inputs = sympy.symbols(f"_u0:{self.plant.n_inputs}", real=True)
-        rates = []
-        for barrier in self.barriers:
-            chain = lie_derivatives(self.plant, barrier)
-            rate = chain.lie_f[1]
-            if chain.relative_degree == 1:
-                rate += sum(entry * u for entry, u in zip(chain.lie_g_lie_f, inputs))
-            rates.append(rate)
-        parts = [
-            "import math", "import numpy as np", "from numba import njit", "",
-            f"N_ANCHOR = {len(a)}", f"N_CANDIDATES = {len(anchors)}", "",
-            _step_source(self.plant, self.sampled_model), "",
-            _function("law", [("x", x), ("a", a)], list(self.backup.law()), scalar=False), "",
-            _function("brake", [("x", x), ("a", a)], list(self.backup.braking_law()), scalar=False), "",
-            _function("lyapunov", [("x", x), ("a", a)], [self.backup.lyapunov()], scalar=True), "",
-            _function("level", [("a", a)], [self.backup.level(self.barriers, margins)], scalar=True), "",
-            _function("anchors", [("x", x)], candidates, scalar=False), "",
-            _function("barriers", [("x", x)], self.barriers, scalar=False), "",
-            f"DT = {float(self.sampled_model.dt)!r}", "",
-            _function("rates", [("x", x), ("u", inputs)], rates, scalar=False),
-            _KERNEL,
-        ]
-        return "\n".join(parts)
+        return certificate_source(self.plant, self.sampled_model, self.backup, self.barriers, self.margins.tolist())
 
     def _validate_backup(self, n_probes: int = 8) -> None:
         """A backup whose law or V is not finite, or has the wrong shape, at probe states near its rest states."""

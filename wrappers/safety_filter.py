@@ -19,8 +19,8 @@ from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
 from wrappers.action_map import action_map_of
 from wrappers.certificate import BackupWarning
-from wrappers.filter_record import numeric_record, reset_record
 from wrappers.filter_parts import StateReader, build_barriers, build_certificate, filter_plant, output_chains
+from wrappers.filter_record import numeric_record, reset_record
 from wrappers.pole_choice import FeasibilityReport, feasibility_report
 from wrappers.qp import SafetyQP
 from wrappers.symbolic_barrier import recorded_barriers
@@ -101,14 +101,15 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Notes
     -----
-    The filter works in the plant's input units. ``info["safety_filter"]`` holds ``u_nominal``,
-    ``u_safe`` (the action applied; both in the units of the actions this filter is handed), ``plant_input``
-    (``u_safe`` as the plant receives it, through the action wrappers below the filter), ``intervened`` (the applied action differs from the nominal), ``feasible``
-    (every ECBF row held), ``status``, ``nominal_invalid`` (the nominal action was not finite and was replaced by
-    zero before filtering), ``barrier_slack`` (violation of each row, 0 when feasible), ``barriers`` (B_i at the
-    state filtered), ``backup`` (the backup action replaced the QP's answer), ``certified`` (a certified backup
-    trajectory stands behind the applied action), ``backup_invalid`` (the backup action was not finite) and
-    ``proposal_share`` (where the applied action lies from the backup action, 0, to the QP's answer, 1).
+    The filter works in the plant's input units. ``info["safety_filter"]`` holds ``u_nominal``, ``u_safe`` (the
+    action applied; both in the units of the actions this filter is handed), ``plant_input`` (``u_safe`` as the
+    plant receives it, through the action wrappers below the filter), ``intervened`` (the applied action differs
+    from the nominal), ``feasible`` (every ECBF row held), ``status``, ``nominal_invalid`` (the nominal action was
+    not finite and was replaced by zero before filtering), ``barrier_slack`` (violation of each row, 0 when
+    feasible), ``barriers`` (B_i at the state filtered), ``backup`` (the backup action replaced the QP's answer),
+    ``certified`` (a certified backup trajectory stands behind the applied action), ``backup_invalid`` (the backup
+    action was not finite) and ``proposal_share`` (where the applied action lies from the backup action, 0, to the
+    QP's answer, 1).
     ``reset`` puts a record there too (:func:`wrappers.filter_record.reset_record`: status ``"reset"``, nothing
     applied, and whether the start is certified), so vector environments' infos carry the key at every step.
 
