@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -13,7 +13,8 @@ from wrappers.clf import RESCLF
 from wrappers.ecbf import ExponentialCBF
 from wrappers.certificate import BackupDecision, BackupWarning
 from wrappers.qp import QPResult, SafetyQP
-from wrappers.filter_parts import build_barriers, build_certificate
+from wrappers.filter_options import SHORTHAND, FilterOptions
+from wrappers.filter_parts import barriers_of, build_certificate, recorded_options
 
 __all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
 
@@ -138,44 +139,31 @@ class ECBFCLFQP(CLFQP):
     ----------
     env : gymnasium.Env
         As for :class:`CLFQP`.
-    poles : sequence of float, or list of them
-        ECBF poles, one list per barrier (see :func:`wrappers.build_barriers`).
-    barrier : None, callable or list, optional
-        Default: the environment's own constraint.
-    margin : float or list of float
-        Tighten each barrier to B - margin (default 0, the paper's condition).
-    on_corollary2_failure : {"warn", "raise", "ignore"}
-        Checked at the first call after construction or :meth:`reset`.
-    backup, backup_horizon, certificate_margin, backup_blend_steps, certificate_between_samples
-        The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`: the QP's answer is applied
-        only when the trajectory after it is certified, else the backup action (``last_decision`` says which).
-        Default: the environment's own backup; ``backup=None`` is the paper's bare ECBF-CLF-QP. The certificate
+    options : wrappers.FilterOptions, optional
+        The barriers (each with its poles and margin), the certificate behind the QP and what to do when a start
+        fails Corollary 2 (checked at the first call after construction or :meth:`reset`), as for
+        :class:`wrappers.ECBFSafetyWrapper`; its metric must be ``"input"`` (this QP has no nominal action to stay
+        close to). The QP's answer is applied only when the trajectory after it is certified, else the backup
+        action (``last_decision`` says which); ``backup=None`` is the paper's bare ECBF-CLF-QP. The certificate
         predicts from the observation, which must be the full state.
-    **clf_settings
-        Passed to :class:`CLFQP`.
+    **settings
+        The filter's flat keywords (:data:`wrappers.filter_options.SHORTHAND`: ``poles``, ``barrier``, ``margin``,
+        ``backup``, ...), applied over ``options``; the rest are passed to :class:`CLFQP`.
     """
 
-    def __init__(
-        self,
-        env: gym.Env,
-        poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
-        barrier: Callable | Sequence[Callable | None] | None = None,
-        margin: float | Sequence[float] = 0.0,
-        on_corollary2_failure: str = "warn",
-        backup="auto",
-        backup_horizon: float | None = None,
-        certificate_margin: float | Sequence[float] = 1e-4,
-        backup_blend_steps: int = 0,
-        certificate_between_samples: bool = False,
-        **clf_settings,
-    ):
+    def __init__(self, env: gym.Env, options: FilterOptions | None = None, **settings):
+        shorthand = {name: settings.pop(name) for name in list(settings) if name in SHORTHAND}
+        self.options = FilterOptions.build(options, **shorthand)
+        if self.options.metric != "input":
+            raise ValueError(f"ECBFCLFQP has no nominal action, so no metric to stay close to it in: metric must be "
+                             f"'input'; got {self.options.metric!r}")
         base = env.unwrapped
         if not hasattr(base, "plant"):
             raise TypeError(f"env must reveal its plant: {type(base).__name__} has no 'plant' attribute")
         initial_state = np.asarray(base.state, dtype=float) if hasattr(base, "state") else None
-        certificates = build_barriers(base.plant, barrier, poles, margin, x0=initial_state)
-        super().__init__(env, certificates=certificates, on_corollary2_failure=on_corollary2_failure, **clf_settings)
+        certificates = barriers_of(base.plant, self.options, x0=initial_state)
+        self.options = recorded_options(self.options, certificates)  # what it keeps pickles: no lambdas
+        super().__init__(env, certificates=certificates, on_corollary2_failure=self.options.on_corollary2_failure,
+                         **settings)
         self.backup_certificate = build_certificate(base, self.plant, self.certificates, self._qp.u_min,
-                                                    self._qp.u_max, backup, backup_horizon, certificate_margin,
-                                                    blend_steps=backup_blend_steps,
-                                                    between_samples=certificate_between_samples)
+                                                    self._qp.u_max, self.options.certificate)

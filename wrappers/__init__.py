@@ -11,6 +11,7 @@ from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
 from wrappers.qp import QPResult, SafetyQP
 from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
+from wrappers.filter_options import BarrierOptions, CertificateOptions, FilterOptions
 from wrappers.filter_parts import DefaultPolesWarning, StateReader, build_barriers, build_certificate
 from wrappers.filter_record import STATUS_CODES, numeric_record
 from wrappers.safety_filter import ECBFSafetyWrapper
@@ -27,9 +28,11 @@ __all__ = [
     "ActionMapError",
     "BackupCertificate",
     "BackupWarning",
+    "BarrierOptions",
     "BatchFilterReport",
     "BatchProjection",
     "BatchSafetyFilter",
+    "CertificateOptions",
     "Corollary2Warning",
     "DefaultPolesWarning",
     "ECBFSafetyVecEnv",
@@ -37,6 +40,7 @@ __all__ = [
     "ECBFSafetyWrapper",
     "ExponentialCBF",
     "FeasibilityReport",
+    "FilterOptions",
     "LieDerivatives",
     "PoleChoice",
     "PoleChoiceError",

@@ -8,6 +8,7 @@ certificate whichever of them filters it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import warnings
@@ -20,11 +21,13 @@ from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
 from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.ecbf import ExponentialCBF
+from wrappers.filter_options import CertificateOptions, FilterOptions
 from wrappers.lie_derivatives import lie_derivatives
 from wrappers.pole_choice import choose_poles, pole_shape
+from wrappers.symbolic_barrier import recorded_barriers
 
-__all__ = ["DefaultPolesWarning", "StateReader", "build_barriers", "build_certificate", "filter_plant",
-           "output_chains"]
+__all__ = ["DefaultPolesWarning", "StateReader", "barriers_of", "build_barriers", "build_certificate", "filter_plant",
+           "output_chains", "recorded_options"]
 
 
 class DefaultPolesWarning(UserWarning):
@@ -100,6 +103,22 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
     return certificates
 
 
+def barriers_of(plant, options: FilterOptions, x0=None) -> list[ExponentialCBF]:
+    """The ECBFs of ``options.barriers`` (:func:`build_barriers` of their barriers, poles and margins)."""
+    return build_barriers(plant, options.barrier_argument, options.poles_argument, options.margin_argument, x0=x0,
+                          initial_box=options.initial_box)
+
+
+def recorded_options(options: FilterOptions | None, certificates) -> FilterOptions | None:
+    """``options`` with each barrier callable replaced by its :class:`wrappers.symbolic_barrier.SymbolicBarrier`
+    (``certificates[i]`` built from barrier ``i``), so that what a wrapper records pickles (lambdas do not)."""
+    if options is None:
+        return None
+    barriers = tuple(dataclasses.replace(entry, barrier=recorded_barriers(entry.barrier, [certificate]))
+                     for entry, certificate in zip(options.barriers, certificates))
+    return dataclasses.replace(options, barriers=barriers)
+
+
 NO_PLANT_HELP = ("give the filter your model as plant= (a safe_envs.ControlAffinePlant, with state= when "
                  "env.unwrapped has no 'state'; see docs/custom_plant.md), or use an environment that reveals its "
                  "plant as env.unwrapped.plant (a safe_envs.PlantEnv)")
@@ -159,17 +178,15 @@ def output_chains(plant, metric: str):
     return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
 
 
-def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", horizon=None, margin=1e-4,
-                      sampled_model: SampledModel | None = None, blend_steps: int = 0,
-                      between_samples: bool = False) -> BackupCertificate | None:
+def build_certificate(base, plant, certificates, u_min, u_max,
+                      settings: CertificateOptions | None = CertificateOptions()) -> BackupCertificate | None:
     """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
 
-    ``backup="auto"`` takes the environment's own (``base.backup``); an environment without one gets the bare
-    ECBF and a :class:`wrappers.BackupWarning` saying so. ``backup=None`` is the paper's bare ECBF. Every barrier
-    of ``certificates`` is checked along the backup trajectories, predicted with ``sampled_model`` (default the
-    environment's own, ``base.sampled_model``: how it steps its plant over one control period); ``blend_steps``
-    and ``between_samples``: the certificate's bisection toward a rejected proposal and its check between samples
-    (:class:`wrappers.BackupCertificate`, ``check_between_samples``).
+    ``settings`` (:class:`wrappers.CertificateOptions`; None: the paper's bare ECBF): ``backup="auto"`` takes the
+    environment's own (``base.backup``); an environment without one gets the bare ECBF and a
+    :class:`wrappers.BackupWarning` saying so. Every barrier of ``certificates`` is checked along the backup
+    trajectories, predicted with ``settings.sampled_model`` (default the environment's own, ``base.sampled_model``:
+    how it steps its plant over one control period).
 
     Raises
     ------
@@ -178,8 +195,12 @@ def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", ho
     ValueError
         If a backup is to be used and the input box ``[u_min, u_max]`` is not finite.
     """
-    if backup is None:
+    if settings is None:
         return None
+    if not isinstance(settings, CertificateOptions):
+        raise TypeError(f"the certificate's settings must be a wrappers.CertificateOptions or None; got "
+                        f"{type(settings).__name__}")
+    backup, sampled_model = settings.backup, settings.sampled_model
     if isinstance(backup, str):
         if backup != "auto":
             raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
@@ -205,8 +226,8 @@ def build_certificate(base, plant, certificates, u_min, u_max, backup="auto", ho
                          f"{u_max}] (with ClipAction under the filter, put the filter directly on the environment "
                          "and ClipAction above it; or give backup=None for the bare ECBF)")
     return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
-                             horizon=horizon, margin=margin, blend_steps=blend_steps,
-                             check_between_samples=between_samples)
+                             horizon=settings.horizon, margin=settings.margin, blend_steps=settings.blend_steps,
+                             check_between_samples=settings.between_samples)
 
 
 class StateReader:

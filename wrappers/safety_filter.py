@@ -10,16 +10,17 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
 from wrappers.action_map import action_map_of
 from wrappers.certificate import BackupWarning
-from wrappers.filter_parts import StateReader, build_barriers, build_certificate, filter_plant, output_chains
+from wrappers.filter_options import FilterOptions
+from wrappers.filter_parts import (StateReader, barriers_of, build_certificate, filter_plant, output_chains,
+                                   recorded_options)
 from wrappers.filter_record import numeric_record, reset_record
 from wrappers.pole_choice import FeasibilityReport, feasibility_report
 from wrappers.qp import SafetyQP
@@ -42,22 +43,15 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         filter is built (:func:`wrappers.action_map.action_map_of`): ``RescaleAction`` is composed into the
         filter's bounds and units, ``ClipAction`` is the box below it, and any other wrapper that changes actions
         raises :class:`wrappers.ActionMapError` (put it above the filter; ``docs/frameworks.md``).
-    poles : sequence of float, or list of them, optional
-        ECBF poles, one list per barrier; omitted, the filter picks the slowest poles -s [1, 1.1, ...] that satisfy
-        Corollary 2 at the environment's current state (or over ``initial_box``) and says which
-        (:func:`wrappers.pole_choice.choose_poles`). See :func:`build_barriers`.
-    barrier : None, callable or list, optional
-        The barrier(s); default the environment's own constraint. See :func:`build_barriers`.
-    margin : float or list of float
-        Tighten each barrier to B - margin (default 0, the paper's condition); see :class:`ExponentialCBF`.
-    metric : {"input", "output"}
-        What "closest to the nominal action" means. ``"input"`` (default): ``min ||u - u_nominal||^2`` in the
-        action's own units. ``"output"``: ``min ||A(x) (u - u_nominal)||^2`` with A(x) the decoupling matrix of the
-        plant's tracking output (eq. 4), so the correction disturbs the output's r-th derivative least. On
-        ElasticTwoLink-v0 the input metric corrects the motor torques along the barrier's gradient and, around the
-        CLF-QP, spins the motors up until the ECBF is infeasible; the output metric keeps that loop safe.
-    on_corollary2_failure : {"warn", "raise", "ignore"}
-        What to do when the state after ``reset`` fails Corollary 2 for the poles.
+    options : wrappers.FilterOptions, optional
+        The barriers (each with its poles and margin), the QP's metric, the certificate behind the QP and what to
+        do when a start fails Corollary 2 (:class:`wrappers.FilterOptions`). Default: the environment's barrier with
+        poles chosen at the start, the input metric, the environment's own backup.
+    **shorthand
+        The flat keywords for the same options (:data:`wrappers.filter_options.SHORTHAND`), applied over
+        ``options``: ``poles``, ``barrier``, ``margin`` (of the barriers), ``metric``, ``on_corollary2_failure``,
+        ``initial_box``, ``backup`` (None: the paper's bare ECBF), ``backup_horizon``, ``certificate_margin``,
+        ``backup_blend_steps``, ``certificate_between_samples`` and ``sampled_model`` (of the certificate).
     plant : ControlAffinePlant, optional
         The model the ECBF rows are built from; default ``env.unwrapped.plant``, the environment's own. Give a
         model with other parameters to study model error: the environment still evolves with its true parameters.
@@ -67,33 +61,6 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         ``state(env.unwrapped)`` -> the true state the model's symbols stand for, shape (n,) [state units],
         read every control period. Default ``env.unwrapped.state``. A wrong shape or a non-finite entry raises a
         ValueError; so does a non-finite ``env.unwrapped.state`` of an environment that reveals no plant.
-    initial_box : (lows, highs), optional
-        With no poles given: choose them to satisfy Corollary 2 over this box of initial states [state units]
-        rather than at the current state only.
-    backup : "auto", None or safe_envs.backup.BackupController
-        The certificate behind the QP (:class:`wrappers.BackupCertificate`): the QP's answer is applied only when
-        the trajectory after it, followed by the backup law, stays in every barrier's safe set and reaches the
-        backup's invariant set; otherwise the backup action of the plan certified the step before is applied.
-        ``"auto"`` (default): the environment's own backup (``env.unwrapped.backup``; an environment without one
-        gets the bare ECBF and a :class:`wrappers.BackupWarning`). ``None``: the paper's bare ECBF, with no
-        guarantee once the inputs are bounded or the plant is sampled.
-    sampled_model : safe_envs.SampledModel, optional
-        How the environment steps the model over one control period, which the certificate predicts with; default
-        ``env.unwrapped.sampled_model``. Needed with a backup on an environment that does not say it (for example
-        ``SampledModel("rk4", dt=0.05)``); unused with ``backup=None``.
-    backup_horizon : float, optional
-        Longest backup rollout [s]; default the backup's own (12 s on CartSpring-v0, 2 s on ElasticTwoLink-v0).
-    certificate_margin : float or list of float
-        What every barrier must keep at each sample of a certified trajectory [barrier units], default 1e-4; it
-        covers the motion between samples (see :class:`wrappers.BackupCertificate`).
-    backup_blend_steps : int
-        When the QP's answer is not certified, the bisection steps that search the segment from the backup action
-        to it for the nearest certified action (default 0: the backup action itself; see
-        :class:`wrappers.BackupCertificate`, ``blend_steps``). Each step costs one rollout on those periods.
-    certificate_between_samples : bool
-        Also certify each period between its samples, by the Hermite interpolant of every barrier through its
-        values and rates at the period's ends (default False: the margin covers it under a bound on |B''|; see
-        :class:`wrappers.BackupCertificate`, ``check_between_samples``).
     flat_info : bool, keyword-only
         Put the record in ``info`` flat, as numpy values with a dtype (``safety_filter_<field>``, the status as an
         integer code: :func:`wrappers.numeric_record`), in place of the nested ``info["safety_filter"]``; for tensor
@@ -140,30 +107,16 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
-        barrier: Callable | Sequence[Callable | None] | None = None,
-        margin: float | Sequence[float] = 0.0,
-        metric: str = "input",
-        on_corollary2_failure: str = "warn",
-        plant: ControlAffinePlant | None = None,
-        initial_box=None,
-        backup="auto",
-        backup_horizon: float | None = None,
-        certificate_margin: float | Sequence[float] = 1e-4,
-        state: Callable | None = None,
-        sampled_model: SampledModel | None = None,
-        backup_blend_steps: int = 0,
-        certificate_between_samples: bool = False,
+        options: FilterOptions | None = None,
         *,
+        plant: ControlAffinePlant | None = None,
+        state: Callable | None = None,
         flat_info: bool = False,
+        **shorthand,
     ):
-        gym.utils.RecordConstructorArgs.__init__(
-            self, poles=poles, barrier=barrier, margin=margin, metric=metric,
-            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
-            backup_horizon=backup_horizon, certificate_margin=certificate_margin, state=state,
-            sampled_model=sampled_model, backup_blend_steps=backup_blend_steps,
-            certificate_between_samples=certificate_between_samples, flat_info=flat_info,
-        )
+        gym.utils.RecordConstructorArgs.__init__(self, options=options, plant=plant, state=state, flat_info=flat_info,
+                                                 **shorthand)
+        self.options = FilterOptions.build(options, **shorthand)
         if not isinstance(flat_info, (bool, np.bool_)):
             raise TypeError(f"flat_info must be a bool; got {flat_info!r}")
         self.flat_info = bool(flat_info)
@@ -171,21 +124,21 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         base = env.unwrapped
         if not isinstance(env.action_space, gym.spaces.Box):
             raise TypeError(f"env.action_space must be a Box; got {env.action_space}")
-        if on_corollary2_failure not in ("warn", "raise", "ignore"):
-            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got "
-                             f"{on_corollary2_failure!r}")
         env_plant = getattr(base, "plant", None)
         self.plant = filter_plant(plant, env_plant, env.action_space, owner="ECBFSafetyWrapper")
         # An environment revealing its plant keeps a finite state of the plant's shape: read as it is, on the hot
         # path; anything else is checked at every read.
         reader = StateReader(base, self.plant.n_states, state, checked=env_plant is None)
         self._read_state = reader.reader()
-        self.certificates = build_barriers(self.plant, barrier, poles, margin, x0=reader.initial(),
-                                           initial_box=initial_box)
-        self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
-        self.on_corollary2_failure = on_corollary2_failure
-        self.metric = metric
-        self._output_chains = output_chains(self.plant, metric)
+        self.certificates = barriers_of(self.plant, self.options, x0=reader.initial())
+        # What is recorded must pickle, and lambdas do not: the barriers as their sympy expressions.
+        if "barrier" in shorthand:
+            self._saved_kwargs["barrier"] = recorded_barriers(shorthand["barrier"], self.certificates)
+        self._saved_kwargs["options"] = recorded_options(options, self.certificates)
+        self.options = recorded_options(self.options, self.certificates)
+        self.on_corollary2_failure = self.options.on_corollary2_failure
+        self.metric = self.options.metric
+        self._output_chains = output_chains(self.plant, self.metric)
         # The rows, the box and the certificate are in the plant's input units; the action wrappers between this
         # filter and the plant (RescaleAction, ClipAction) map the actions it is handed there, anything else is
         # refused.
@@ -195,11 +148,10 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
         self._identity = np.eye(self.plant.n_inputs)
         self._action_shape, self._action_dtype = env.action_space.shape, env.action_space.dtype
-        self._one_row_in_input_metric = len(self.certificates) == 1 and metric == "input"
+        self._one_row_in_input_metric = len(self.certificates) == 1 and self.metric == "input"
         self._warned_invalid = False
-        self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high, backup,
-                                                    backup_horizon, certificate_margin, sampled_model,
-                                                    backup_blend_steps, certificate_between_samples)
+        self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high,
+                                                    self.options.certificate)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)

@@ -24,17 +24,16 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import warnings
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 
-from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
 from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.certificate import BackupWarning
-from wrappers.filter_parts import build_barriers, build_certificate, filter_plant, output_chains
+from wrappers.filter_options import FilterOptions
+from wrappers.filter_parts import barriers_of, build_certificate, filter_plant, output_chains, recorded_options
 from wrappers.sub_envs import gymnasium_sub_envs, sb3_sub_envs
 from wrappers.symbolic_barrier import recorded_barriers
 
@@ -150,21 +149,15 @@ class BatchSafetyFilter:
         The model the ECBF rows are built from.
     action_space : gymnasium.spaces.Box
         One environment's action space: its bounds [action units] enter the QP.
-    poles, barrier, margin, metric
-        As for :class:`wrappers.ECBFSafetyWrapper` (see :func:`wrappers.build_barriers`).
+    options, **shorthand
+        The filter's options (:class:`wrappers.FilterOptions`, or its flat keywords), as for
+        :class:`wrappers.ECBFSafetyWrapper`; the certificate is certified in batch (one compiled call rolls out
+        every environment's backup) and needs ``env``.
     x0 : ndarray, shape (n,), optional
-        The state default poles must satisfy Corollary 2 at (when ``poles`` is omitted).
-    initial_box : (lows, highs), optional
-        With no poles given: the box of initial states [state units] they must satisfy Corollary 2 over instead.
-    backup, backup_horizon, certificate_margin, backup_blend_steps, certificate_between_samples
-        The certificate behind the QP, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch (one
-        compiled call rolls out every environment's backup). It needs ``env``.
+        The state default poles must satisfy Corollary 2 at (when no poles are given).
     env : gymnasium.Env, optional
         One unwrapped environment, for its backup (``backup="auto"``) and its integrator (``sampled_model``).
         Without it the filter is the bare ECBF.
-    sampled_model : safe_envs.SampledModel, optional
-        How the environments step the model over one control period, for the certificate; default
-        ``env.sampled_model`` (see :class:`wrappers.ECBFSafetyWrapper`).
 
     Notes
     -----
@@ -174,24 +167,9 @@ class BatchSafetyFilter:
     barrier, input-metric problem with the same closed form (to rounding), and the others with the same piqp QP.
     """
 
-    def __init__(
-        self,
-        plant,
-        action_space: gym.spaces.Box,
-        poles=None,
-        barrier=None,
-        margin=0.0,
-        metric: str = "input",
-        x0: np.ndarray | None = None,
-        initial_box=None,
-        backup="auto",
-        backup_horizon: float | None = None,
-        certificate_margin: float | Sequence[float] = 1e-4,
-        env=None,
-        sampled_model: SampledModel | None = None,
-        backup_blend_steps: int = 0,
-        certificate_between_samples: bool = False,
-    ):
+    def __init__(self, plant, action_space: gym.spaces.Box, options: FilterOptions | None = None, *,
+                 x0: np.ndarray | None = None, env=None, **shorthand):
+        self.options = FilterOptions.build(options, **shorthand)
         if not isinstance(action_space, gym.spaces.Box):
             raise TypeError(f"action_space must be a Box; got {action_space}")
         self.plant = plant
@@ -199,17 +177,17 @@ class BatchSafetyFilter:
         if action_space.shape != self.action_shape:
             raise ValueError(f"action_space must have shape {self.action_shape}, one entry per plant input; got "
                              f"{action_space.shape}")
-        self.certificates = build_barriers(plant, barrier, poles, margin, x0=x0, initial_box=initial_box)
-        self.metric = metric
-        self._output_chains = output_chains(plant, metric)
+        self.certificates = barriers_of(plant, self.options, x0=x0)
+        self.options = recorded_options(self.options, self.certificates)  # what it keeps pickles: no lambdas
+        self.metric = self.options.metric
+        self._output_chains = output_chains(plant, self.metric)
         self.u_min = np.asarray(action_space.low, dtype=float).reshape(self.action_shape)
         self.u_max = np.asarray(action_space.high, dtype=float).reshape(self.action_shape)
         self._qp = SafetyQP(plant.n_inputs, n_hard=len(self.certificates), u_min=self.u_min, u_max=self.u_max)
         self._warned_invalid = False
         # Without an environment there is no integrator to predict with, nor a backup: the bare ECBF.
         self.backup_certificate = None if env is None else build_certificate(
-            env, plant, self.certificates, self.u_min, self.u_max, backup, backup_horizon, certificate_margin,
-            sampled_model, backup_blend_steps, certificate_between_samples)
+            env, plant, self.certificates, self.u_min, self.u_max, self.options.certificate)
         self._anchors: np.ndarray | None = None  # per environment: the anchor of the plan certified last
         self._has_plan: np.ndarray | None = None
 
@@ -358,13 +336,11 @@ class BatchSafetyFilter:
                 certificate.check_initial_state(x0, on_failure=on_failure)
 
 
-def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric, plant, initial_box,
-                 backup="auto", backup_horizon=None, certificate_margin=1e-4, sampled_model=None,
-                 backup_blend_steps=0, certificate_between_samples=False, action_map=None):
-    """The unwrapped sub-environments, and the batched filter built on ``plant`` or, by default, on their plant
-    (checked to be one), with default poles chosen at the first sub-environment's state as the single wrapper
-    chooses them at its own. With an ``action_map`` (:class:`wrappers.action_map.ActionMap`) the filter works in
-    the plants' units, on its box."""
+def _filter_over(envs, action_space, owner: str, options: FilterOptions, plant=None, action_map=None):
+    """The unwrapped sub-environments, and the batched filter built with ``options`` on ``plant`` or, by default, on
+    their plant (checked to be one), with default poles chosen at the first sub-environment's state as the single
+    wrapper chooses them at its own. With an ``action_map`` (:class:`wrappers.action_map.ActionMap`) the filter
+    works in the plants' units, on its box."""
     bases = [env.unwrapped for env in envs]
     env_plants = [getattr(base, "plant", None) for base in bases]
     if plant is None and any(other is None for other in env_plants):
@@ -389,12 +365,9 @@ def _filter_over(envs, action_space, owner: str, poles, barrier, margin, metric,
                                        and np.array_equal(action_map.high, action_space.high)):
         action_space = gym.spaces.Box(action_map.low, action_map.high, dtype=np.float64)
     first_state = getattr(bases[0], "state", None)  # none before the first reset, on some environments
-    batch_filter = BatchSafetyFilter(model, action_space, poles=poles, barrier=barrier, margin=margin, metric=metric,
+    batch_filter = BatchSafetyFilter(model, action_space, options,
                                      x0=None if first_state is None else np.asarray(first_state, dtype=float),
-                                     initial_box=initial_box, backup=backup, backup_horizon=backup_horizon,
-                                     certificate_margin=certificate_margin, env=bases[0], sampled_model=sampled_model,
-                                     backup_blend_steps=backup_blend_steps,
-                                     certificate_between_samples=certificate_between_samples)
+                                     env=bases[0])
     return bases, batch_filter
 
 
@@ -410,12 +383,6 @@ def _filter_in_action_units(batch_filter: BatchSafetyFilter, action_map, states,
     return u_safe, dataclasses.replace(report, u_nominal=u_nominal.copy(), u_safe=u_safe.copy())
 
 
-def _validated_on_failure(on_corollary2_failure: str) -> str:
-    if on_corollary2_failure not in ("warn", "raise", "ignore"):
-        raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got {on_corollary2_failure!r}")
-    return on_corollary2_failure
-
-
 class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstructorArgs):
     """Filter the actions of every sub-environment of a Gymnasium ``SyncVectorEnv`` or ``AsyncVectorEnv`` through the
     ECBF QP.
@@ -426,13 +393,14 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         From ``gym.make_vec(id, num_envs, vectorization_mode="sync")`` or ``"async"`` (possibly wrapped), over
         environments whose ``unwrapped`` has ``state`` and, unless ``plant`` is given, ``plant`` (those of
         :mod:`safe_envs`), all with the same plant.
-    poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
-        As for :class:`wrappers.ECBFSafetyWrapper`; ``plant`` (default: the sub-environments' own, which must then be
-        one) is the model every sub-environment is filtered with. The state is always ``env.unwrapped.state`` (no
+    options, **shorthand
+        The filter's options (:class:`wrappers.FilterOptions`, or its flat keywords), as for
+        :class:`wrappers.ECBFSafetyWrapper`, certified in batch.
+    plant : ControlAffinePlant, optional
+        The model every sub-environment is filtered with (default: the sub-environments' own, which must then be
+        one). The state is always ``env.unwrapped.state`` (no
         ``state=`` reader: with worker processes it would have to run in the workers); an environment that keeps it
         elsewhere takes one :class:`wrappers.ECBFSafetyWrapper` per sub-environment.
-    backup, backup_horizon, certificate_margin, sampled_model, backup_blend_steps, certificate_between_samples
-        The certificate, as for :class:`wrappers.ECBFSafetyWrapper`, certified in batch.
 
     Notes
     -----
@@ -455,40 +423,20 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
     >>> obs, rewards, terminations, truncations, info = safe.step(safe.action_space.sample())
     """
 
-    def __init__(
-        self,
-        env: gym.vector.VectorEnv,
-        poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
-        barrier: Callable | Sequence[Callable | None] | None = None,
-        margin: float | Sequence[float] = 0.0,
-        metric: str = "input",
-        on_corollary2_failure: str = "warn",
-        plant: ControlAffinePlant | None = None,
-        initial_box=None,
-        backup="auto",
-        backup_horizon: float | None = None,
-        certificate_margin: float | Sequence[float] = 1e-4,
-        sampled_model: SampledModel | None = None,
-        backup_blend_steps: int = 0,
-        certificate_between_samples: bool = False,
-    ):
-        gym.utils.RecordConstructorArgs.__init__(
-            self, poles=poles, barrier=barrier, margin=margin, metric=metric,
-            on_corollary2_failure=on_corollary2_failure, plant=plant, initial_box=initial_box, backup=backup,
-            backup_horizon=backup_horizon, certificate_margin=certificate_margin, sampled_model=sampled_model,
-            backup_blend_steps=backup_blend_steps, certificate_between_samples=certificate_between_samples,
-        )
+    def __init__(self, env: gym.vector.VectorEnv, options: FilterOptions | None = None, *,
+                 plant: ControlAffinePlant | None = None, **shorthand):
+        gym.utils.RecordConstructorArgs.__init__(self, options=options, plant=plant, **shorthand)
+        built = FilterOptions.build(options, **shorthand)
         gym.vector.VectorWrapper.__init__(self, env)
         self._sub_envs = gymnasium_sub_envs(env.unwrapped, "ECBFSafetyVectorWrapper")
-        self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
+        self.on_corollary2_failure = built.on_corollary2_failure
         self.action_map = self._sub_envs.action_map("ECBFSafetyVectorWrapper")
         self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), env.single_action_space,
-                                                      "ECBFSafetyVectorWrapper",
-                                                      poles, barrier, margin, metric, plant, initial_box, backup,
-                                                      backup_horizon, certificate_margin, sampled_model,
-                                                      backup_blend_steps, certificate_between_samples,
-                                                      self.action_map)
-        self._saved_kwargs["barrier"] = recorded_barriers(barrier, self.certificates)  # lambdas do not pickle
+                                                      "ECBFSafetyVectorWrapper", built, plant, self.action_map)
+        # What is recorded must pickle, and lambdas do not: the barriers as their sympy expressions.
+        if "barrier" in shorthand:
+            self._saved_kwargs["barrier"] = recorded_barriers(shorthand["barrier"], self.certificates)
+        self._saved_kwargs["options"] = recorded_options(options, self.certificates)
         self._reset_next_step = np.zeros(self.num_envs, dtype=bool)
 
     @property
@@ -576,10 +524,8 @@ def _sb3_vec_env_class():
             A ``DummyVecEnv`` or ``SubprocVecEnv`` (possibly wrapped, for example by ``VecMonitor``) over
             environments whose ``unwrapped`` has ``state`` and, unless ``plant`` is given, ``plant``, all with the
             same plant.
-        poles, barrier, margin, metric, on_corollary2_failure, plant, initial_box
+        options, plant, **shorthand
             As for :class:`wrappers.ECBFSafetyVectorWrapper`.
-        backup, backup_horizon, certificate_margin, sampled_model, backup_blend_steps, certificate_between_samples
-            The certificate, as for :class:`wrappers.ECBFSafetyVectorWrapper`.
 
         Notes
         -----
@@ -595,33 +541,15 @@ def _sb3_vec_env_class():
         >>> venv = ECBFSafetyVecEnv(make_vec_env("CartSpring-v0", n_envs=4), poles=poles)
         """
 
-        def __init__(
-            self,
-            venv,
-            poles: Sequence[float] | Sequence[Sequence[float]] | None = None,
-            barrier: Callable | Sequence[Callable | None] | None = None,
-            margin: float | Sequence[float] = 0.0,
-            metric: str = "input",
-            on_corollary2_failure: str = "warn",
-            plant: ControlAffinePlant | None = None,
-            initial_box=None,
-            backup="auto",
-            backup_horizon: float | None = None,
-            certificate_margin: float | Sequence[float] = 1e-4,
-            sampled_model: SampledModel | None = None,
-            backup_blend_steps: int = 0,
-            certificate_between_samples: bool = False,
-        ):
+        def __init__(self, venv, options: FilterOptions | None = None, *, plant: ControlAffinePlant | None = None,
+                     **shorthand):
+            built = FilterOptions.build(options, **shorthand)
             super().__init__(venv)
             self._sub_envs = sb3_sub_envs(venv.unwrapped, "ECBFSafetyVecEnv")
-            self.on_corollary2_failure = _validated_on_failure(on_corollary2_failure)
+            self.on_corollary2_failure = built.on_corollary2_failure
             self.action_map = self._sub_envs.action_map("ECBFSafetyVecEnv")
             self._bases, self.batch_filter = _filter_over(self._sub_envs.snapshots(), venv.action_space,
-                                                          "ECBFSafetyVecEnv", poles,
-                                                          barrier, margin, metric, plant, initial_box, backup,
-                                                          backup_horizon, certificate_margin, sampled_model,
-                                                          backup_blend_steps, certificate_between_samples,
-                                                          self.action_map)
+                                                          "ECBFSafetyVecEnv", built, plant, self.action_map)
             self._report: BatchFilterReport | None = None
 
         # VecEnvWrapper keeps a dict of its class's members (mapping proxies among them), which does not pickle:

@@ -1,0 +1,224 @@
+"""The safety filter's options, defined once.
+
+Every filter (:class:`wrappers.ECBFSafetyWrapper`, the vector filters of :mod:`wrappers.vector_filter`, the
+ECBF-CLF-QP of :mod:`agents.clf_qp`) takes one :class:`FilterOptions`: the barriers, each with its own poles and
+margin (:class:`BarrierOptions`), the QP's metric, the certificate behind it (:class:`CertificateOptions`; None is
+the paper's bare ECBF) and what to do when a start fails Corollary 2. The flat keywords users type most are
+shorthand for the same objects (:data:`SHORTHAND` lists them and what each sets), built by :meth:`FilterOptions.build`
+in one place rather than spelled again in each filter's signature.
+
+>>> options = FilterOptions.build(poles=[-1.2, -1.32, -1.44, -1.56, -1.68, -1.8], backup_blend_steps=4)
+>>> options == FilterOptions(barriers=(BarrierOptions(poles=(-1.2, -1.32, -1.44, -1.56, -1.68, -1.8)),),
+...                          certificate=CertificateOptions(blend_steps=4))
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from safe_envs.base import SampledModel
+
+__all__ = ["BarrierOptions", "CertificateOptions", "FilterOptions", "SHORTHAND"]
+
+
+@dataclass(frozen=True)
+class BarrierOptions:
+    """One barrier of the filter.
+
+    Attributes
+    ----------
+    barrier : callable or None
+        B as a function of the state vector (a sympy column of the plant's state symbols, ``x[0]`` its first
+        entry), written with sympy functions where it needs them; None: the environment's own ``plant.barrier``.
+    poles : tuple of float, or None
+        The ECBF's poles, one per derivative of B up to its relative degree; None: chosen (the slowest
+        -s [1, 1.1, ...] satisfying Corollary 2 at the start or over ``FilterOptions.initial_box``, with a
+        :class:`wrappers.DefaultPolesWarning`).
+    margin : float
+        Tighten the barrier to B - margin [barrier units] (default 0, the paper's condition).
+    """
+
+    barrier: Callable | None = None
+    poles: tuple[float, ...] | None = None
+    margin: float = 0.0
+
+    def __post_init__(self):
+        if self.barrier is not None and not callable(self.barrier):
+            raise TypeError(f"barrier must be a callable of the state vector or None; got "
+                            f"{type(self.barrier).__name__}")
+        if self.poles is not None:
+            # As given (the ECBF checks them: real and strictly negative), only frozen into a tuple.
+            object.__setattr__(self, "poles", tuple(np.atleast_1d(np.asarray(self.poles)).tolist()))
+
+
+@dataclass(frozen=True)
+class CertificateOptions:
+    """The certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`).
+
+    Attributes
+    ----------
+    backup : "auto" or safe_envs.backup.BackupController
+        The backup law and its invariant sets; ``"auto"``: the environment's own (``env.unwrapped.backup``; an
+        environment without one gets the bare ECBF and a :class:`wrappers.BackupWarning`).
+    horizon : float or None
+        Longest backup rollout [s]; None: the backup's own.
+    margin : float or tuple of float
+        What every barrier must keep at each sample of a certified trajectory [barrier units].
+    blend_steps : int
+        Bisection steps toward a rejected proposal (0: the backup action itself).
+    between_samples : bool
+        Also certify each period between its samples (Hermite interpolants of the barriers).
+    sampled_model : safe_envs.SampledModel or None
+        How the environment steps the model over one control period; None: ``env.unwrapped.sampled_model``.
+    """
+
+    backup: object = "auto"
+    horizon: float | None = None
+    margin: float | tuple[float, ...] = 1e-4
+    blend_steps: int = 0
+    between_samples: bool = False
+    sampled_model: SampledModel | None = None
+
+    def __post_init__(self):
+        if isinstance(self.backup, str) and self.backup != "auto":
+            raise ValueError(f"backup must be 'auto', None or a BackupController; got {self.backup!r}")
+        if isinstance(self.margin, (list, np.ndarray)):
+            object.__setattr__(self, "margin", tuple(float(m) for m in self.margin))
+
+
+@dataclass(frozen=True)
+class FilterOptions:
+    """Everything a safety filter is built with, beyond the environment and its model.
+
+    Attributes
+    ----------
+    barriers : tuple of BarrierOptions
+        One entry per barrier (default: the environment's own, with poles chosen).
+    metric : {"input", "output"}
+        What "closest to the nominal action" means (:class:`wrappers.ECBFSafetyWrapper`).
+    certificate : CertificateOptions or None
+        The certificate behind the QP; None: the paper's bare ECBF.
+    on_corollary2_failure : {"warn", "raise", "ignore"}
+        What to do when a start fails Corollary 2 for the poles.
+    initial_box : (lows, highs) or None
+        With poles to choose: the box of initial states [state units] they must satisfy Corollary 2 over.
+    """
+
+    barriers: tuple[BarrierOptions, ...] = (BarrierOptions(),)
+    metric: str = "input"
+    certificate: CertificateOptions | None = field(default_factory=CertificateOptions)
+    on_corollary2_failure: str = "warn"
+    initial_box: tuple | None = None
+
+    def __post_init__(self):
+        barriers = tuple(self.barriers)
+        if not barriers or not all(isinstance(b, BarrierOptions) for b in barriers):
+            raise TypeError(f"barriers must be a non-empty sequence of BarrierOptions; got {self.barriers!r}")
+        object.__setattr__(self, "barriers", barriers)
+        if self.metric not in ("input", "output"):
+            raise ValueError(f"metric must be 'input' or 'output'; got {self.metric!r}")
+        if self.certificate is not None and not isinstance(self.certificate, CertificateOptions):
+            raise TypeError(f"certificate must be a CertificateOptions or None; got "
+                            f"{type(self.certificate).__name__}")
+        if self.on_corollary2_failure not in ("warn", "raise", "ignore"):
+            raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got "
+                             f"{self.on_corollary2_failure!r}")
+
+    # The barriers as the parallel arguments of wrappers.build_barriers.
+    @property
+    def barrier_argument(self):
+        entries = [b.barrier for b in self.barriers]
+        return entries[0] if len(entries) == 1 else entries
+
+    @property
+    def poles_argument(self):
+        poles = [None if b.poles is None else list(b.poles) for b in self.barriers]
+        if all(p is None for p in poles):
+            return None
+        return poles[0] if len(poles) == 1 else poles
+
+    @property
+    def margin_argument(self):
+        margins = [b.margin for b in self.barriers]
+        return margins[0] if len(margins) == 1 else margins
+
+    @classmethod
+    def build(cls, options: FilterOptions | None = None, **shorthand) -> FilterOptions:
+        """``options`` (default ``FilterOptions()``) with the flat keywords of :data:`SHORTHAND` applied.
+
+        Raises
+        ------
+        TypeError
+            If a keyword is not one of :data:`SHORTHAND` (the message lists them), or ``options`` is not a
+            FilterOptions.
+        ValueError
+            If ``poles`` or ``margin`` has not one entry per barrier.
+        """
+        if options is None:
+            options = cls()
+        elif not isinstance(options, FilterOptions):
+            raise TypeError(f"options must be a wrappers.FilterOptions; got {type(options).__name__}")
+        unknown = sorted(set(shorthand) - set(SHORTHAND))
+        if unknown:
+            raise TypeError(f"unexpected keyword arguments {unknown}: a filter takes options= (a FilterOptions) "
+                            f"and the keywords {sorted(SHORTHAND)}")
+        if not shorthand:
+            return options
+        barriers = list(options.barriers)
+        if "barrier" in shorthand:
+            entries = shorthand["barrier"]
+            entries = list(entries) if isinstance(entries, (list, tuple)) else [entries]
+            barriers = [BarrierOptions(barrier=entry) for entry in entries]
+        if shorthand.get("poles") is not None:
+            poles = list(shorthand["poles"])
+            one_list = len(barriers) == 1 and (len(poles) == 0 or (poles[0] is not None and np.ndim(poles[0]) == 0))
+            poles = [poles] if one_list else poles
+            if len(poles) != len(barriers):
+                raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles)} "
+                                 "lists")
+            barriers = [dataclasses.replace(b, poles=None if p is None else tuple(p)) for b, p in zip(barriers, poles)]
+        if "margin" in shorthand:
+            margin = shorthand["margin"]
+            margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
+            if len(margins) != len(barriers):
+                raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, "
+                                 f"{len(margins)} margins")
+            barriers = [dataclasses.replace(b, margin=m) for b, m in zip(barriers, margins)]
+        changes = {"barriers": tuple(barriers)}
+        for name in ("metric", "on_corollary2_failure", "initial_box"):
+            if name in shorthand:
+                changes[name] = shorthand[name]
+        certificate = options.certificate
+        if "backup" in shorthand:
+            backup = shorthand["backup"]
+            certificate = None if backup is None else dataclasses.replace(certificate or CertificateOptions(),
+                                                                          backup=backup)
+        settings = {SHORTHAND[name][1]: shorthand[name] for name in shorthand if SHORTHAND[name][0] == "certificate"
+                    and name != "backup"}
+        if settings and certificate is not None:  # with backup=None they certify nothing
+            certificate = dataclasses.replace(certificate, **settings)
+        changes["certificate"] = certificate
+        return dataclasses.replace(options, **changes)
+
+
+#: The flat keywords, and what each sets: (where, field).
+SHORTHAND: dict[str, tuple[str, str]] = {
+    "poles": ("barriers", "poles"),
+    "barrier": ("barriers", "barrier"),
+    "margin": ("barriers", "margin"),
+    "metric": ("filter", "metric"),
+    "on_corollary2_failure": ("filter", "on_corollary2_failure"),
+    "initial_box": ("filter", "initial_box"),
+    "backup": ("certificate", "backup"),
+    "backup_horizon": ("certificate", "horizon"),
+    "certificate_margin": ("certificate", "margin"),
+    "backup_blend_steps": ("certificate", "blend_steps"),
+    "certificate_between_samples": ("certificate", "between_samples"),
+    "sampled_model": ("certificate", "sampled_model"),
+}
+
