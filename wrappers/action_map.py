@@ -12,7 +12,7 @@ on the environment and the wrapper above the filter, where it is harmless.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gymnasium as gym
 import numpy as np
@@ -40,6 +40,9 @@ class ActionMap:
         wrapper level's, each taken to plant units.
     wrappers : tuple of str
         The action wrappers composed, outermost first (empty: the action is the plant's input).
+    identity : bool
+        Whether actions are the plant's inputs unchanged (no rescaling; clipping is the box itself); derived once,
+        as the vector filters ask it every step.
     """
 
     scale: np.ndarray
@@ -47,11 +50,10 @@ class ActionMap:
     low: np.ndarray
     high: np.ndarray
     wrappers: tuple[str, ...] = ()
+    identity: bool = field(init=False)
 
-    @property
-    def identity(self) -> bool:
-        """Whether actions are the plant's inputs unchanged (no rescaling; clipping is the box itself)."""
-        return bool(np.all(self.scale == 1.0) and np.all(self.offset == 0.0))
+    def __post_init__(self):
+        object.__setattr__(self, "identity", bool(np.all(self.scale == 1.0) and np.all(self.offset == 0.0)))
 
     def to_plant(self, action: np.ndarray) -> np.ndarray:
         """The plant's input for ``action`` (shape (m,) or (N, m)), before clipping to the box."""
@@ -118,8 +120,7 @@ def action_map_of(env: gym.Env, *, owner: str = "the filter") -> ActionMap:
     """
     m = env.action_space.shape
     scale, offset = np.ones(m), np.zeros(m)
-    # The admissible set in plant units: each level's box, mapped down by the levels below it.
-    levels = []  # (wrapper or None for the unwrapped environment, map of the levels below it)
+    levels = []  # the environments from the filter's down to env.unwrapped
     names = []
     current = env
     while True:
@@ -137,7 +138,8 @@ def action_map_of(env: gym.Env, *, owner: str = "the filter") -> ActionMap:
                                  f"({inner.action_space} below, {current.action_space} above) and is not an action "
                                  f"wrapper the filter knows: {PUT_IT_ABOVE}")
         current = inner
-    # Compose from the plant up: u = scale_below * (level map of a) + offset_below.
+    # Compose from the plant up: u = scale_below * (level map of a) + offset_below; the admissible set in plant
+    # units is every level's box, taken down by the levels below it.
     low = np.asarray(levels[-1].action_space.low, dtype=float).copy()
     high = np.asarray(levels[-1].action_space.high, dtype=float).copy()
     for wrapper in reversed(levels[:-1]):

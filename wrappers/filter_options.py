@@ -129,24 +129,6 @@ class FilterOptions:
             raise ValueError(f"on_corollary2_failure must be 'warn', 'raise' or 'ignore'; got "
                              f"{self.on_corollary2_failure!r}")
 
-    # The barriers as the parallel arguments of wrappers.build_barriers.
-    @property
-    def barrier_argument(self):
-        entries = [b.barrier for b in self.barriers]
-        return entries[0] if len(entries) == 1 else entries
-
-    @property
-    def poles_argument(self):
-        poles = [None if b.poles is None else list(b.poles) for b in self.barriers]
-        if all(p is None for p in poles):
-            return None
-        return poles[0] if len(poles) == 1 else poles
-
-    @property
-    def margin_argument(self):
-        margins = [b.margin for b in self.barriers]
-        return margins[0] if len(margins) == 1 else margins
-
     @classmethod
     def build(cls, options: FilterOptions | None = None, **shorthand) -> FilterOptions:
         """``options`` (default ``FilterOptions()``) with the flat keywords of :data:`SHORTHAND` applied.
@@ -221,4 +203,3 @@ SHORTHAND: dict[str, tuple[str, str]] = {
     "certificate_between_samples": ("certificate", "between_samples"),
     "sampled_model": ("certificate", "sampled_model"),
 }
-

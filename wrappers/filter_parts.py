@@ -62,32 +62,24 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
     ------
     wrappers.pole_choice.PoleChoiceError
         If default poles are asked for and none in the searched range satisfies Corollary 2 there.
+    ValueError, TypeError
+        If ``poles`` or ``margin`` has not one entry per barrier, or a barrier is neither None nor callable.
     """
-    barriers = barrier if isinstance(barrier, (list, tuple)) else [barrier]
-    if poles is None:
-        poles_list = [None] * len(barriers)
-    else:
-        poles_list = list(poles)
-        if len(barriers) == 1 and (len(poles_list) == 0 or (poles_list[0] is not None and np.ndim(poles_list[0]) == 0)):
-            poles_list = [poles_list]
-    if len(poles_list) != len(barriers):
-        raise ValueError(f"poles must have one list per barrier: {len(barriers)} barriers, {len(poles_list)} lists")
-    margins = list(margin) if isinstance(margin, (list, tuple)) else [margin] * len(barriers)
-    if len(margins) != len(barriers):
-        raise ValueError(f"margin must be one number or one per barrier: {len(barriers)} barriers, "
-                         f"{len(margins)} margins")
+    # The parallel arguments split into one BarrierOptions per barrier, as every filter's shorthand is.
+    entries = FilterOptions.build(barrier=barrier, poles=poles, margin=margin).barriers
+    return _ecbfs(plant, entries, x0, initial_box, stacklevel=3)
+
+
+def _ecbfs(plant, entries, x0, initial_box, stacklevel: int) -> list[ExponentialCBF]:
+    """One ECBF per :class:`wrappers.BarrierOptions` of ``entries`` (see :func:`build_barriers`); ``stacklevel``
+    points a :class:`DefaultPolesWarning` at the caller's caller."""
     certificates = []
-    for index, (entry, barrier_poles, barrier_margin) in enumerate(zip(barriers, poles_list, margins)):
-        name = "the environment's barrier" if entry is None else f"barrier {index}"
-        if entry is None:
-            expression = plant.barrier
-        elif callable(entry):
-            expression = entry(plant.state_vector)
-        else:
-            raise TypeError(f"{name} must be a callable of the state vector or None; got {type(entry).__name__}")
-        expression = sympy.sympify(expression)
+    for index, entry in enumerate(entries):
+        name = "the environment's barrier" if entry.barrier is None else f"barrier {index}"
+        expression = sympy.sympify(plant.barrier if entry.barrier is None else entry.barrier(plant.state_vector))
+        barrier_poles = None if entry.poles is None else list(entry.poles)
         if barrier_poles is None:
-            def certificate_for(candidate, expression=expression, name=name, barrier_margin=barrier_margin):
+            def certificate_for(candidate, expression=expression, name=name, barrier_margin=entry.margin):
                 return ExponentialCBF(plant, expression, candidate, name=name, margin=barrier_margin)
 
             relative_degree = lie_derivatives(plant, expression, name=name).relative_degree
@@ -98,15 +90,15 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
                 choice = choose_poles(certificate_for, relative_degree, None if initial_box is not None else x0,
                                       box=initial_box, name=name)
                 barrier_poles, chosen = choice.poles.tolist(), str(choice)
-            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=3)
-        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=barrier_margin))
+            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=stacklevel)
+        certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=entry.margin))
     return certificates
 
 
 def barriers_of(plant, options: FilterOptions, x0=None) -> list[ExponentialCBF]:
-    """The ECBFs of ``options.barriers`` (:func:`build_barriers` of their barriers, poles and margins)."""
-    return build_barriers(plant, options.barrier_argument, options.poles_argument, options.margin_argument, x0=x0,
-                          initial_box=options.initial_box)
+    """The ECBFs of ``options.barriers`` (as :func:`build_barriers` builds them), default poles chosen at ``x0`` or
+    over ``options.initial_box``."""
+    return _ecbfs(plant, options.barriers, x0, options.initial_box, stacklevel=4)
 
 
 def recorded_options(options: FilterOptions | None, certificates) -> FilterOptions | None:

@@ -16,11 +16,18 @@ import gymnasium as gym
 import numpy as np
 
 from safe_envs.plant import ControlAffinePlant
+from safe_envs.validation import validated_flag
 from wrappers.action_map import action_map_of
 from wrappers.certificate import BackupWarning
 from wrappers.filter_options import FilterOptions
-from wrappers.filter_parts import (StateReader, barriers_of, build_certificate, filter_plant, output_chains,
-                                   recorded_options)
+from wrappers.filter_parts import (
+    StateReader,
+    barriers_of,
+    build_certificate,
+    filter_plant,
+    output_chains,
+    recorded_options,
+)
 from wrappers.filter_record import numeric_record, reset_record
 from wrappers.pole_choice import FeasibilityReport, feasibility_report
 from wrappers.qp import SafetyQP
@@ -117,9 +124,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, options=options, plant=plant, state=state, flat_info=flat_info,
                                                  **shorthand)
         self.options = FilterOptions.build(options, **shorthand)
-        if not isinstance(flat_info, (bool, np.bool_)):
-            raise TypeError(f"flat_info must be a bool; got {flat_info!r}")
-        self.flat_info = bool(flat_info)
+        self.flat_info = validated_flag(flat_info, "flat_info")
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if not isinstance(env.action_space, gym.spaces.Box):

@@ -34,6 +34,7 @@ from wrappers.qp import BatchProjection, SafetyQP, project_onto_halfspace_box
 from wrappers.certificate import BackupWarning
 from wrappers.filter_options import FilterOptions
 from wrappers.filter_parts import barriers_of, build_certificate, filter_plant, output_chains, recorded_options
+from wrappers.filter_record import reset_record
 from wrappers.sub_envs import gymnasium_sub_envs, sb3_sub_envs
 from wrappers.symbolic_barrier import recorded_barriers
 
@@ -93,19 +94,17 @@ class BatchFilterReport:
 
     @classmethod
     def at_reset(cls, n_inputs: int, barriers: np.ndarray, certified: np.ndarray | None) -> BatchFilterReport:
-        """The record at reset, per environment that of :func:`wrappers.filter_record.reset_record`: nothing
-        applied (the action fields NaN), status ``"reset"``, ``barriers`` (N, n_barriers) at the starts and, with a
-        certificate, ``certified``."""
-        n_batch = len(barriers)
-        nan = np.full((n_batch, n_inputs), np.nan)
-        no = np.zeros(n_batch, dtype=bool)
-        return cls(u_nominal=nan, u_safe=nan.copy(), plant_input=nan.copy(), intervened=no, feasible=~no,
-                   status=np.full(n_batch, "reset", dtype=object), nominal_invalid=no.copy(),
-                   barrier_slack=np.zeros(barriers.shape), barriers=np.asarray(barriers, dtype=float),
-                   backup=None if certified is None else no.copy(),
-                   certified=None if certified is None else np.asarray(certified, dtype=bool),
-                   backup_invalid=None if certified is None else no.copy(),
-                   proposal_share=None if certified is None else np.full(n_batch, np.nan))
+        """The record at reset: per environment :func:`wrappers.filter_record.reset_record` (nothing applied,
+        status ``"reset"``), with ``barriers`` (N, n_barriers) at the starts and, with a certificate, ``certified``."""
+        barriers = np.asarray(barriers, dtype=float)
+        record = reset_record(n_inputs, barriers[0], None if certified is None else True)
+        # The same record for every environment, as arrays over them (the status as strings, as filter() gives it).
+        fields = {name: np.repeat(np.asarray(value, dtype=object if name == "status" else None)[None], len(barriers),
+                                  axis=0) for name, value in record.items()}
+        fields["barriers"] = barriers.copy()
+        if certified is not None:
+            fields["certified"] = np.asarray(certified, dtype=bool)
+        return cls(**fields)
 
     def for_env(self, index: int) -> dict:
         """Environment ``index``'s entry, the same dict (types included) as the single wrapper's
