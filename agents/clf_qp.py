@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
 
 from safe_envs.validation import validated_vector
+from wrappers.certificate import BackupDecision
 from wrappers.clf import RESCLF
 from wrappers.ecbf import ExponentialCBF
-from wrappers.certificate import BackupDecision, BackupWarning
-from wrappers.qp import QPResult, SafetyQP
+from wrappers.filter_core import SafetyFilter
 from wrappers.filter_options import SHORTHAND, FilterOptions
-from wrappers.filter_parts import barriers_of, build_certificate, recorded_options
+from wrappers.qp import QPResult, SafetyQP
 
 __all__ = ["CLFQP", "ECBFCLFQP", "PAPER_CLF_SETTINGS"]
 
@@ -105,10 +104,8 @@ class CLFQP:
     def __call__(self, obs) -> np.ndarray:
         """The control input for the full-state observation ``obs``."""
         x = validated_vector(obs, self.plant.n_states, "obs")
-        first_call = self.last_result is None
-        if first_call:
-            for certificate in self.certificates:
-                certificate.check_initial_state(x, on_failure=self.on_corollary2_failure)
+        if self.last_result is None:
+            self._start(x)
         clf_row = self.clf.row(x)
         rows = [certificate.row(x) for certificate in self.certificates]
         result = self._qp.solve(
@@ -121,15 +118,16 @@ class CLFQP:
         )
         self.last_result = result
         self.last_value = clf_row.value
-        u = result.u
-        if self.backup_certificate is not None:
-            if first_call and not self.backup_certificate.reset(x):
-                warnings.warn(f"the initial state {x} has no certified backup trajectory: the controller cannot "
-                              "guarantee safety from it", BackupWarning, stacklevel=2)
-            self.last_decision = self.backup_certificate.decide(x, u)
-            u = self.last_decision.u
-        return u.astype(self._dtype)
+        return self._decided(x, result.u).astype(self._dtype)
 
+    def _start(self, x: np.ndarray) -> None:
+        """At the first call of an episode: Corollary 2 at the start, for each certificate."""
+        for certificate in self.certificates:
+            certificate.check_initial_state(x, on_failure=self.on_corollary2_failure)
+
+    def _decided(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The input applied for the QP's answer ``u``: the answer itself (no certificate behind this QP)."""
+        return u
 
 
 class ECBFCLFQP(CLFQP):
@@ -153,17 +151,27 @@ class ECBFCLFQP(CLFQP):
 
     def __init__(self, env: gym.Env, options: FilterOptions | None = None, **settings):
         shorthand = {name: settings.pop(name) for name in list(settings) if name in SHORTHAND}
-        self.options = FilterOptions.build(options, **shorthand)
-        if self.options.metric != "input":
+        built = FilterOptions.build(options, **shorthand)
+        if built.metric != "input":
             raise ValueError(f"ECBFCLFQP has no nominal action, so no metric to stay close to it in: metric must be "
-                             f"'input'; got {self.options.metric!r}")
+                             f"'input'; got {built.metric!r}")
         base = env.unwrapped
         if not hasattr(base, "plant"):
             raise TypeError(f"env must reveal its plant: {type(base).__name__} has no 'plant' attribute")
         initial_state = np.asarray(base.state, dtype=float) if hasattr(base, "state") else None
-        certificates = barriers_of(base.plant, self.options, x0=initial_state)
-        self.options = recorded_options(self.options, certificates)  # what it keeps pickles: no lambdas
-        super().__init__(env, certificates=certificates, on_corollary2_failure=self.options.on_corollary2_failure,
-                         **settings)
-        self.backup_certificate = build_certificate(base, self.plant, self.certificates, self._qp.u_min,
-                                                    self._qp.u_max, self.options.certificate)
+        # The barriers, the certificate and the checks of the starts are the filters' core; the QP is this one's.
+        self.core = SafetyFilter(base.plant, env.action_space, built, x0=initial_state, env=env,
+                                 owner="the controller")
+        self.options = self.core.options
+        super().__init__(env, certificates=self.core.certificates,
+                         on_corollary2_failure=self.options.on_corollary2_failure, **settings)
+        self.backup_certificate = self.core.backup_certificate
+
+    def _start(self, x: np.ndarray) -> None:
+        """Corollary 2 at the start and the certificate's plan from it (:meth:`wrappers.SafetyFilter.reset`)."""
+        self.core.reset(x)
+
+    def _decided(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The QP's answer if the trajectory after it is certified, else the backup action (``last_decision``)."""
+        self.last_decision = self.core.decide_one(x, u)
+        return u if self.last_decision is None else self.last_decision.u

@@ -5,7 +5,7 @@
     python scripts/mutation_score.py --label after --rerun-survivors-of before --write-docs docs/reliability.md
     python scripts/mutation_score.py --label fresh --per-module 50 --seed 1     # a new sample, all of TESTS
 
-mutmut (the ``mutation`` extra) mutates ``wrappers/qp.py``, ``ecbf.py``, ``safety_filter.py`` and
+mutmut (the ``mutation`` extra) mutates ``wrappers/qp.py``, ``ecbf.py``, ``filter_core.py`` and
 ``certificate.py`` (an operator, a constant, a comparison, a call's argument at a time) in a scratch copy of the
 packages and the chosen test files under ``--workdir`` (default ``results/mutation``, git-ignored), so nothing in
 the working tree changes. mutmut runs for each mutant only the tests that reach the mutated function, with ``-x``.
@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agents.report import format_markdown, write_block  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-MODULES = ["wrappers/qp.py", "wrappers/ecbf.py", "wrappers/safety_filter.py", "wrappers/certificate.py"]
+MODULES = ["wrappers/qp.py", "wrappers/ecbf.py", "wrappers/filter_core.py", "wrappers/certificate.py"]
 # The tests that exercise the core and run in seconds; the gap tests are the ones written from this script's
 # survivors (tests/test_mutation_gaps.py).
 TESTS = ["tests/test_qp.py", "tests/test_ecbf.py", "tests/test_lie_derivatives.py", "tests/test_safety_filter.py",

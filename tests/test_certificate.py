@@ -366,7 +366,7 @@ def test_a_backup_that_turns_nan_at_run_time_is_flagged_and_never_reaches_the_pl
     with pytest.warns(BackupWarning, match="no certified backup trajectory"):  # the law is nan along every rollout
         safe.reset(options={"state": np.array([2.5, 2.5, 2.5, 1.0, 1.0, 1.0])})
     certificate = safe.backup_certificate
-    certificate._anchor = np.array([2.5])  # a plan stands behind the state, but its law is nan here
+    certificate.anchors, certificate.has_plans = np.array([[2.5]]), np.array([True])  # a plan whose law is nan
     with pytest.warns(BackupWarning, match="not finite"):
         _, _, _, _, info = safe.step(np.array([5.0]))
     report = info["safety_filter"]
@@ -388,7 +388,7 @@ def test_a_blend_is_on_the_segment_and_certified_on_its_own():
         certificate = certificate_of("CartSpring-v0")[1]
         certificate.blend_steps = steps
         assert certificate.reset(edge)
-        old_anchor = certificate._anchor.copy()
+        old_anchor = certificate.anchor
         decisions[steps] = certificate.decide(edge, proposal)
         u_backup = certificate._kernel.saturated_law(edge, old_anchor, certificate._centre, certificate._half,
                                                      certificate._fraction)

@@ -362,7 +362,8 @@ def test_a_horizon_of_one_period_plans_one_backup_period():
 
 @pytest.mark.slow
 def test_a_backup_that_is_nan_in_one_environment_of_a_batch_is_flagged_there_only():
-    """``BackupCertificate.decide_batch__mutmut_46``: the backup actions' finiteness taken over the whole batch, so
+    """``BackupCertificate.decide_batch__mutmut_46`` (now :meth:`decide` on N states): the backup actions' finiteness
+    taken over the whole batch, so
     one environment whose backup law is nan flagged every refused environment invalid. Here the law is nan at
     x1 > 2 m (environment 0) and finite at x1 = 1.5 m (environment 1); both proposals are refused."""
     from tests.test_certificate import _BackupNanFarOut
@@ -374,8 +375,9 @@ def test_a_backup_that_is_nan_in_one_environment_of_a_batch_is_flagged_there_onl
     certificate = safe.backup_certificate
     states = np.array([[2.5, 2.5, 2.5, 1.0, 1.0, 1.0], [1.5, 2.6, 3.0, 0.4, 0.4, 0.6]])
     anchors = np.array([[2.5], certificate.plan(states[1])[1]])
-    u, backup, _, invalid, _, _, _ = certificate.decide_batch(states, np.array([[5.0], [5.0]]), anchors.copy(),
-                                                              np.array([True, True]))
+    certificate.anchors, certificate.has_plans = anchors.copy(), np.array([True, True])
+    decision = certificate.decide(states, np.array([[5.0], [5.0]]))
+    u, backup, invalid = decision.u, decision.backup, decision.backup_invalid
     assert invalid.tolist() == [True, False] and backup.tolist() == [False, True]
     expected = certificate._kernel.saturated_law(states[1], anchors[1], certificate._centre, certificate._half,
                                                  certificate._fraction)
@@ -430,11 +432,11 @@ def test_a_non_finite_backup_action_is_reported_uncertified_as_a_bool():
 
 
 @pytest.mark.parametrize("blend_steps", [0, 4])
-def test_decide_batch_is_decide_for_each_environment(blend_steps):
-    """``BackupCertificate.decide_batch__mutmut_*`` (only the batched filter's tests reach it): the batch against
-    :meth:`decide` one environment at a time, with and without a stored plan, accepted and refused, with and
-    without the bisection toward a refused proposal; and ``decide_batch__mutmut_9``: integer proposals kept as
-    integers."""
+def test_decide_on_n_states_is_decide_for_each_environment(blend_steps):
+    """``BackupCertificate.decide_batch__mutmut_*`` (now :meth:`decide` on N states; only the batched filter's tests
+    reach it): N states against one environment at a time, with and without a stored plan, accepted and refused,
+    with and without the bisection toward a refused proposal; and ``decide_batch__mutmut_9``: integer proposals kept
+    as integers."""
     certificate = cart_filter().backup_certificate
     certificate.blend_steps = blend_steps
     far = np.array([2.2, 2.3, 2.4, 0.1, 0.1, 0.1])
@@ -443,23 +445,27 @@ def test_decide_batch_is_decide_for_each_environment(blend_steps):
     proposals = np.array([[5.0], [5.0], [5.0], [0.0], [-5.0]])
     has_plan = np.array([True, True, False, True, False])
     anchors = np.array([certificate.plan(x)[1] for x in states])
-    u, backup, certified, invalid, new_anchors, new_plan, share = certificate.decide_batch(states, proposals,
-                                                                                           anchors, has_plan)
+    certificate.anchors, certificate.has_plans = anchors.copy(), has_plan.copy()
+    batch = certificate.decide(states, proposals)
+    u, backup, certified, invalid, share = (batch.u, batch.backup, batch.certified, batch.backup_invalid,
+                                            batch.proposal_share)
+    new_anchors, new_plan = certificate.anchors.copy(), certificate.has_plans.copy()
     for k in range(len(states)):
-        certificate._anchor = anchors[k].copy() if has_plan[k] else None
+        certificate.anchors, certificate.has_plans = anchors[k:k + 1].copy(), has_plan[k:k + 1].copy()
         one = certificate.decide(states[k], proposals[k].copy())
         np.testing.assert_array_equal(u[k], one.u)
         assert (backup[k], certified[k], invalid[k]) == (one.backup, one.certified, one.backup_invalid)
         assert share[k] == one.proposal_share
         assert new_plan[k] == certificate.has_plan
         if certificate.has_plan:
-            np.testing.assert_array_equal(new_anchors[k], certificate._anchor)
+            np.testing.assert_array_equal(new_anchors[k], certificate.anchor)
     # The cases are the intended ones; with the bisection the refused push at the edge is blended, and nothing is
     # certified from the fast state.
     np.testing.assert_array_equal(backup, [False, blend_steps == 0, False, True, False])
     assert share[3] == 0.0 and (0.0 < share[1] < 1.0 if blend_steps else share[1] == 0.0)
     np.testing.assert_array_equal(certified, [True, True, False, True, True])
     # Integer proposals (a discrete policy's): the same floats, the backup's actions not truncated to integers.
-    from_integers = certificate.decide_batch(states, proposals.astype(int), anchors, has_plan)
-    assert from_integers[0].dtype == np.float64
-    np.testing.assert_array_equal(from_integers[0], u)
+    certificate.anchors, certificate.has_plans = anchors.copy(), has_plan.copy()
+    from_integers = certificate.decide(states, proposals.astype(int))
+    assert from_integers.u.dtype == np.float64
+    np.testing.assert_array_equal(from_integers.u, u)

@@ -40,7 +40,7 @@ from scipy.optimize import linprog, nnls
 
 import safe_envs  # noqa: F401
 from agents import rollout
-from wrappers import ECBFSafetyWrapper
+from wrappers import ECBFSafetyWrapper, SafetyFilter
 
 # derandomize: CI draws the same examples every run (no flaky red from a new draw); a failure found once is pinned
 # with @example.
@@ -292,26 +292,26 @@ def test_the_properties_reach_corrections_and_infeasible_rows():
                                                    ("brakes at full force when it corrects", "not the closest")])
 def test_the_properties_catch_a_broken_filter(breakage, caught_by, monkeypatch):
     """The negative control of the properties above: the same checks on a deliberately broken filter fail."""
-    original = ECBFSafetyWrapper._propose  # the QP's answer, which filter() and propose() both take
+    original = SafetyFilter.propose_one  # the QP's answer, which filter() and propose() both take
 
-    def broken(self, action, state):
-        u, _, report = original(self, action, state)  # no action wrappers here: the action is the plant's input
+    def broken(self, state, action):
+        u, _, report = original(self, state, action)  # no action wrappers here: the action is the plant's input
         if breakage == "passes the nominal through":
-            u = np.clip(np.asarray(action, float), self.action_space.low, self.action_space.high)
+            u = np.clip(np.asarray(action, float), self.u_min, self.u_max)
         elif report["intervened"] and report["feasible"]:
             # Full force along the rows, itself filtered: an action that meets every row, but not the closest.
-            a, _ = rows_at(self, self.unwrapped.state)
-            full_force = np.where(a.sum(axis=0) >= 0, self.action_space.high, self.action_space.low).astype(float)
-            u, _, _ = original(self, full_force, state)
+            a, _ = rows_at(self, state)
+            full_force = np.where(a.sum(axis=0) >= 0, self.u_max, self.u_min).astype(float)
+            u, _, _ = original(self, state, full_force)
         # The broken filter reports as the real one does (feasible where the rows can be met, the slack of its own
         # action otherwise), so only the properties of its action can catch it.
-        a, b = rows_at(self, self.unwrapped.state)
+        a, b = rows_at(self, state)
         slack = np.zeros(len(b)) if report["feasible"] else np.maximum(b - a @ u, 0.0)
         report.update(u_safe=u.copy(), plant_input=u.copy(), barrier_slack=slack,
                       intervened=not np.array_equal(u, action))
         return u, u, report
 
-    monkeypatch.setattr(ECBFSafetyWrapper, "_propose", broken)
+    monkeypatch.setattr(SafetyFilter, "propose_one", broken)
 
     @settings(max_examples=30, deadline=None, derandomize=True, phases=[Phase.generate])
     @given(problem=problems())

@@ -357,7 +357,7 @@ def test_solver_failure_takes_the_documented_fallback(paper_poles, monkeypatch, 
     from wrappers.qp import SafetyQP
 
     safe = wrapped(paper_poles)
-    safe._qp.closed_form = False  # one row in the input metric has a closed form that never calls piqp
+    safe.core._qp.closed_form = False  # one row in the input metric has a closed form that never calls piqp
     safe.reset(options={"state": braking_state(paper_poles)})
     real_run = SafetyQP._run
 

@@ -8,12 +8,13 @@ from wrappers.action_map import ActionMap, ActionMapError, action_map_of
 from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
-from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
-from wrappers.qp import QPResult, SafetyQP
-from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
+from wrappers.filter_core import SafetyFilter
 from wrappers.filter_options import BarrierOptions, CertificateOptions, FilterOptions
-from wrappers.filter_parts import DefaultPolesWarning, StateReader, build_barriers, build_certificate
+from wrappers.filter_parts import DefaultPolesWarning, RevealedModel, StateReader, build_barriers, build_certificate
 from wrappers.filter_record import STATUS_CODES, numeric_record
+from wrappers.lie_derivatives import LieDerivatives, RelativeDegreeError, lie_derivatives
+from wrappers.pole_choice import FeasibilityReport, PoleChoice, PoleChoiceError, choose_poles, feasibility_report
+from wrappers.qp import QPResult, SafetyQP
 from wrappers.safety_filter import ECBFSafetyWrapper
 from wrappers.vector_filter import (
     BatchFilterReport,
@@ -47,7 +48,9 @@ __all__ = [
     "QPResult",
     "RESCLF",
     "RelativeDegreeError",
+    "RevealedModel",
     "STATUS_CODES",
+    "SafetyFilter",
     "SafetyQP",
     "StateReader",
     "action_map_of",

@@ -34,6 +34,7 @@ import sympy
 from safe_envs.backup import BackupController
 from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
+from wrappers.caller import user_stacklevel
 from wrappers.certificate_codegen import certificate_source
 from wrappers.certificate_kernel import BREACHED, CERTIFIED, HORIZON_EXCEEDED
 from wrappers.kernel_cache import compiled_module
@@ -47,11 +48,12 @@ class BackupWarning(UserWarning):
 
 @dataclass(frozen=True)
 class BackupDecision:
-    """What the certificate decided at one control period.
+    """What the certificate decided at one control period, for one state or, from :meth:`BackupCertificate.decide`
+    on N states, for each of them (every field an array over the states, first axis).
 
     Attributes
     ----------
-    u : ndarray, shape (m,)
+    u : ndarray, shape (m,) or (N, m)
         The action to apply: the proposal when certified, else the backup action (always finite).
     backup : bool
         The backup action replaced the proposal.
@@ -67,11 +69,11 @@ class BackupDecision:
     """
 
     u: np.ndarray
-    backup: bool
-    certified: bool
-    backup_invalid: bool
-    rollout_steps: int
-    proposal_share: float = 1.0
+    backup: bool | np.ndarray
+    certified: bool | np.ndarray
+    backup_invalid: bool | np.ndarray
+    rollout_steps: int | np.ndarray
+    proposal_share: float | np.ndarray = 1.0
 
 
 class BackupCertificate:
@@ -151,7 +153,10 @@ class BackupCertificate:
         self.u_min, self.u_max = u_min, u_max
         self._kernel = compiled_module(self._source())
         self._validate_backup()
-        self._anchor: np.ndarray | None = None  # the anchor of the plan certified last; None: no plan
+        # The stored plans, one row per environment filtered (one for a single filter, N for a batch): the anchor
+        # of the plan certified last, and whether there is one (an uncertified start has none).
+        self.anchors = np.zeros((0, len(backup.anchor_symbols)))
+        self.has_plans = np.zeros(0, dtype=bool)
         self._warned_invalid = False
 
     def __getstate__(self):
@@ -189,20 +194,22 @@ class BackupCertificate:
 
     @property
     def has_plan(self) -> bool:
-        """Whether a certified plan stands behind the current state."""
-        return self._anchor is not None
+        """Whether a certified plan stands behind the current state (of the first environment, the only one of a
+        single filter; :attr:`has_plans` has every environment's)."""
+        return bool(self.has_plans[0]) if len(self.has_plans) else False
 
     @property
     def anchor(self) -> np.ndarray | None:
-        """The anchor a of the plan certified last (the pose its backup holds), or None without a plan."""
-        return None if self._anchor is None else self._anchor.copy()
+        """The anchor a of the plan certified last (the pose its backup holds), or None without a plan (of the
+        first environment; :attr:`anchors` has every environment's)."""
+        return self.anchors[0].copy() if self.has_plan else None
 
     def plan_barriers(self, state, action, anchor=None, periods: int | None = None) -> np.ndarray:
         """Every barrier at each control instant of the plan that applies ``action`` at ``state`` for one period
         and then the backup for ``anchor`` (default: the stored plan's), for ``periods`` periods after the first
         (default: the horizon's), without stopping at the backup set. Shape (periods + 1, number of barriers); row
         0 is the state after ``action``. For plots of a plan, and for its sensitivity to the action."""
-        anchor = self._anchor if anchor is None else np.asarray(anchor, dtype=float)
+        anchor = self.anchor if anchor is None else np.asarray(anchor, dtype=float)
         if anchor is None:
             raise ValueError("anchor is needed when no plan is stored (reset at an uncertified state, or no reset)")
         periods = self.max_steps if periods is None else int(periods)
@@ -223,63 +230,69 @@ class BackupCertificate:
         outcome, _, anchor = self._kernel.certify_state(np.asarray(state, dtype=float), *self._settings)
         return outcome == CERTIFIED, anchor
 
-    def reset(self, state) -> bool:
-        """Start over at ``state``: its own plan becomes the stored one when certified. Returns whether it is."""
-        certified, anchor = self.plan(state)
-        self._anchor = anchor if certified else None
-        return certified
+    def reset(self, states, indices=None) -> bool | np.ndarray:
+        """Start over: each state's own plan becomes its stored one when certified.
 
-    def decide(self, state, proposal: np.ndarray) -> BackupDecision:
-        """The action to apply at ``state``: ``proposal`` if the trajectory after it is certified, else the backup
-        action of the plan certified before. With no plan (an uncertified start, before any proposal has been
-        certified) the proposal is applied and reported uncertified."""
-        x = np.asarray(state, dtype=float)
-        outcome, steps, anchor = self._kernel.certify_action(x, proposal, *self._settings)
-        if outcome == CERTIFIED:
-            self._anchor = anchor
-            return BackupDecision(proposal, False, True, False, int(steps))
-        if self._anchor is None:
-            # No plan stands behind this state (an uncertified start): nothing is guaranteed, and the QP's answer,
-            # the bare ECBF's, is applied until a proposal is certified.
-            return BackupDecision(proposal, False, False, False, int(steps))
-        u = self._kernel.saturated_law(x, self._anchor, self._centre, self._half, self._fraction)
-        if not np.isfinite(u).all():
-            if not self._warned_invalid:
-                warnings.warn(f"the backup action at state {x} is not finite; the proposal is applied instead "
-                              "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning, stacklevel=3)
-                self._warned_invalid = True
-            return BackupDecision(proposal, False, False, True, int(steps))
-        if not self.blend_steps:
-            return BackupDecision(u, True, True, False, int(steps), 0.0)
-        share, blend = self._blend(x, u, np.asarray(proposal, dtype=float))
-        return BackupDecision(blend, share == 0.0, True, False, int(steps), share)
+        Parameters
+        ----------
+        states : array_like, shape (n,) or (N, n)
+            One state (a single filter: its plan is the only one stored) or one per environment.
+        indices : array_like of int, optional
+            With N states: the environments they belong to (after their reset), whose plans are replaced and the
+            others kept. Default: the states are every environment's, and the plans start over for N.
 
-    def _blend(self, x, backup_action, proposal) -> tuple[float, np.ndarray]:
-        """(s, action) nearest ``proposal`` on the segment from ``backup_action`` found certified by
-        ``blend_steps`` bisection steps (:meth:`_blend_batch` for one state); (0, ``backup_action``) when none was.
-        Stores the plan of a certified blend."""
-        shares, actions, anchors = self._blend_batch(x[None], backup_action[None], proposal[None],
-                                                     self._anchor[None])
-        if shares[0] > 0.0:
-            self._anchor = anchors[0]
-        return float(shares[0]), actions[0]
-
-    def decide_batch(self, states, proposals, anchors, has_plan):
-        """:meth:`decide` for N environments, with their stored plans passed in and returned.
-
-        Returns (u, backup, certified, backup_invalid, anchors, has_plan, proposal_share), arrays over the
-        environments.
+        Returns whether each state is certified (a bool for one state, an array for N).
         """
-        states, proposals = np.asarray(states, dtype=float), np.asarray(proposals, dtype=float)
-        outcomes, _, new_anchors = self._kernel.certify_actions(states, proposals, *self._settings)
+        states = np.asarray(states, dtype=float)
+        single = states.ndim == 1
+        rows = states[None] if single else states
+        if single or indices is None:
+            self.anchors = np.zeros((len(rows), self.anchors.shape[1]))
+            self.has_plans = np.zeros(len(rows), dtype=bool)
+            indices = np.arange(len(rows))
+        certified = np.zeros(len(rows), dtype=bool)
+        for row, (index, x) in enumerate(zip(np.atleast_1d(indices), rows)):
+            # An uncertified plan's anchor is kept too, though no decision reads it (has_plans guards it).
+            certified[row], self.anchors[index] = self.plan(x)
+            self.has_plans[index] = certified[row]
+        return bool(certified[0]) if single else certified
+
+    def decide(self, states, proposals) -> BackupDecision:
+        """The action to apply at each state: its proposal if the trajectory after it is certified, else the backup
+        action of the plan certified before (whose trajectory continues from the state, on the model). With no plan
+        (an uncertified start, before any proposal has been certified) the proposal is applied and reported
+        uncertified. A certified action's plan becomes the stored one.
+
+        Parameters
+        ----------
+        states : array_like, shape (n,) or (N, n)
+            One state (the stored plan of a single filter) or one per environment of the stored plans (N of them:
+            :meth:`reset` with N states first).
+        proposals : array_like, shape (m,) or (N, m)
+            The actions proposed [plant units].
+
+        Returns
+        -------
+        BackupDecision
+            For one state, its fields scalars; for N, arrays over the states.
+        """
+        states = np.asarray(states, dtype=float)
+        if states.ndim == 1:
+            return self._decide_one(states, proposals)
+        if len(states) != len(self.has_plans):
+            raise ValueError(f"states must have one row per stored plan ({len(self.has_plans)}; reset() with the "
+                             f"environments' states starts them); got {len(states)}")
+        proposals = np.asarray(proposals, dtype=float)
+        outcomes, steps, new_anchors = self._kernel.certify_actions(states, proposals, *self._settings)
         accepted = outcomes == CERTIFIED
-        rejected = ~accepted & has_plan  # without a plan the proposal is applied, as in decide()
+        has_plan = self.has_plans
+        rejected = ~accepted & has_plan  # without a plan the proposal is applied, as for one state
         u = proposals.copy()
         backup = np.zeros(len(states), dtype=bool)
         certified = accepted | has_plan
         invalid = np.zeros(len(states), dtype=bool)
         if rejected.any():
-            fallback = self._kernel.backup_actions(states[rejected], anchors[rejected], self._centre, self._half,
+            fallback = self._kernel.backup_actions(states[rejected], self.anchors[rejected], self._centre, self._half,
                                                    self._fraction)
             finite = np.isfinite(fallback).all(axis=1)
             index = np.flatnonzero(rejected)
@@ -287,14 +300,45 @@ class BackupCertificate:
             backup[index[finite]] = True
             invalid[index[~finite]] = True
             certified[index[~finite]] = False
-        anchors = np.where(accepted[:, None], new_anchors, anchors)
+        anchors = np.where(accepted[:, None], new_anchors, self.anchors)
         share = np.where(backup, 0.0, 1.0)
         if self.blend_steps and backup.any():
             index = np.flatnonzero(backup)
             share[index], u[index], anchors[index] = self._blend_batch(states[index], u[index], proposals[index],
                                                                        anchors[index])
             backup[index] = share[index] == 0.0
-        return u, backup, certified, invalid, anchors, has_plan | accepted, share
+        self.anchors, self.has_plans = anchors, has_plan | accepted
+        return BackupDecision(u, backup, certified, invalid, steps, share)
+
+    def _decide_one(self, x: np.ndarray, proposal) -> BackupDecision:
+        """:meth:`decide` at one state, on floats where it can: the single filter's path, every control period."""
+        if len(self.has_plans) != 1:  # no reset yet: one environment, without a plan
+            self.anchors, self.has_plans = np.zeros((1, self.anchors.shape[1])), np.zeros(1, dtype=bool)
+        outcome, steps, anchor = self._kernel.certify_action(x, proposal, *self._settings)
+        if outcome == CERTIFIED:
+            self.anchors[0], self.has_plans[0] = anchor, True
+            return BackupDecision(proposal, False, True, False, int(steps))
+        if not self.has_plans[0]:
+            # No plan stands behind this state (an uncertified start): nothing is guaranteed, and the QP's answer,
+            # the bare ECBF's, is applied until a proposal is certified.
+            return BackupDecision(proposal, False, False, False, int(steps))
+        u = self._kernel.saturated_law(x, self.anchors[0], self._centre, self._half, self._fraction)
+        if not np.isfinite(u).all():
+            if not self._warned_invalid:
+                warnings.warn(f"the backup action at state {x} is not finite; the proposal is applied instead "
+                              "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning,
+                              stacklevel=user_stacklevel())
+                self._warned_invalid = True
+            return BackupDecision(proposal, False, False, True, int(steps))
+        if not self.blend_steps:
+            return BackupDecision(u, True, True, False, int(steps), 0.0)
+        # The bisection of the batch (_blend_batch) for this one state; a certified blend's plan is stored.
+        shares, actions, anchors = self._blend_batch(x[None], u[None], np.asarray(proposal, dtype=float)[None],
+                                                     self.anchors[:1])
+        share = float(shares[0])
+        if share > 0.0:
+            self.anchors[0] = anchors[0]
+        return BackupDecision(actions[0], share == 0.0, True, False, int(steps), share)
 
     def _blend_batch(self, states, backup_actions, proposals, anchors):
         """The bisection of ``blend_steps`` steps for N states at once: (shares, actions, anchors), the anchors

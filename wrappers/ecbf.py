@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from safe_envs.plant import ControlAffinePlant
+from wrappers.caller import user_stacklevel
 from wrappers.lie_derivatives import LieDerivatives, lie_derivatives
 
 __all__ = ["BarrierRows", "Corollary2Warning", "ExponentialCBF", "chain_of_integrators", "validated_poles"]
@@ -216,5 +217,5 @@ class ExponentialCBF:
         if on_failure == "raise":
             raise ValueError(message)
         if on_failure == "warn":
-            warnings.warn(message, Corollary2Warning, stacklevel=3)
+            warnings.warn(message, Corollary2Warning, stacklevel=user_stacklevel())
         return False

@@ -13,12 +13,14 @@ import functools
 import math
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import sympy
 
 from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
+from wrappers.caller import user_stacklevel
 from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.ecbf import ExponentialCBF
 from wrappers.filter_options import CertificateOptions, FilterOptions
@@ -26,8 +28,8 @@ from wrappers.lie_derivatives import lie_derivatives
 from wrappers.pole_choice import choose_poles, pole_shape
 from wrappers.symbolic_barrier import recorded_barriers
 
-__all__ = ["DefaultPolesWarning", "StateReader", "barriers_of", "build_barriers", "build_certificate", "filter_plant",
-           "output_chains", "recorded_options"]
+__all__ = ["DefaultPolesWarning", "RevealedModel", "StateReader", "barriers_of", "build_barriers", "build_certificate",
+           "filter_plant", "output_chains", "recorded_options"]
 
 
 class DefaultPolesWarning(UserWarning):
@@ -67,12 +69,11 @@ def build_barriers(plant, barrier=None, poles=None, margin=0.0, x0=None, *, init
     """
     # The parallel arguments split into one BarrierOptions per barrier, as every filter's shorthand is.
     entries = FilterOptions.build(barrier=barrier, poles=poles, margin=margin).barriers
-    return _ecbfs(plant, entries, x0, initial_box, stacklevel=3)
+    return _ecbfs(plant, entries, x0, initial_box)
 
 
-def _ecbfs(plant, entries, x0, initial_box, stacklevel: int) -> list[ExponentialCBF]:
-    """One ECBF per :class:`wrappers.BarrierOptions` of ``entries`` (see :func:`build_barriers`); ``stacklevel``
-    points a :class:`DefaultPolesWarning` at the caller's caller."""
+def _ecbfs(plant, entries, x0, initial_box) -> list[ExponentialCBF]:
+    """One ECBF per :class:`wrappers.BarrierOptions` of ``entries`` (see :func:`build_barriers`)."""
     certificates = []
     for index, entry in enumerate(entries):
         name = "the environment's barrier" if entry.barrier is None else f"barrier {index}"
@@ -90,7 +91,8 @@ def _ecbfs(plant, entries, x0, initial_box, stacklevel: int) -> list[Exponential
                 choice = choose_poles(certificate_for, relative_degree, None if initial_box is not None else x0,
                                       box=initial_box, name=name)
                 barrier_poles, chosen = choice.poles.tolist(), str(choice)
-            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning, stacklevel=stacklevel)
+            warnings.warn(f"no poles given for {name}: using {chosen}", DefaultPolesWarning,
+                          stacklevel=user_stacklevel())
         certificates.append(ExponentialCBF(plant, expression, barrier_poles, name=name, margin=entry.margin))
     return certificates
 
@@ -98,7 +100,7 @@ def _ecbfs(plant, entries, x0, initial_box, stacklevel: int) -> list[Exponential
 def barriers_of(plant, options: FilterOptions, x0=None) -> list[ExponentialCBF]:
     """The ECBFs of ``options.barriers`` (as :func:`build_barriers` builds them), default poles chosen at ``x0`` or
     over ``options.initial_box``."""
-    return _ecbfs(plant, options.barriers, x0, options.initial_box, stacklevel=4)
+    return _ecbfs(plant, options.barriers, x0, options.initial_box)
 
 
 def recorded_options(options: FilterOptions | None, certificates) -> FilterOptions | None:
@@ -170,15 +172,32 @@ def output_chains(plant, metric: str):
     return [lie_derivatives(plant, y, name=f"output {j}") for j, y in enumerate(plant.output)]
 
 
-def build_certificate(base, plant, certificates, u_min, u_max,
+@dataclass(frozen=True)
+class RevealedModel:
+    """What an environment reveals to a certificate beyond its plant: its backup controller and how it steps the
+    plant over one control period (None where it reveals none; :class:`safe_envs.PlantEnv` declares both), and its
+    name, for the messages. A worker process's environment is read into one through ``get_attr``."""
+
+    name: str
+    backup: object = None
+    sampled_model: object = None
+
+    @classmethod
+    def of(cls, env) -> RevealedModel:
+        """What ``env.unwrapped`` reveals."""
+        base = env.unwrapped
+        return cls(type(base).__name__, getattr(base, "backup", None), getattr(base, "sampled_model", None))
+
+
+def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max,
                       settings: CertificateOptions | None = CertificateOptions()) -> BackupCertificate | None:
     """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
 
     ``settings`` (:class:`wrappers.CertificateOptions`; None: the paper's bare ECBF): ``backup="auto"`` takes the
-    environment's own (``base.backup``); an environment without one gets the bare ECBF and a
+    environment's own (``revealed.backup``); an environment without one gets the bare ECBF and a
     :class:`wrappers.BackupWarning` saying so. Every barrier of ``certificates`` is checked along the backup
-    trajectories, predicted with ``settings.sampled_model`` (default the environment's own, ``base.sampled_model``:
-    how it steps its plant over one control period).
+    trajectories, predicted with ``settings.sampled_model`` (default the environment's own,
+    ``revealed.sampled_model``: how it steps its plant over one control period).
 
     Raises
     ------
@@ -196,16 +215,16 @@ def build_certificate(base, plant, certificates, u_min, u_max,
     if isinstance(backup, str):
         if backup != "auto":
             raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
-        backup = getattr(base, "backup", None)
+        backup = revealed.backup
         if backup is None:
-            warnings.warn(f"{type(base).__name__} reveals no backup controller: the filter is the bare ECBF, with no "
+            warnings.warn(f"{revealed.name} reveals no backup controller: the filter is the bare ECBF, with no "
                           "guarantee under bounded inputs (give backup= a safe_envs.backup.BackupController, or "
-                          "backup=None to say the bare ECBF is meant)", BackupWarning, stacklevel=3)
+                          "backup=None to say the bare ECBF is meant)", BackupWarning, stacklevel=user_stacklevel())
             return None
     if sampled_model is None:
-        sampled_model = getattr(base, "sampled_model", None)
+        sampled_model = revealed.sampled_model
     if sampled_model is None:
-        raise TypeError(f"a backup certificate predicts with the environment's integrator: {type(base).__name__} "
+        raise TypeError(f"a backup certificate predicts with the environment's integrator: {revealed.name} "
                         "has no 'sampled_model'; give sampled_model= a safe_envs.SampledModel (for example "
                         "SampledModel('rk4', dt=0.05) for a control period of 0.05 s), or backup=None for the "
                         "bare ECBF")

@@ -8,8 +8,6 @@ applies the input closest to the nominal one that satisfies every row and the ac
 
 from __future__ import annotations
 
-import math
-import warnings
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -18,19 +16,11 @@ import numpy as np
 from safe_envs.plant import ControlAffinePlant
 from safe_envs.validation import validated_flag
 from wrappers.action_map import action_map_of
-from wrappers.certificate import BackupWarning
+from wrappers.filter_core import SafetyFilter
 from wrappers.filter_options import FilterOptions
-from wrappers.filter_parts import (
-    StateReader,
-    barriers_of,
-    build_certificate,
-    filter_plant,
-    output_chains,
-    recorded_options,
-)
-from wrappers.filter_record import numeric_record, reset_record
+from wrappers.filter_parts import StateReader, filter_plant, recorded_options
+from wrappers.filter_record import numeric_record
 from wrappers.pole_choice import FeasibilityReport, feasibility_report
-from wrappers.qp import SafetyQP
 from wrappers.symbolic_barrier import recorded_barriers
 
 __all__ = ["ECBFSafetyWrapper"]
@@ -38,7 +28,8 @@ __all__ = ["ECBFSafetyWrapper"]
 
 class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action through the exponential CBF quadratic program (in closed form for one barrier in the
-    input metric, with piqp otherwise; see :class:`wrappers.SafetyQP`).
+    input metric, with piqp otherwise; see :class:`wrappers.SafetyQP`): Gymnasium's adapter on
+    :class:`wrappers.filter_core.SafetyFilter` (``self.core``).
 
     Parameters
     ----------
@@ -123,7 +114,7 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ):
         gym.utils.RecordConstructorArgs.__init__(self, options=options, plant=plant, state=state, flat_info=flat_info,
                                                  **shorthand)
-        self.options = FilterOptions.build(options, **shorthand)
+        built = FilterOptions.build(options, **shorthand)
         self.flat_info = validated_flag(flat_info, "flat_info")
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
@@ -135,42 +126,27 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         # path; anything else is checked at every read.
         reader = StateReader(base, self.plant.n_states, state, checked=env_plant is None)
         self._read_state = reader.reader()
-        self.certificates = barriers_of(self.plant, self.options, x0=reader.initial())
+        # The rows, the box and the certificate are in the plant's input units; the action wrappers between this
+        # filter and the plant (RescaleAction, ClipAction) map the actions it is handed there, anything else is
+        # refused.
+        self.core = core = SafetyFilter(self.plant, env.action_space, built, x0=reader.initial(), env=env,
+                                        action_map=action_map_of(env, owner="ECBFSafetyWrapper"))
+        # The core's parts, under the names users read them by: the options as built (barriers recorded as their
+        # sympy expressions), the ECBFs (one per barrier), the certificate (None for the bare ECBF), the map from
+        # the actions this filter is handed to the plant's inputs.
+        self.options, self.certificates, self.backup_certificate = core.options, core.certificates, \
+            core.backup_certificate
+        self.action_map, self.metric, self.on_corollary2_failure = core.action_map, core.metric, \
+            core.options.on_corollary2_failure
         # What is recorded must pickle, and lambdas do not: the barriers as their sympy expressions.
         if "barrier" in shorthand:
             self._saved_kwargs["barrier"] = recorded_barriers(shorthand["barrier"], self.certificates)
         self._saved_kwargs["options"] = recorded_options(options, self.certificates)
-        self.options = recorded_options(self.options, self.certificates)
-        self.on_corollary2_failure = self.options.on_corollary2_failure
-        self.metric = self.options.metric
-        self._output_chains = output_chains(self.plant, self.metric)
-        # The rows, the box and the certificate are in the plant's input units; the action wrappers between this
-        # filter and the plant (RescaleAction, ClipAction) map the actions it is handed there, anything else is
-        # refused.
-        self.action_map = action_map_of(env, owner="ECBFSafetyWrapper")
-        self._plant_units = self.action_map.identity
-        low, high = self.action_map.low, self.action_map.high
-        self._qp = SafetyQP(self.plant.n_inputs, n_hard=len(self.certificates), u_min=low, u_max=high)
-        self._identity = np.eye(self.plant.n_inputs)
-        self._action_shape, self._action_dtype = env.action_space.shape, env.action_space.dtype
-        self._one_row_in_input_metric = len(self.certificates) == 1 and self.metric == "input"
-        self._warned_invalid = False
-        self.backup_certificate = build_certificate(base, self.plant, self.certificates, low, high,
-                                                    self.options.certificate)
+        self._action_dtype = env.action_space.dtype
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        x0 = np.asarray(self._read_state(), dtype=float)
-        for certificate in self.certificates:
-            certificate.check_initial_state(x0, on_failure=self.on_corollary2_failure)
-        certified = None if self.backup_certificate is None else self.backup_certificate.reset(x0)
-        if certified is False:
-            warnings.warn(f"the initial state {x0} has no certified backup trajectory: the filter cannot guarantee "
-                          "safety from it (the backup brakes, and the proposal is applied once it is certified)",
-                          BackupWarning, stacklevel=2)
-        x_list = x0.tolist()
-        record = reset_record(self.plant.n_inputs, [c.lie.values(x_list)[0] for c in self.certificates], certified)
-        self._put_record(info, record)
+        self._put_record(info, self.core.reset(np.asarray(self._read_state(), dtype=float)))
         return obs, info
 
     def certified(self, state=None) -> bool:
@@ -178,128 +154,26 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         Always False outside a barrier's safe set (or within ``certificate_margin`` of its edge); with
         ``backup=None``, whether the state is inside every barrier's safe set."""
-        x = np.asarray(self._read_state() if state is None else state, dtype=float)
-        if self.backup_certificate is None:
-            return all(float(c.lie.values(x.tolist())[0]) >= 0 for c in self.certificates)
-        return self.backup_certificate.certified(x)
+        return self.core.certified(self._read_state() if state is None else state)
 
     def feasibility_report(self, lows, highs, n_samples: int = 1000, seed: int = 0) -> FeasibilityReport:
         """Before a run: over sampled states of the box [lows, highs] inside the ECBF's safe set, how often this
         filter's rows cannot be met within the action bounds (:func:`wrappers.pole_choice.feasibility_report`)."""
-        return feasibility_report(self.certificates, self._qp.u_min, self._qp.u_max, box=(lows, highs),
+        return feasibility_report(self.certificates, self.core.u_min, self.core.u_max, box=(lows, highs),
                                   n_samples=n_samples, seed=seed)
 
     def filter(self, action) -> tuple[np.ndarray, dict]:
         """The safe action for the environment's current state [units of the action this filter is handed], and
         the diagnostics put in ``info``."""
-        state = self._read_state()  # once: a state= function is called once per control period
-        u_action, u_plant, report = self._propose(action, state)
-        if self.backup_certificate is None:
-            return u_action, report
-        decision = self.backup_certificate.decide(state, u_plant)
-        if decision.proposal_share < 1.0:  # the backup action, or a certified blend of it with the proposal
-            u_action = decision.u if self._plant_units else self.action_map.to_action(decision.u)
-            report["u_safe"] = u_action.copy()
-            report["plant_input"] = decision.u.copy()
-            report["intervened"] = True
-        report["backup"], report["certified"] = decision.backup, decision.certified
-        report["backup_invalid"] = decision.backup_invalid
-        report["proposal_share"] = decision.proposal_share
-        return u_action, report
+        return self.core.filter_one(self._read_state(), action)  # the state read once: state= is called once a period
 
     def propose(self, action) -> tuple[np.ndarray, dict]:
         """The ECBF QP's answer for the environment's current state (the paper's filter, before the certificate)."""
-        u_action, _, report = self._propose(action, self._read_state())
+        u_action, _, report = self.core.propose_one(self._read_state(), action)
         return u_action, report
 
-    def _propose(self, action, state) -> tuple[np.ndarray, np.ndarray, dict]:
-        """(u_safe [action units], u_safe [plant units], report): the QP's answer, before the certificate."""
-        shape = self._action_shape
-        if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == shape:
-            u_nominal = action  # what a policy in physical units passes every step: nothing to convert or check
-        else:
-            try:
-                u_nominal = np.asarray(action, dtype=float)
-            except (TypeError, ValueError) as error:
-                raise ValueError(f"action must be a real array of shape {shape}; got {action!r}") from error
-            if u_nominal.shape == () and shape == (1,):
-                u_nominal = u_nominal.reshape(1)
-            if u_nominal.shape != shape:
-                raise ValueError(f"action must have shape {shape}; got shape {u_nominal.shape}")
-        reference_list = u_nominal.tolist()
-        nominal_invalid = not all(map(math.isfinite, reference_list))
-        reference = u_nominal if self._plant_units else self.action_map.to_plant(u_nominal)
-        if nominal_invalid:
-            if not self._warned_invalid:
-                warnings.warn(
-                    f"the nominal action {u_nominal} is not finite; the filter uses the plant input 0 as the nominal "
-                    "instead (reported as info['safety_filter']['nominal_invalid']; this warning is shown once)",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-                self._warned_invalid = True
-            reference = np.zeros(shape)
-            reference_list = reference.tolist()
-        elif not self._plant_units:
-            reference_list = reference.tolist()
-
-        x_list = state.tolist() if isinstance(state, np.ndarray) else np.asarray(state, dtype=float).tolist()
-        if self._one_row_in_input_metric and self._qp.closed_form:
-            # The common case (one barrier, the input metric): straight to the QP's closed form on floats, the
-            # checks solve() would make done here already or below (a non-finite row goes the general way).
-            a, b, chain = row = self.certificates[0].row_values(x_list)
-            if math.isfinite(b) and all(map(math.isfinite, a)):
-                return self._report(
-                    u_nominal, self._qp.project_one_row(reference_list, a, b, reference_list, reference),
-                    nominal_invalid, [chain[0]], reference_list, reference)
-            rows = [row]
-        else:
-            rows = [certificate.row_values(x_list) for certificate in self.certificates]  # (a, b, chain), floats
-        barriers = [row[2][0] for row in rows]
-        if self._output_chains is None:
-            # The input metric (here: several barriers, or closed_form=False): most steps change nothing, and the
-            # QP says so on floats.
-            result = self._qp.unconstrained(reference_list, [row[0] for row in rows], [row[1] for row in rows],
-                                            reference)
-            if result is not None:
-                return self._report(u_nominal, result, nominal_invalid, barriers, reference_list, reference)
-        if self._output_chains is None:
-            metric = self._identity
-        else:
-            x = np.array(x_list)
-            metric = np.array([chain(x)[2] for chain in self._output_chains])  # A(x), row j: L_g L_f^{r_j-1} y_j
-        if len(rows) == 1:  # the common case, without building a matrix (SafetyQP takes (m,) and a float)
-            hard_a, hard_b = np.array(rows[0][0]), rows[0][1]
-        else:
-            hard_a, hard_b = np.array([row[0] for row in rows]), np.array([row[1] for row in rows])
-        result = self._qp.solve(metric, metric @ reference, hard_a=hard_a, hard_b=hard_b, cost_minimiser=reference)
-        return self._report(u_nominal, result, nominal_invalid, barriers, reference_list, reference)
-
-    def _report(self, u_nominal, result, nominal_invalid, barriers, reference_list, reference):
-        """``(u_safe [action units], u_safe [plant units], info["safety_filter"])`` from the QP's result;
-        ``reference`` is the QP's nominal [plant units] and ``reference_list`` its ``tolist()``."""
-        u_plant = result.u
-        # Entry by entry, as np.array_equal would (the QP's u has the action's shape), on floats: cheaper; and not at
-        # all when the QP handed the nominal itself back.
-        intervened = nominal_invalid or (u_plant is not reference and u_plant.tolist() != reference_list)
-        if self._plant_units:
-            u_action = u_plant
-        else:  # the nominal itself when nothing changed: no rounding through the map and back
-            u_action = self.action_map.to_action(u_plant) if intervened else u_nominal
-        return u_action, u_plant, {
-            "u_nominal": u_nominal.copy(),
-            "u_safe": u_action.copy(),
-            "plant_input": u_plant.copy(),
-            "intervened": intervened,
-            "feasible": result.feasible,
-            "status": result.status,
-            "nominal_invalid": nominal_invalid,
-            "barrier_slack": result.hard_slack,
-            "barriers": np.array(barriers),
-        }
-
     def step(self, action):
-        u_safe, report = self.filter(action)
+        u_safe, report = self.core.filter_one(self._read_state(), action)
         # The report holds its own copy of u_safe: the plant may take this one as it is.
         obs, reward, terminated, truncated, info = self.env.step(
             u_safe if u_safe.dtype == self._action_dtype else u_safe.astype(self._action_dtype))

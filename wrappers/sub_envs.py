@@ -5,19 +5,23 @@ state of every sub-environment, and once, their plant. In-process vector environ
 ``SyncVectorEnv``, stable-baselines3's ``DummyVecEnv``) hold the environments themselves; process-based ones
 (``AsyncVectorEnv``, ``SubprocVecEnv``) answer ``get_attr`` through a pipe to every worker: the plant comes back
 pickled (as its symbolic definition, compiled again here once, :mod:`safe_envs.compiled`), the states as arrays.
+:func:`filter_over` builds the vector filters' core (:class:`wrappers.filter_core.SafetyFilter`) from what the
+sub-environments reveal, for Gymnasium's and stable-baselines3's vector wrappers alike.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 
 from wrappers.action_map import ActionMap, action_map_of
+from wrappers.filter_core import SafetyFilter
+from wrappers.filter_options import FilterOptions
+from wrappers.filter_parts import RevealedModel, filter_plant
 
-__all__ = ["InProcessSubEnvs", "WorkerSubEnvs", "gymnasium_sub_envs", "sb3_sub_envs"]
+__all__ = ["InProcessSubEnvs", "WorkerSubEnvs", "filter_over", "gymnasium_sub_envs", "sb3_sub_envs", "started_after"]
 
 NO_STATE_HELP = ("the vector filters read each sub-environment's env.unwrapped.state (after reset); for an "
                  "environment that keeps its state elsewhere, wrap each sub-environment in "
@@ -48,9 +52,18 @@ class InProcessSubEnvs:
                                  f"{index}'s action wrappers map actions otherwise than sub-environment 0's")
         return maps[0]
 
-    def snapshots(self) -> list:
-        """The unwrapped sub-environments (those of :mod:`safe_envs` have ``plant``, ``state`` and ``unwrapped``)."""
-        return self.bases
+    def plants(self) -> list:
+        """Each sub-environment's plant (``env.unwrapped.plant``), None where it reveals none."""
+        return [getattr(base, "plant", None) for base in self.bases]
+
+    def first_state(self) -> np.ndarray | None:
+        """The first sub-environment's state, None before it has one (some environments only after reset)."""
+        state = getattr(self.bases[0], "state", None)
+        return None if state is None else np.asarray(state, dtype=float)
+
+    def revealed(self) -> RevealedModel:
+        """What the first sub-environment reveals to a certificate (its backup and its integrator)."""
+        return RevealedModel.of(self.envs[0])
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units]."""
@@ -58,21 +71,6 @@ class InProcessSubEnvs:
             return np.array([base.state for base in self.bases], dtype=float)
         except AttributeError as error:
             raise TypeError(f"a sub-environment has no 'state' attribute ({error}): {NO_STATE_HELP}") from error
-
-
-@dataclass(frozen=True)
-class _Snapshot:
-    """A worker's environment as the filter's constructor sees it: its plant and its state when asked (None for
-    what it does not have)."""
-
-    plant: object
-    state: np.ndarray | None
-    backup: object = None
-    sampled_model: object = None
-
-    @property
-    def unwrapped(self):
-        return self  # it stands where an environment does
 
 
 class WorkerSubEnvs:
@@ -108,16 +106,21 @@ class WorkerSubEnvs:
         """Every worker's ``name``, or None when a worker's environment has no such attribute."""
         return self._get_attr(name) if bool(np.all(self._has_attr(name))) else None
 
-    def snapshots(self) -> list:
-        """Each worker's plant and state (None where it has none), as objects with ``plant``, ``state`` and
-        ``unwrapped``."""
-        plants, states = self._all_or_none("plant"), self._all_or_none("state")
-        plants = [None] * self.num_envs if plants is None else plants
-        states = [None] * self.num_envs if states is None else [np.asarray(state, dtype=float) for state in states]
-        # What a backup certificate needs, when the environments reveal it (the first worker's stands for all).
-        extras = [None if values is None else values[0]
-                  for values in (self._all_or_none("backup"), self._all_or_none("sampled_model"))]
-        return [_Snapshot(plant, state, *extras) for plant, state in zip(plants, states)]
+    def plants(self) -> list:
+        """Each worker's plant (pickled back), None for all when a worker's environment reveals none."""
+        plants = self._all_or_none("plant")
+        return [None] * self.num_envs if plants is None else plants
+
+    def first_state(self) -> np.ndarray | None:
+        """The first worker's state, None before the workers have one."""
+        states = self._all_or_none("state")
+        return None if states is None else np.asarray(states[0], dtype=float)
+
+    def revealed(self) -> RevealedModel:
+        """What the workers' environments reveal to a certificate (the first worker's stands for all)."""
+        backup, sampled_model = (None if values is None else values[0]
+                                 for values in (self._all_or_none("backup"), self._all_or_none("sampled_model")))
+        return RevealedModel("the workers' environment", backup, sampled_model)
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units], fetched from the workers."""
@@ -148,3 +151,39 @@ def sb3_sub_envs(venv, owner: str):
     if isinstance(venv, SubprocVecEnv):
         return WorkerSubEnvs(venv.get_attr, owner, venv.num_envs, venv.has_attr)
     raise TypeError(f"{owner} supports stable_baselines3 DummyVecEnv and SubprocVecEnv; got {type(venv).__name__}")
+
+
+def filter_over(sub_envs, action_space, owner: str, options: FilterOptions, plant=None) -> SafetyFilter:
+    """The filter of a vector environment's sub-environments (:mod:`wrappers.sub_envs`), built with ``options``
+    on ``plant`` or, by default, on their plant (checked to be one), with default poles chosen at the first
+    sub-environment's state as the single wrapper chooses them at its own, in the units of the actions the vector
+    environment is handed (:meth:`wrappers.sub_envs.InProcessSubEnvs.action_map`)."""
+    env_plants = sub_envs.plants()
+    if plant is None and any(other is None for other in env_plants):
+        raise TypeError(f"{owner} needs a model of the sub-environments and none was given: "
+                        f"sub-environment {env_plants.index(None)} reveals no 'plant'; give the model as "
+                        "plant= (a safe_envs.ControlAffinePlant; env.unwrapped.state is read as its state, see "
+                        "docs/custom_plant.md), or use environments that reveal their plant (safe_envs.PlantEnv)")
+    env_plant = env_plants[0]
+    for index, other in enumerate(env_plants[1:], start=1):
+        # A model given explicitly may stand for sub-environments that differ (randomised parameters, say).
+        if plant is None and other is not env_plant and not (
+            other.state_symbols == env_plant.state_symbols
+            and other.drift == env_plant.drift
+            and other.input_matrix == env_plant.input_matrix
+            and other.barrier == env_plant.barrier
+        ):
+            raise ValueError(f"{owner} filters all sub-environments with one model: sub-environment {index} has a "
+                             f"different plant from sub-environment 0 ({other.name!r} vs {env_plant.name!r}); "
+                             "give the model to filter with as plant=")
+    model = filter_plant(plant, env_plant, action_space, owner=owner)
+    return SafetyFilter(model, action_space, options, x0=sub_envs.first_state(), env=sub_envs.revealed(),
+                        action_map=sub_envs.action_map(owner))
+
+
+def started_after(batch_filter: SafetyFilter, states: np.ndarray, done) -> None:
+    """Check and start the environments ``done`` marks, at their ``states`` after the vector environment's
+    autoreset (none when nothing is done)."""
+    done = np.asarray(done, dtype=bool)
+    if done.any():
+        batch_filter.reset(states[done], np.flatnonzero(done))
