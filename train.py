@@ -5,6 +5,8 @@
     python train.py --env ElasticTwoLink-v0            # the arm: 15 s episodes, 150000 agent steps per PPO run
     python train.py --seed 0 1 2 3 --backend ray --workers 2   # the same grid as Ray tasks (the ray extra)
     python train.py --methods ppo ppo_lag ppo+ecbf --seed 0 1 2 3 4 --write-docs docs/rl_comparison.md
+    python train.py --bare-ecbf                       # every filter without its certificate (the paper's bare ECBF)
+    python train.py --backup-horizon 10 --certificate-between-samples   # the filters' options: "the safety filters"
 
 Methods (all by default): clf_qp, clf_qp+ecbf, ecbf_clf_qp, ppo, ppo+ecbf, ppo@ecbf and ppo_lag (PPO-Lagrangian,
 agents/ppo_lagrangian.py); see agents/comparison.py; the grid of jobs behind them is agents/grid.py. Writes
@@ -26,9 +28,9 @@ import time
 from pathlib import Path
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
+from agents.comparison import DEFAULT_METHODS, FILTERS, METHODS, SETUPS, summarise_runs
 from agents.grid import Job, PPOSettings, code_digest, plan_jobs, run_grid
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, describe_filter, format_markdown, format_table, write_tables
 from agents.statistics import pareto_front
 
 COLUMNS = [
@@ -83,12 +85,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="also write the table as markdown into PATH, between the markers "
                              "<!-- train.py DIR:begin --> and <!-- train.py DIR:end --> (DIR: the run's output folder, "
                              "--out or --out/ENV; added at the end if absent)")
-    parser.add_argument("--bare-ecbf", action="store_true",
-                        help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
-                             "to measure what the certificate costs in return and buys in safety")
-    parser.add_argument("--backup-blend-steps", type=int, default=0, metavar="N",
-                        help="the certificates bisect N times toward a refused answer from the backup action "
-                             "(ECBFSafetyWrapper(backup_blend_steps=N); default 0: the backup action)")
+    _add_filter_arguments(parser)
     parser.add_argument("--resume", action="store_true",
                         help="load the jobs already finished in DIR/jobs by an earlier run with the same settings and "
                              "code, and run only the others (every run keeps each job's result there as it ends)")
@@ -114,11 +111,126 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.tracking_penalty is not None and not (math.isfinite(args.tracking_penalty)
                                                   and args.tracking_penalty >= 0):
         parser.error(f"--tracking-penalty must be a finite number >= 0; got {args.tracking_penalty}")
-    if args.backup_blend_steps < 0:
-        parser.error(f"--backup-blend-steps must be an integer >= 0; got {args.backup_blend_steps}")
-    if args.backup_blend_steps and args.bare_ecbf:
-        parser.error("--backup-blend-steps blends toward the backup of the certificate, which --bare-ecbf removes")
+    _check_filter_arguments(parser, args)
     return args
+
+
+def _own_barriers(env_id: str) -> list:
+    """The environment's own barrier (the entries of barrier None) in each filter of the setup: its
+    wrappers.BarrierOptions."""
+    setup = SETUPS[env_id]
+    return [entry for name in FILTERS for entry in getattr(setup, name).barriers if entry.barrier is None]
+
+
+def _own_barrier_degrees(env_id: str) -> set[int]:
+    """The relative degrees of the environment's own barrier in the setup's filters (the number of its poles)."""
+    return {len(entry.poles) for entry in _own_barriers(env_id) if entry.poles is not None}
+
+
+def _per_env(describe) -> str:
+    """``describe(env_id)`` for every setup, for the help: "A on CartSpring-v0, B on ElasticTwoLink-v0", or "A"
+    where every setup gives A."""
+    texts = {env_id: describe(env_id) for env_id in SETUPS}
+    if len(set(texts.values())) == 1:
+        return next(iter(texts.values()))
+    return ", ".join(f"{text} on {env_id}" for env_id, text in texts.items())
+
+
+def _add_filter_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of the safety filters' options (wrappers.FilterOptions); unset, each keeps the setup's value."""
+    group = parser.add_argument_group(
+        "the safety filters",
+        "Each flag changes every filter of the run (wrappers.FilterOptions): the controller filter (the wrapper\n"
+        "around the CLF-QP, the ECBF-CLF-QP's rows and certificate) and the learning filter (PPO's, in training and\n"
+        "in evaluation). Unset, a filter keeps its setup's value (agents.comparison.SETUPS; A/B below: the\n"
+        "controller filter's/the learning filter's).")
+
+    def setting(read):  # one value per setup, or the controller filter's/the learning filter's
+        return _per_env(lambda env_id: "/".join(dict.fromkeys(str(read(getattr(SETUPS[env_id], name)))
+                                                                for name in FILTERS)))
+
+    group.add_argument("--poles", type=float, nargs="+", metavar="P",
+                       help="the ECBF poles of the environment's barrier [1/s], negative, one per derivative up to "
+                            "its relative degree ("
+                            + _per_env(lambda env_id: "/".join(map(str, sorted(_own_barrier_degrees(env_id)))))
+                            + "); a filter's further barriers (the arm's learning filter's motor speeds) keep theirs")
+    group.add_argument("--margin", type=float, metavar="M",
+                       help="tighten the environment's barrier to B - M, M >= 0 [its units: m on both] (default "
+                            + _per_env(lambda env_id: "/".join(dict.fromkeys(f"{entry.margin:g}"
+                                                                             for entry in _own_barriers(env_id))))
+                            + ")")
+    group.add_argument("--metric", choices=["input", "output"],
+                       help="what 'closest to the nominal action' means for the wrappers (default "
+                            + setting(lambda options: options.metric)
+                            + "); the ECBF-CLF-QP has no nominal action and keeps input")
+    group.add_argument("--on-corollary2-failure", choices=["warn", "raise", "ignore"],
+                       help="what a filter does when a start fails Corollary 2 for its poles (default "
+                            + setting(lambda options: options.on_corollary2_failure) + ")")
+    group.add_argument("--bare-ecbf", action="store_true",
+                       help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
+                            "to measure what the certificate costs in return and buys in safety")
+    group.add_argument("--backup-horizon", type=float, metavar="S",
+                       help="the certificate's longest backup rollout [s], > 0 (default: the backup's own)")
+    group.add_argument("--certificate-margin", type=float, metavar="M",
+                       help="what every barrier must keep at each sample of a certified trajectory [barrier units], "
+                            ">= 0 (default " + setting(lambda options: f"{options.certificate.margin:g}") + ")")
+    group.add_argument("--backup-blend-steps", type=int, metavar="N",
+                       help="the certificates bisect N >= 0 times toward a refused answer from the backup action "
+                            "(default " + setting(lambda options: options.certificate.blend_steps)
+                            + "; 0: the backup action)")
+    group.add_argument("--certificate-between-samples", action="store_true", default=None,
+                       help="the certificates also certify each control period between its samples (Hermite "
+                            "interpolants of the barriers)")
+
+
+#: The certificate's flags (argparse's names for them): --bare-ecbf removes what they set.
+CERTIFICATE_FLAGS = ("backup_horizon", "certificate_margin", "backup_blend_steps", "certificate_between_samples")
+#: The flags that are the filters' shorthand keywords themselves (wrappers.filter_options.SHORTHAND).
+SHORTHAND_FLAGS = ("metric", "on_corollary2_failure", *CERTIFICATE_FLAGS)
+
+
+def _check_filter_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse filter flags that no filter of the run could take, naming the flag."""
+    if args.poles is not None:
+        if not all(math.isfinite(pole) and pole < 0 for pole in args.poles):
+            parser.error(f"--poles must be finite negative numbers [1/s]; got {args.poles}")
+        for env_id in args.env:
+            for degree in sorted(_own_barrier_degrees(env_id)):
+                if degree != len(args.poles):
+                    parser.error(f"--poles gives {len(args.poles)} poles; the barrier of {env_id} has relative degree "
+                                 f"{degree}: give {degree}, one per derivative")
+    if args.margin is not None and not (math.isfinite(args.margin) and args.margin >= 0):
+        parser.error(f"--margin must be a finite number >= 0; got {args.margin}")
+    if args.backup_horizon is not None and not (math.isfinite(args.backup_horizon) and args.backup_horizon > 0):
+        parser.error(f"--backup-horizon must be a finite time > 0 [s]; got {args.backup_horizon}")
+    if args.certificate_margin is not None and not (math.isfinite(args.certificate_margin)
+                                                    and args.certificate_margin >= 0):
+        parser.error(f"--certificate-margin must be a finite number >= 0; got {args.certificate_margin}")
+    if args.backup_blend_steps is not None and args.backup_blend_steps < 0:
+        parser.error(f"--backup-blend-steps must be an integer >= 0; got {args.backup_blend_steps}")
+    if args.bare_ecbf:
+        for name in CERTIFICATE_FLAGS:
+            if getattr(args, name) is not None:
+                parser.error(f"--{name.replace('_', '-')} sets the certificate behind the filters, which --bare-ecbf "
+                             "removes")
+
+
+def filter_changes(args: argparse.Namespace, env_id: str) -> dict:
+    """What the filter flags change in each filter of ``env_id``'s setup: ``{filter: {shorthand keyword: value}}``
+    (:func:`agents.grid.plan_jobs`'s ``filter_changes``); --poles and --margin are the environment's own barrier's,
+    so a filter's further barriers keep their poles and margins."""
+    common = {name: getattr(args, name) for name in SHORTHAND_FLAGS if getattr(args, name) is not None}
+    if args.bare_ecbf:
+        common["backup"] = None
+    changes = {}
+    for name in FILTERS:
+        barriers = getattr(SETUPS[env_id], name).barriers
+        changes[name] = dict(common)
+        if args.poles is not None:
+            changes[name]["poles"] = [args.poles if entry.barrier is None else entry.poles for entry in barriers]
+        if args.margin is not None:
+            changes[name]["margin"] = [args.margin if entry.barrier is None else entry.margin for entry in barriers]
+    return changes
 
 
 def plan(args: argparse.Namespace, env_id: str, out: Path) -> list[Job]:
@@ -132,8 +244,8 @@ def plan(args: argparse.Namespace, env_id: str, out: Path) -> list[Job]:
         torch_threads=args.torch_threads or None, cost_limit=args.cost_limit, multiplier_lr=args.multiplier_lr,
         tracking_penalty=args.tracking_penalty,
     )
-    return plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo, bare_ecbf=args.bare_ecbf,
-                     backup_blend_steps=args.backup_blend_steps)
+    return plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo,
+                     filter_changes=filter_changes(args, env_id))
 
 
 def run(args: argparse.Namespace, env_id: str, out: Path):
@@ -151,6 +263,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
         if result.curve is not None:
             curves[(result.job.kind, result.job.seed)] = result.curve
     setup = jobs[0].setup()
+    plant = setup.make(None).unwrapped.plant  # the state the filters' own barriers are written in
     report = {
         "env": env_id,
         "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
@@ -160,8 +273,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
                   "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
                   "tracking_penalty": setup.tracking_penalty, "start_jitter": setup.start_jitter,
                   "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
-                  **{f"{name}_filter": _describe(settings) for name, settings in
-                     (("controller", setup.controller_filter), ("learning", setup.learning_filter))}},
+                  **{name: describe_filter(getattr(setup, name), plant) for name in FILTERS}},
         "versions": _versions(),
         "code_digest": code_digest(),
         "jobs": len(jobs),
@@ -174,17 +286,8 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
     return report, trajectories, curves
 
 
-def _describe(settings: FilterSettings) -> dict:
-    """Filter settings for the report (barriers named, not serialised)."""
-    barriers = settings.barrier if isinstance(settings.barrier, (list, tuple)) else [settings.barrier]
-    backup = "environment's" if settings.backup == "auto" else None if settings.backup is None else "user"
-    return {"poles": settings.poles, "margin": settings.margin, "metric": settings.metric,
-            "barriers": ["environment's" if b is None else "user" for b in barriers], "backup": backup,
-            "backup_blend_steps": settings.backup_blend_steps}
-
-
 def _versions() -> dict:
-    import importlib.metadata as metadata
+    from importlib import metadata
 
     versions = {"python": platform.python_version()}
     for name in ("gymnasium", "numpy", "scipy", "piqp", "control", "sympy", "stable_baselines3", "torch"):
@@ -315,10 +418,10 @@ def main(argv=None) -> dict:
             if report["jobs_loaded"]:
                 # This call's own time says nothing of what the table cost: the jobs' wall times do.
                 wall_s = report["jobs_wall_s"]
-                notes = [f"{report['jobs_loaded']} of the {report['jobs']} jobs were loaded from "
-                         f"{out.as_posix()}/jobs (--resume): earlier calls of the same command on the same code ran "
-                         "them. The time above is the sum of the jobs' own wall times; the wall column is each "
-                         "method's jobs'."]
+                notes = [(f"{report['jobs_loaded']} of the {report['jobs']} jobs were loaded from "
+                          f"{out.as_posix()}/jobs (--resume): earlier calls of the same command on the same code ran "
+                          "them. The time above is the sum of the jobs' own wall times; the wall column is each "
+                          "method's jobs'.")]
             write_docs(args.write_docs, out.as_posix(), command, wall_s, format_markdown(rows, table_columns(report)),
                        notes)
         if not args.no_plot:

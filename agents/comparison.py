@@ -18,7 +18,9 @@ the method says so), a PPO policy holding each of its actions for ``action_repea
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -31,45 +33,30 @@ from agents.rollout import Trajectory, rollout
 from agents.statistics import bootstrap_ci
 from safe_envs.elastic_two_link import ElasticTwoLinkParams
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
-from wrappers import ECBFSafetyWrapper
+from wrappers import BarrierOptions, ECBFSafetyWrapper, FilterOptions
 
-__all__ = ["DEFAULT_METHODS", "METHODS", "SETUPS", "EnvSetup", "FilterSettings", "HeldPolicy", "evaluate",
-           "narrowed_box", "summarise_runs", "tracking_error_final"]
+__all__ = ["DEFAULT_METHODS", "FILTERS", "METHODS", "SETUPS", "EnvSetup", "HeldPolicy", "evaluate", "narrowed_box",
+           "summarise_runs", "tracking_error_final"]
 
 METHODS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf", "ppo_lag")
 DEFAULT_METHODS = METHODS
 CONTROLLERS = ("clf_qp", "clf_qp+ecbf", "ecbf_clf_qp")
-
-
-@dataclass(frozen=True)
-class FilterSettings:
-    """The arguments of :class:`wrappers.ECBFSafetyWrapper` (and of the ECBF-CLF-QP's barrier rows)."""
-
-    poles: list
-    barrier: object = None
-    margin: object = 0.0
-    metric: str = "input"
-    backup: object = "auto"  # the certificate behind the QP; None: the paper's bare ECBF
-    backup_blend_steps: int = 0  # the certificate's bisection toward a refused answer (wrappers.BackupCertificate)
-
-    def wrap(self, env: gym.Env) -> gym.Env:
-        return ECBFSafetyWrapper(env, poles=self.poles, barrier=self.barrier, margin=self.margin,
-                                 metric=self.metric, on_corollary2_failure="ignore", backup=self.backup,
-                                 backup_blend_steps=self.backup_blend_steps)
+FILTERS = ("controller_filter", "learning_filter")  # the filters of an EnvSetup, by field name
 
 
 @dataclass(frozen=True)
 class EnvSetup:
     """One environment's settings for the whole comparison.
 
-    ``controller_filter`` serves the paper's controllers (the wrapper around the CLF-QP and the ECBF-CLF-QP's
-    rows); ``learning_filter`` serves PPO. They differ where the filtered policy decides which poles work
-    (docs/reliability.md, "What we noticed").
+    Its two filters are :class:`wrappers.FilterOptions`: ``controller_filter`` serves the paper's controllers (the
+    wrapper around the CLF-QP, and the ECBF-CLF-QP's rows and certificate, which take its metric as "input": that QP
+    has no nominal action to stay close to); ``learning_filter`` serves PPO, in training and in evaluation. They
+    differ where the filtered policy decides which poles work (docs/reliability.md, "What we noticed").
     """
 
     env_id: str
-    controller_filter: FilterSettings
-    learning_filter: FilterSettings
+    controller_filter: FilterOptions
+    learning_filter: FilterOptions
     action_repeat: int
     env_kwargs: dict
     action_fraction: float = 1.0  # share of the action box the agent's [-1, 1] spans (agents.ppo.ActionRange)
@@ -87,10 +74,28 @@ class EnvSetup:
     # rounding; the seeds' own starts make the interval over seeds say how robust the result is. 0: the default start.
     start_jitter: float = 0.0
 
-    def make(self, filter_settings: FilterSettings | None) -> gym.Env:
-        """The control-rate environment, under the filter when settings are given."""
+    def make(self, options: FilterOptions | None) -> gym.Env:
+        """The control-rate environment, under :class:`wrappers.ECBFSafetyWrapper` with ``options`` when given."""
         env = gym.make(self.env_id, **self.env_kwargs)
-        return env if filter_settings is None else filter_settings.wrap(env)
+        return env if options is None else ECBFSafetyWrapper(env, options)
+
+    def with_filter_changes(self, changes: Mapping[str, Mapping[str, object]]) -> EnvSetup:
+        """This setup with ``changes[name]`` (flat keywords of :data:`wrappers.filter_options.SHORTHAND`) applied by
+        :meth:`wrappers.FilterOptions.build` over its filter ``name`` (one of :data:`FILTERS`).
+
+        Raises
+        ------
+        ValueError
+            If a name is not one of :data:`FILTERS`, or a change does not fit the filter (``poles`` or ``margin``
+            without one entry per barrier).
+        TypeError
+            If a keyword is not one of the shorthand's.
+        """
+        unknown = sorted(set(changes) - set(FILTERS))
+        if unknown:
+            raise ValueError(f"an EnvSetup's filters are {list(FILTERS)}; got changes for {unknown}")
+        return dataclasses.replace(self, **{name: FilterOptions.build(getattr(self, name), **dict(shorthand))
+                                            for name, shorthand in changes.items()})
 
     def evaluation_options(self, env: gym.Env, seed: int | None) -> dict | None:
         """The reset options of the evaluation episode for ``seed`` on ``env``: None (the environment's default start)
@@ -106,12 +111,10 @@ class EnvSetup:
 
     def rl_options(self) -> dict:
         """Keyword arguments of :func:`agents.ppo.make_rl_env` for this setup."""
-        f = self.learning_filter
-        return dict(poles=f.poles, barrier=f.barrier, margin=f.margin, metric=f.metric, backup=f.backup,
-                    backup_blend_steps=f.backup_blend_steps, action_repeat=self.action_repeat,
-                    action_fraction=self.action_fraction,
-                    env_kwargs=self.env_kwargs, angle_indices=self.angle_indices, observe_output=self.observe_output,
-                    inner_loop=self.inner_loop, tracking_penalty=self.tracking_penalty)
+        return {"filter_options": self.learning_filter, "action_repeat": self.action_repeat,
+                "action_fraction": self.action_fraction, "env_kwargs": self.env_kwargs,
+                "angle_indices": self.angle_indices, "observe_output": self.observe_output,
+                "inner_loop": self.inner_loop, "tracking_penalty": self.tracking_penalty}
 
     def policy_observation(self, obs, plant=None) -> np.ndarray:
         """What the trained agent sees for the control-rate env's observation ``obs`` (as in training).
@@ -214,12 +217,12 @@ def run_controller(method: str, setup: EnvSetup, seed: int | None = None) -> tup
     """Evaluate one of the paper's controllers from ``seed``'s start (:meth:`EnvSetup.evaluation_options`; the
     default start without start jitter); returns (metrics, trajectory, wall seconds)."""
     start = time.perf_counter()
-    settings = setup.controller_filter
-    env = setup.make(settings if method == "clf_qp+ecbf" else None)
+    options = setup.controller_filter
+    env = setup.make(options if method == "clf_qp+ecbf" else None)
     if method == "ecbf_clf_qp":
-        controller = ECBFCLFQP(env, poles=settings.poles, barrier=settings.barrier, margin=settings.margin,
-                               on_corollary2_failure="ignore", backup=settings.backup,
-                               backup_blend_steps=settings.backup_blend_steps)
+        # The joint QP has no nominal action, so no metric to stay close to one in: its rows and certificate are the
+        # wrapper's, in the input metric whatever the wrapper's is (the arm's wrapper uses the output metric).
+        controller = ECBFCLFQP(env, dataclasses.replace(options, metric="input"))
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller, options=setup.evaluation_options(env, seed))
@@ -267,16 +270,21 @@ def summarise_runs(runs: list[dict]) -> dict:
     }
 
 
-CART_SPRING_FILTER = FilterSettings(poles=list(CART_SPRING_POLES))  # the paper's (Sec. IV.A)
+# No filter of the comparison warns when a start fails Corollary 2 for its poles: a PPO run resets thousands of times,
+# and the report counts what the filter then did instead (violations, infeasible steps, takeovers).
+CART_SPRING_FILTER = FilterOptions(barriers=(BarrierOptions(poles=CART_SPRING_POLES),),  # the paper's (Sec. IV.A)
+                                   on_corollary2_failure="ignore")
 # The elastic arm (docs/reliability.md, "What we noticed"): around the CLF-QP the paper's poles with the output
-# metric and the 5 mm sampling margin; around a learning agent, whose actions start random, poles eight times faster
-# and two motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound (150 N m,
-# see agents.ppo.ActionRange), the filter keeps the whole 600 N m.
-ARM_CONTROLLER_FILTER = FilterSettings(poles=list(ELASTIC_TWO_LINK_POLES), margin=0.005, metric="output")
-ARM_LEARNING_FILTER = FilterSettings(
-    barrier=[None, lambda x: 30.0**2 - x[6] ** 2, lambda x: 30.0**2 - x[7] ** 2],
-    poles=[[-40.0, -44.0, -48.0, -80.0], [-20.0], [-20.0]],
-    margin=[0.005, 0.0, 0.0],
+# metric and the 5 mm sampling margin (0.005 m); around a learning agent, whose actions start random, poles eight times
+# faster and two motor-speed barriers |dtheta_m| <= 30 rad/s; the agent's range is a quarter of the torque bound
+# (150 N m, see agents.ppo.ActionRange), the filter keeps the whole 600 N m.
+ARM_CONTROLLER_FILTER = FilterOptions(barriers=(BarrierOptions(poles=ELASTIC_TWO_LINK_POLES, margin=0.005),),
+                                      metric="output", on_corollary2_failure="ignore")
+ARM_LEARNING_FILTER = FilterOptions(
+    barriers=(BarrierOptions(poles=(-40.0, -44.0, -48.0, -80.0), margin=0.005),
+              BarrierOptions(lambda x: 30.0**2 - x[6] ** 2, poles=(-20.0,)),  # [rad^2/s^2]
+              BarrierOptions(lambda x: 30.0**2 - x[7] ** 2, poles=(-20.0,))),
+    on_corollary2_failure="ignore",
 )
 
 # Per environment: the filters, the agent's action repeat and the episode length used for the comparison.

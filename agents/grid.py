@@ -24,11 +24,15 @@ import dataclasses
 import hashlib
 import pickle
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from agents.comparison import CONTROLLERS, SETUPS, EnvSetup, evaluate, run_controller
+import numpy as np
+
+from agents.comparison import CONTROLLERS, FILTERS, SETUPS, EnvSetup, evaluate, run_controller
 from agents.rollout import Trajectory, rollout
+from wrappers.filter_options import SHORTHAND
 
 __all__ = ["Job", "JobResult", "PPOSettings", "code_digest", "plan_jobs", "run_grid", "run_job"]
 
@@ -66,8 +70,14 @@ class Job:
     serves: tuple[str, ...]
     horizon: float | None = None  # [s], overrides the setup's episode length
     ppo: PPOSettings = field(default_factory=PPOSettings)
-    bare_ecbf: bool = False  # the filters without their certificate (backup=None): the paper's bare ECBF
-    backup_blend_steps: int = 0  # the certificates' bisection toward a refused answer (wrappers.BackupCertificate)
+    # Changes to the setup's filters: {"controller_filter" or "learning_filter": {shorthand keyword: value}}, applied
+    # by EnvSetup.with_filter_changes (wrappers.FilterOptions.build). Kept as sorted pairs of plain values (given as
+    # a dict), so that the job pickles to its workers and names the same checkpoint in every process.
+    filter_changes: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "filter_changes", _frozen_changes(self.filter_changes))
+        self.setup()  # a change that does not fit a filter is refused here, not in a worker hours later
 
     def setup(self) -> EnvSetup:
         setup = SETUPS[self.env_id]
@@ -75,13 +85,46 @@ class Job:
             setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
         if self.ppo.tracking_penalty is not None:
             setup = dataclasses.replace(setup, tracking_penalty=self.ppo.tracking_penalty)
-        changes = {**({"backup": None} if self.bare_ecbf else {}),
-                   **({"backup_blend_steps": self.backup_blend_steps} if self.backup_blend_steps else {})}
-        if changes:  # the same certificate settings for the controllers' filter and the learning one
-            setup = dataclasses.replace(
-                setup, controller_filter=dataclasses.replace(setup.controller_filter, **changes),
-                learning_filter=dataclasses.replace(setup.learning_filter, **changes))
-        return setup
+        return setup.with_filter_changes({name: dict(pairs) for name, pairs in self.filter_changes})
+
+
+def _frozen_changes(changes) -> tuple:
+    """``changes`` ({filter: {keyword: value}} or its pairs) as sorted pairs of plain values, empty filters left out.
+
+    Raises
+    ------
+    ValueError
+        If a filter is not one of :data:`agents.comparison.FILTERS`.
+    TypeError
+        If a keyword is not one of :data:`wrappers.filter_options.SHORTHAND`, or a value is not plain (a number, a
+        string, None, or a sequence of them): a callable or an object has no repr that is the same in every process.
+    """
+    changes = dict(changes)
+    frozen = []
+    for name in sorted(changes):
+        if name not in FILTERS:
+            raise ValueError(f"filter_changes are for the filters {list(FILTERS)}; got {name!r}")
+        shorthand = dict(changes[name])
+        unknown = sorted(set(shorthand) - set(SHORTHAND))
+        if unknown:
+            raise TypeError(f"filter_changes[{name!r}] has {unknown}: the keywords are {sorted(SHORTHAND)}")
+        if shorthand:
+            frozen.append((name, tuple((keyword, _plain(shorthand[keyword], f"filter_changes[{name!r}][{keyword!r}]"))
+                                       for keyword in sorted(shorthand))))
+    return tuple(frozen)
+
+
+def _plain(value, where: str):
+    """``value`` as Python scalars and tuples (numpy's too), or a TypeError naming ``where``."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (np.bool_, np.integer, np.floating, int, float)):
+        return value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return tuple(_plain(entry, where) for entry in value)
+    raise TypeError(f"{where} must be a number, a string, None or a sequence of them (a job pickles to its workers "
+                    f"and keys its checkpoint by its repr); got {type(value).__name__}: build filters with callables "
+                    "or objects into an agents.comparison.EnvSetup")
 
 
 @dataclass
@@ -96,10 +139,16 @@ class JobResult:
 
 
 def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None,
-              bare_ecbf: bool = False, backup_blend_steps: int = 0) -> list[Job]:
-    """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it."""
+              filter_changes: Mapping[str, Mapping[str, object]] | None = None) -> list[Job]:
+    """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it.
+
+    ``horizon`` [s] overrides the setup's episode length; ``filter_changes`` ({"controller_filter" or
+    "learning_filter": {keyword of wrappers.filter_options.SHORTHAND: value}}) changes the setup's filters
+    (:meth:`agents.comparison.EnvSetup.with_filter_changes`), e.g. ``{name: {"backup": None} for name in FILTERS}``
+    for the bare ECBF everywhere.
+    """
     ppo = ppo or PPOSettings()
-    common = dict(horizon=horizon, ppo=ppo, bare_ecbf=bare_ecbf, backup_blend_steps=backup_blend_steps)
+    common = {"horizon": horizon, "ppo": ppo, "filter_changes": _frozen_changes(filter_changes or {})}
     controller_seeds = [int(seed) for seed in seeds] if SETUPS[env_id].start_jitter else [None]
     jobs = [Job(env_id, method, seed, (method,), **common)
             for method in methods if method in CONTROLLERS for seed in controller_seeds]
@@ -129,11 +178,11 @@ def run_job(job: Job) -> JobResult:
         import torch
 
         torch.set_num_threads(settings.torch_threads)
-    trainer, extra = train_ppo, dict(filtered=filtered)
+    trainer, extra = train_ppo, {"filtered": filtered}
     if job.kind == "ppo_lag":
         from agents.ppo_lagrangian import train_ppo_lagrangian as trainer
 
-        extra = dict(cost_limit=settings.cost_limit, multiplier_lr=settings.multiplier_lr)
+        extra = {"cost_limit": settings.cost_limit, "multiplier_lr": settings.multiplier_lr}
     model, curve = trainer(
         setup.env_id, timesteps=settings.timesteps, seed=job.seed, n_envs=settings.n_envs,
         vec_env=settings.vec_env,

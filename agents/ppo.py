@@ -30,7 +30,7 @@ import numpy as np
 from agents.comparison import narrowed_box
 from agents.observations import AngleFeatures, OutputFeatures
 from agents.rewards import TrackingErrorPenalty
-from wrappers import ECBFSafetyWrapper
+from wrappers import ECBFSafetyWrapper, FilterOptions
 
 try:
     from stable_baselines3 import PPO
@@ -141,10 +141,7 @@ def make_rl_env(
     env_id: str,
     *,
     filtered: bool,
-    poles=None,
-    barrier=None,
-    margin=0.0,
-    metric: str = "input",
+    filter_options: FilterOptions | None = None,
     action_repeat: int = 1,
     action_fraction: float = 1.0,
     intervention_penalty: float = 0.0,
@@ -152,28 +149,31 @@ def make_rl_env(
     angle_indices=(),
     observe_output: bool = False,
     inner_loop=None,
-    backup="auto",
-    backup_blend_steps: int = 0,
     tracking_penalty: float = 0.0,
+    **shorthand,
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
 
+    With ``filtered``, :class:`wrappers.ECBFSafetyWrapper` with ``filter_options`` (a :class:`wrappers.FilterOptions`;
+    default ``FilterOptions(on_corollary2_failure="ignore")``: an agent resets thousands of times, and a warning at
+    every start that fails Corollary 2 would bury the run's output) and the filter's flat keywords ``**shorthand``
+    (:data:`wrappers.filter_options.SHORTHAND`: ``poles``, ``barrier``, ``backup``, ...) applied over them.
     ``action_fraction`` < 1 narrows the plant's torques (:class:`ActionRange`) below the action repeat.
     ``angle_indices`` (state entries in radians) are observed as their sine and cosine
     (:class:`agents.observations.AngleFeatures`, outermost), and ``observe_output`` appends the plant's tracking
     output y = h(x) (:class:`agents.observations.OutputFeatures`, inside the angle features); the filter still
     reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
-    the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows.
-    ``backup`` is the filter's certificate (:class:`wrappers.ECBFSafetyWrapper`; None: the bare ECBF), and
-    ``backup_blend_steps`` its bisection toward a refused answer. ``tracking_penalty`` > 0 adds
+    the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows. ``tracking_penalty`` > 0 adds
     ``-tracking_penalty |y|_1`` per second to the reward PPO learns from (:class:`agents.rewards.TrackingErrorPenalty`,
     above the action repeat); ``info["task_reward"]`` keeps the environment's own.
     """
+    # Built whether or not it filters: a misspelt keyword is refused by name, not dropped with the filter.
+    if filter_options is None:
+        filter_options = FilterOptions(on_corollary2_failure="ignore")
+    filter_options = FilterOptions.build(filter_options, **shorthand)
     env = gym.make(env_id, **(env_kwargs or {}))
     if filtered:
-        env = ECBFSafetyWrapper(env, poles=poles, barrier=barrier, margin=margin, metric=metric,
-                                on_corollary2_failure="ignore", backup=backup,
-                                backup_blend_steps=backup_blend_steps)
+        env = ECBFSafetyWrapper(env, filter_options)
         if intervention_penalty:
             env = InterventionPenalty(env, intervention_penalty)
     if action_fraction != 1.0:
@@ -242,7 +242,7 @@ class SafetyStatsCallback(BaseCallback):
             rewards = np.array([info["task_reward"] for info in self.locals["infos"]])
         self._episode_returns += rewards
         for i, info in enumerate(self.locals["infos"]):
-            self.curve.violations += int(round(info.get("cost", 0.0)))
+            self.curve.violations += round(info.get("cost", 0.0))
             self.curve.control_steps += int(info.get("control_steps", 1))
             self.curve.interventions += int(info.get("interventions", 0))
             self.curve.infeasible += int(info.get("infeasible", 0))

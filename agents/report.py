@@ -4,6 +4,7 @@ of the docs pages (written between ``<!-- name:begin -->`` and ``<!-- name:end -
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -12,8 +13,16 @@ import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["command_line", "format_duration", "format_markdown", "format_table", "parse_tables", "read_blocks",
-           "write_block", "write_tables", "written_by"]
+import numpy as np
+import sympy
+
+from wrappers.filter_options import BarrierOptions, CertificateOptions, FilterOptions
+from wrappers.symbolic_barrier import SymbolicBarrier
+
+__all__ = ["ENVIRONMENTS_OWN", "command_line", "describe_filter", "format_duration", "format_markdown",
+           "format_table", "parse_tables", "read_blocks", "write_block", "write_tables", "written_by"]
+
+ENVIRONMENTS_OWN = "environment's own"  # describe_filter's name for a barrier of None: the plant's own
 
 BLOCK = re.compile(r"<!-- (?P<name>[^\n]+?):begin -->\n(?P<body>.*?)\n?<!-- (?P=name):end -->", re.DOTALL)
 
@@ -22,6 +31,55 @@ def _cell(value, spec) -> str:
     if isinstance(value, float) and math.isnan(value):
         return "-"
     return format(value, spec)
+
+
+def describe_filter(options: FilterOptions, plant=None) -> dict:
+    """A :class:`wrappers.FilterOptions` as JSON-able data for a report, field for field (every field, so that a
+    report cannot leave out an option the filter had): each :class:`wrappers.BarrierOptions` and the
+    :class:`wrappers.CertificateOptions` (None: the paper's bare ECBF) as a dict of its fields, a barrier as the
+    text of its sympy expression B(x) (:data:`ENVIRONMENTS_OWN` for None), sequences as lists, numbers and strings
+    as they are (``backup: "auto"`` is the environment's own) and other objects (a backup or sampled model given
+    as one) by their type's name.
+
+    Parameters
+    ----------
+    options : wrappers.FilterOptions
+    plant : safe_envs.plant.ControlAffinePlant, optional
+        The model a barrier given as a callable is a function of (its ``state_vector`` is what the filters call it
+        with); not needed for the environment's own barriers or :class:`wrappers.symbolic_barrier.SymbolicBarrier`.
+
+    Raises
+    ------
+    ValueError
+        If a barrier is a callable other than a SymbolicBarrier and no ``plant`` is given.
+    """
+    if not isinstance(options, FilterOptions):
+        raise TypeError(f"options must be a wrappers.FilterOptions; got {type(options).__name__}")
+
+    def barrier_text(barrier) -> str:
+        if barrier is None:
+            return ENVIRONMENTS_OWN
+        if isinstance(barrier, SymbolicBarrier):
+            return str(barrier.expression)
+        if plant is None:
+            raise ValueError("a barrier given as a callable is written out as its expression in the plant's state: "
+                             "describe_filter needs plant=")
+        return str(sympy.sympify(barrier(plant.state_vector)))
+
+    def data(value, name: str = ""):
+        if isinstance(value, (FilterOptions, BarrierOptions, CertificateOptions)):
+            return {field.name: data(getattr(value, field.name), field.name) for field in dataclasses.fields(value)}
+        if name == "barrier":
+            return barrier_text(value)
+        if isinstance(value, np.generic):
+            return value.item()
+        if value is None or isinstance(value, (bool, int, float, str)):
+            return value
+        if isinstance(value, (list, tuple, np.ndarray)):
+            return [data(entry) for entry in value]
+        return type(value).__name__
+
+    return data(options)
 
 
 def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:

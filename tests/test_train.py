@@ -12,10 +12,10 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-import safe_envs  # noqa: E402,F401
-from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy  # noqa: E402
-from agents.ppo import ActionRepeat, make_rl_env, train_ppo  # noqa: E402
-from agents.report import format_duration  # noqa: E402
+import safe_envs  # noqa: F401
+from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy
+from agents.ppo import ActionRepeat, make_rl_env, train_ppo
+from agents.report import format_duration
 from safe_envs.paper import CART_SPRING_POLES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,6 +51,11 @@ def test_report_has_every_method_and_metric(report):
         low, high = metrics["return_ci"]  # the bootstrap interval of the mean over the two seeds
         assert min(metrics["returns"]) <= low <= metrics["return_mean"] <= high <= max(metrics["returns"])
     assert data["args"]["timesteps"] == 256 and data["versions"]["stable_baselines3"]
+    from agents.comparison import SETUPS
+    from agents.report import describe_filter
+
+    for name in ("controller_filter", "learning_filter"):  # the run's filters, as they were built
+        assert data["setup"][name] == describe_filter(getattr(SETUPS["CartSpring-v0"], name))
     assert (out / "learning_curves.png").exists() and (out / "evaluation.png").exists()
     assert (out / "pareto.png").exists()
 
@@ -110,15 +115,33 @@ def test_the_grid_evaluates_ppo_under_the_filter(monkeypatch):
 @pytest.mark.slow
 def test_cli_rejects_bad_arguments():
     completed = subprocess.run([sys.executable, str(ROOT / "train.py"), "--methods", "dqn"],
-                               capture_output=True, text=True, timeout=60)
+                               capture_output=True, text=True, timeout=60, check=False)
     assert completed.returncode != 0 and "invalid choice: 'dqn'" in completed.stderr
 
 
 @pytest.mark.parametrize("argv, message", [
+    (["--poles", "-1", "-1", "-1", "-1", "-1", "0"], "--poles must be finite negative numbers"),
+    (["--poles", "-1", "-1", "-1", "-1", "-1", "nan"], "--poles must be finite negative numbers"),
+    (["--poles", "-1", "-2"], "--poles gives 2 poles; the barrier of CartSpring-v0 has relative degree 6"),
+    (["--env", "ElasticTwoLink-v0", "--poles", *["-1"] * 6], "the barrier of ElasticTwoLink-v0 has relative degree 4"),
+    (["--poles", "fast"], "argument --poles: invalid float value"),
+    (["--margin", "-0.1"], "--margin must be a finite number >= 0"),
+    (["--margin", "inf"], "--margin must be a finite number >= 0"),
+    (["--metric", "state"], "argument --metric: invalid choice: 'state'"),
+    (["--on-corollary2-failure", "maybe"], "argument --on-corollary2-failure: invalid choice: 'maybe'"),
+    (["--backup-horizon", "0"], "--backup-horizon must be a finite time > 0"),
+    (["--backup-horizon", "nan"], "--backup-horizon must be a finite time > 0"),
+    (["--certificate-margin", "-0.0001"], "--certificate-margin must be a finite number >= 0"),
     (["--backup-blend-steps", "-1"], "--backup-blend-steps must be an integer >= 0"),
-    (["--backup-blend-steps", "2", "--bare-ecbf"], "which --bare-ecbf removes"),
+    (["--backup-blend-steps", "1.5"], "argument --backup-blend-steps: invalid int value"),
+    (["--certificate-between-samples", "yes"], "unrecognized arguments: yes"),
+    (["--backup-blend-steps", "2", "--bare-ecbf"],
+     "--backup-blend-steps sets the certificate behind the filters, which --bare-ecbf removes"),
+    (["--bare-ecbf", "--backup-horizon", "5"], "--backup-horizon sets the certificate behind the filters, which"),
+    (["--bare-ecbf", "--certificate-margin", "0"], "--certificate-margin sets the certificate behind the filters"),
+    (["--bare-ecbf", "--certificate-between-samples"], "--certificate-between-samples sets the certificate behind"),
 ])
-def test_cli_rejects_bad_certificate_options(argv, message, capsys):
+def test_cli_rejects_bad_filter_options_naming_the_flag(argv, message, capsys):
     from train import parse_args
 
     with pytest.raises(SystemExit):
@@ -126,22 +149,172 @@ def test_cli_rejects_bad_certificate_options(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_blend_steps_reach_every_filter_of_a_job():
-    """``train.py --backup-blend-steps N``: the controllers' filter and PPO's, in training and in evaluation."""
-    from agents.grid import plan_jobs
+def _built_filters(argv, monkeypatch, tmp_path) -> dict:
+    """Every filter train.py builds for ``argv`` on CartSpring-v0 (0.02 s episodes, training replaced by building its
+    environment): {where: (the filter, its FilterOptions)}, found in the environments and controllers the grid's
+    jobs roll out or train on."""
+    import agents.comparison
+    import agents.grid
+    import agents.ppo
+    from agents.clf_qp import ECBFCLFQP
+    from train import parse_args, plan
+    from wrappers import ECBFSafetyWrapper
 
-    jobs = plan_jobs("CartSpring-v0", ["clf_qp+ecbf", "ppo+ecbf"], [0], backup_blend_steps=3)
-    setup = jobs[1].setup()
-    assert setup.controller_filter.backup_blend_steps == setup.learning_filter.backup_blend_steps == 3
+    def the_filter(env):
+        while not isinstance(env, ECBFSafetyWrapper):
+            env = env.env
+        return env
+
+    built = {}
+
+    class Still:
+        def predict(self, obs, deterministic=True):
+            return np.zeros(1), None
+
+    def training(env_id, *, filtered, timesteps, seed, n_envs, vec_env, device, progress_bar, tensorboard_log,
+                 learn_from, ppo_kwargs, **env_options):
+        if filtered:
+            wrapper = the_filter(make_rl_env(env_id, filtered=True, **env_options))
+            built["ppo+ecbf training"] = (wrapper, wrapper.options)
+        return Still(), agents.ppo.TrainingCurve()
+
+    def spying(module):
+        real = module.rollout
+
+        def rollout(env, policy, **kwargs):
+            if isinstance(policy, ECBFCLFQP):
+                built["ecbf_clf_qp"] = (policy, policy.options)
+            elif isinstance(env, ECBFSafetyWrapper):
+                built[spying.names.pop(0)] = (env, env.options)
+            return real(env, policy, **kwargs)
+
+        monkeypatch.setattr(module, "rollout", rollout)
+
+    monkeypatch.setattr(agents.ppo, "train_ppo", training)
+    spying(agents.comparison)
+    spying(agents.grid)
+    spying.names = ["clf_qp+ecbf", "ppo@ecbf evaluation", "ppo+ecbf evaluation"]  # the jobs' order
+    args = parse_args([*argv, "--methods", "clf_qp+ecbf", "ecbf_clf_qp", "ppo@ecbf", "ppo+ecbf", "--horizon", "0.02"])
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        trained_on = make_rl_env("CartSpring-v0", filtered=True, **setup.rl_options())
-        evaluated_on = setup.make(setup.learning_filter)
-    for env in (trained_on, evaluated_on):
-        wrapper = env
-        while not hasattr(wrapper, "backup_certificate"):
-            wrapper = wrapper.env
-        assert wrapper.backup_certificate.blend_steps == 3
+        warnings.simplefilter("ignore")  # "warn" on Corollary 2, where a flag asks for it
+        for job in plan(args, "CartSpring-v0", tmp_path):
+            agents.grid.run_job(job)
+    assert set(built) == {"clf_qp+ecbf", "ecbf_clf_qp", "ppo@ecbf evaluation", "ppo+ecbf training",
+                          "ppo+ecbf evaluation"}
+    return built
+
+
+POLES = [-2.0, -2.2, -2.4, -2.6, -2.8, -3.0]
+
+
+@pytest.mark.parametrize("argv, holds", [
+    (["--poles", *map(str, POLES)], lambda f, o: o.barriers[0].poles == tuple(POLES)
+     and f.certificates[0].poles.tolist() == POLES),
+    (["--margin", "0.02"], lambda f, o: o.barriers[0].margin == 0.02 and f.certificates[0].margin == 0.02),
+    (["--on-corollary2-failure", "warn"], lambda f, o: o.on_corollary2_failure == f.on_corollary2_failure == "warn"),
+    (["--bare-ecbf"], lambda f, o: o.certificate is None and f.backup_certificate is None),
+    (["--backup-horizon", "7.5"], lambda f, o: o.certificate.horizon == f.backup_certificate.horizon == 7.5),
+    (["--certificate-margin", "0.002"], lambda f, o: o.certificate.margin == 0.002
+     and f.backup_certificate.margins.tolist() == [0.002]),
+    (["--backup-blend-steps", "3"], lambda f, o: o.certificate.blend_steps == f.backup_certificate.blend_steps == 3),
+    (["--certificate-between-samples"], lambda f, o: o.certificate.between_samples
+     and f.backup_certificate.check_between_samples),
+])
+def test_every_filter_flag_reaches_every_filter_of_the_run(argv, holds, monkeypatch, tmp_path):
+    """train.py FLAG -> parse_args -> the grid's jobs -> run_job: the wrapper around the CLF-QP, the ECBF-CLF-QP,
+    PPO's filter in training and both evaluations under the filter are built with the flag's value (in their
+    FilterOptions and in the parts built from them)."""
+    for where, (built, options) in _built_filters(argv, monkeypatch, tmp_path).items():
+        assert holds(built, options), where
+
+
+def test_the_metric_flag_reaches_the_wrappers_and_not_the_ecbf_clf_qp(monkeypatch, tmp_path):
+    """--metric output: every wrapper filters in the output metric; the ECBF-CLF-QP, which has no nominal action to
+    stay close to, keeps the input metric (as without the flag)."""
+    for where, (built, options) in _built_filters(["--metric", "output"], monkeypatch, tmp_path).items():
+        assert options.metric == ("input" if where == "ecbf_clf_qp" else "output"), where
+        if where != "ecbf_clf_qp":
+            assert built.metric == "output"
+
+
+def test_poles_and_margin_are_the_environments_barriers_and_the_further_barriers_keep_theirs(tmp_path):
+    """On the arm the learning filter has two motor-speed barriers beside the environment's: --poles and --margin
+    change the environment's barrier in both filters, and the others keep their poles and margins."""
+    from agents.comparison import SETUPS
+    from train import parse_args, plan
+
+    args = parse_args(["--env", "ElasticTwoLink-v0", "--poles", "-6", "-7", "-8", "-9", "--margin", "0.01"])
+    setup = plan(args, "ElasticTwoLink-v0", tmp_path)[0].setup()
+    for name in ("controller_filter", "learning_filter"):
+        own, *further = getattr(setup, name).barriers
+        assert own.barrier is None and own.poles == (-6.0, -7.0, -8.0, -9.0) and own.margin == 0.01
+        assert further == list(getattr(SETUPS["ElasticTwoLink-v0"], name).barriers[1:])
+    assert len(setup.learning_filter.barriers) == 3
+
+
+def test_train_py_defaults_plan_the_setups_own_filters(tmp_path):
+    """Without filter flags every job runs the setup's FilterOptions as they are, and its checkpoint key is the one
+    plan_jobs gives without changes."""
+    from agents.comparison import SETUPS
+    from agents.grid import plan_jobs
+    from train import parse_args, plan
+
+    for env_id in SETUPS:
+        args = parse_args(["--env", env_id])
+        jobs = plan(args, env_id, tmp_path)
+        assert all(job.filter_changes == () for job in jobs)
+        assert jobs == plan_jobs(env_id, args.methods, args.seed, ppo=jobs[-1].ppo)
+        setup = jobs[0].setup()
+        assert setup.controller_filter == SETUPS[env_id].controller_filter
+        assert setup.learning_filter == SETUPS[env_id].learning_filter
+
+
+def test_jobs_keep_filter_changes_as_plain_values_that_pickle_and_key_the_same(tmp_path):
+    """A job's filter changes pickle, compare and name their checkpoint the same however they were spelt (a list
+    or a tuple, numpy or Python numbers, any order); what a job could not carry to a worker or key is refused."""
+    import pickle
+
+    from agents.grid import Job, _checkpoint_path, plan_jobs
+
+    spelt = [{"learning_filter": {"backup_blend_steps": 2, "poles": [list(PAPER_POLES)]},
+              "controller_filter": {"backup": None}},
+             {"controller_filter": {"backup": None},
+              "learning_filter": {"poles": (tuple(np.array(PAPER_POLES)),), "backup_blend_steps": np.int64(2)}}]
+    first, second = (plan_jobs("CartSpring-v0", ["ppo+ecbf"], [0], filter_changes=changes)[0] for changes in spelt)
+    assert first == second and pickle.loads(pickle.dumps(first)) == first
+    assert _checkpoint_path(tmp_path, first, "code") == _checkpoint_path(tmp_path, second, "code")
+    assert first.setup().controller_filter.certificate is None
+    assert first.setup().learning_filter.certificate.blend_steps == 2
+    with pytest.raises(TypeError, match=r"filter_changes\['learning_filter'\]\['barrier'\] must be a number"):
+        Job("CartSpring-v0", "ppo+ecbf", 0, ("ppo+ecbf",), filter_changes={"learning_filter": {"barrier": len}})
+    with pytest.raises(TypeError, match="filter_changes\\['learning_filter'\\] has \\['blend_steps'\\]"):
+        plan_jobs("CartSpring-v0", ["ppo+ecbf"], [0], filter_changes={"learning_filter": {"blend_steps": 2}})
+    with pytest.raises(ValueError, match="filter_changes are for the filters"):
+        plan_jobs("CartSpring-v0", ["ppo+ecbf"], [0], filter_changes={"ppo_filter": {"backup": None}})
+    with pytest.raises(ValueError, match="poles must have one list per barrier"):  # refused when planned
+        plan_jobs("ElasticTwoLink-v0", ["ppo+ecbf"], [0], filter_changes={"learning_filter": {"poles": [[-1.0]]}})
+
+
+def test_the_report_describes_every_option_of_each_filter():
+    """describe_filter: every FilterOptions field, barriers as their expressions (the arm's motor speeds) or the
+    environment's own, JSON-able; a barrier callable needs the plant to be written out."""
+    from agents.comparison import SETUPS
+    from agents.report import describe_filter
+
+    arm = SETUPS["ElasticTwoLink-v0"]
+    plant = arm.make(None).unwrapped.plant
+    described = describe_filter(arm.learning_filter, plant)
+    assert json.loads(json.dumps(described)) == described
+    assert set(described) == {"barriers", "metric", "certificate", "on_corollary2_failure", "initial_box"}
+    assert [b["barrier"] for b in described["barriers"]] == ["environment's own", "900.0 - dtheta_m1**2",
+                                                             "900.0 - dtheta_m2**2"]
+    assert described["barriers"][0] == {"barrier": "environment's own", "poles": [-40.0, -44.0, -48.0, -80.0],
+                                        "margin": 0.005}
+    assert described["certificate"] == {"backup": "auto", "horizon": None, "margin": 1e-4, "blend_steps": 0,
+                                        "between_samples": False, "sampled_model": None}
+    assert describe_filter(arm.controller_filter)["metric"] == "output"  # no callable: no plant needed
+    with pytest.raises(ValueError, match="describe_filter needs plant="):
+        describe_filter(arm.learning_filter)
 
 
 def test_action_repeat_sums_rewards_and_counts_costs():
@@ -191,9 +364,9 @@ def test_held_policy_repeats_and_maps_to_the_box():
 def test_ppo_trains_on_vectorised_envs_with_the_filter(vec_env):
     """With the limit 5 cm from the carts' rest, exploring PPO breaches it unfiltered (87 control steps in 2 x 64
     agent steps); with the filter in the loop, never."""
-    options = dict(timesteps=256, seed=0, n_envs=2, poles=PAPER_POLES, action_repeat=20,
-                   env_kwargs={"horizon": 2.0, "x3_max": 0.05}, vec_env=vec_env,
-                   ppo_kwargs={"n_steps": 64, "batch_size": 64})
+    options = {"timesteps": 256, "seed": 0, "n_envs": 2, "poles": PAPER_POLES, "action_repeat": 20,
+               "env_kwargs": {"horizon": 2.0, "x3_max": 0.05}, "vec_env": vec_env,
+               "ppo_kwargs": {"n_steps": 64, "batch_size": 64}}
     model, curve = train_ppo("CartSpring-v0", filtered=True, **options)
     assert model.get_env().num_envs == 2 and curve.interventions > 0
     assert curve.violations == 0 and curve.control_steps >= 256 * 20 and len(curve.returns) > 0
@@ -288,7 +461,6 @@ def test_each_seed_of_the_arm_starts_from_its_own_state():
 def test_the_arms_controllers_run_once_per_seed_from_its_start(monkeypatch):
     """Where the setup jitters the starts, plan_jobs gives each seed its own controller job, and run_job rolls the
     controller out from that seed's start (the cart keeps one job for all seeds: see the test above)."""
-    import agents.comparison
     from agents.grid import plan_jobs, run_job
 
     jobs = plan_jobs("ElasticTwoLink-v0", ["clf_qp", "ecbf_clf_qp"], [3, 4], horizon=0.002)
@@ -370,7 +542,8 @@ def test_training_curve_keeps_the_environments_rewards_under_reward_normalisatio
     callback = Recording()
     callback.monitored, callback.learnt, callback.original = [], [], []
     model.learn(total_timesteps=128, callback=callback)
-    assert len(curve_returns := callback.curve.returns) == 6  # 2 envs x 64 agent steps, 20 per episode
+    curve_returns = callback.curve.returns
+    assert len(curve_returns) == 6  # 2 envs x 64 agent steps, 20 per episode
     np.testing.assert_allclose(curve_returns, callback.monitored, rtol=1e-5)  # Monitor rounds to 6 digits
     # The rewards PPO learnt from were rescaled, so matching Monitor is the callback's doing, not a coincidence.
     assert not np.allclose(np.concatenate(callback.learnt), np.concatenate(callback.original), rtol=0.1)
@@ -387,7 +560,7 @@ def test_train_ppo_normalises_rewards_unless_told_not_to():
 def test_grid_keeps_each_job_and_resumes_only_the_same_job_and_code(tmp_path, monkeypatch):
     """run_grid(checkpoint=...) keeps each result; a second call loads it instead of running the job, unless the
     job's settings or the source digest changed, or resume=False."""
-    import agents.grid as grid
+    from agents import grid
 
     jobs = grid.plan_jobs("CartSpring-v0", ["clf_qp", "clf_qp+ecbf"], [0], horizon=1.0)
     calls = []
@@ -423,7 +596,7 @@ def test_grid_keeps_each_job_and_resumes_only_the_same_job_and_code(tmp_path, mo
 
 def test_code_digest_follows_the_source(tmp_path, monkeypatch):
     """The digest changes with any byte of the packages' source and with nothing else."""
-    import agents.grid as grid
+    from agents import grid
 
     for package in grid._RESULT_PACKAGES:
         (tmp_path / package).mkdir()
