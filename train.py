@@ -28,13 +28,14 @@ from pathlib import Path
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.comparison import DEFAULT_METHODS, METHODS, SETUPS, FilterSettings, summarise_runs
 from agents.grid import Job, PPOSettings, code_digest, plan_jobs, run_grid
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, format_table, table, write_block
 from agents.statistics import pareto_front
 
 COLUMNS = [
     ("method", "method", "s"), ("return_mean", "return", ".2f"), ("return_std", "± std", ".2f"),
-    ("return_ci_text", "return 95% CI", "s"), ("violations_train", "viol. train", "d"),
-    ("violations_train_mean", "viol. train/seed", ".0f"), ("violations_train_ci_text", "viol. train 95% CI", "s"),
+    ("return_ci", "return 95% CI", "[{0:.2f}, {1:.2f}]"), ("violations_train", "viol. train", "d"),
+    ("violations_train_mean", "viol. train/seed", ".0f"),
+    ("violations_train_ci", "viol. train 95% CI", "[{0:.0f}, {1:.0f}]"),
     ("violations_eval", "viol. eval", "d"),
     ("max_breach", "max breach", ".4f"), ("intervention_rate", "interv. eval", ".3f"),
     ("intervention_rate_train", "interv. train", ".3f"), ("infeasible_train", "infeas. train", "d"),
@@ -268,29 +269,24 @@ def table_columns(report: dict) -> list[tuple[str, str, str]]:
     """:data:`COLUMNS`, with "reached" (seeds whose evaluation ended at the goal) where the setup defines one."""
     if not all("reached" in metrics for metrics in report["methods"].values()):
         return COLUMNS
-    return [*COLUMNS[:4], ("reached_text", "reached goal", "s"), *COLUMNS[4:]]
+    return [*COLUMNS[:4], ("reached_of", "reached goal", "{0}/{1}"), *COLUMNS[4:]]
 
 
 def table_rows(report: dict) -> list[dict]:
-    """The report's methods as table rows, the intervals as text."""
-    rows = []
-    for method, metrics in report["methods"].items():
-        row = {"method": method, **metrics}
-        if "reached" in metrics:
-            row["reached_text"] = f"{metrics['reached']}/{len(metrics['seeds'])}"
-        for key, spec in (("return_ci", ".2f"), ("violations_train_ci", ".0f")):
-            low, high = metrics[key]
-            row[f"{key}_text"] = "-" if math.isnan(low) else f"[{low:{spec}}, {high:{spec}}]"
-        rows.append(row)
-    return rows
+    """The report's methods as table rows; ``reached_of``: [seeds that reached the goal, seeds] where the setup
+    defines a goal (an interval of one seed, NaN, prints as ``-``)."""
+    return [{"method": method, **metrics,
+             **({"reached_of": [metrics["reached"], len(metrics["seeds"])]} if "reached" in metrics else {})}
+            for method, metrics in report["methods"].items()]
 
 
-def write_docs(path: Path, key: str, command: str, wall_s: float, table: str, notes=()) -> None:
-    """Put ``table`` under ``command`` and its wall time ``wall_s`` [s] into the block ``train.py KEY`` of ``path``
-    (KEY: the run's folder; markers ``<!-- train.py KEY:begin -->`` and ``<!-- train.py KEY:end -->``, added at the
-    end of the page if absent), with ``notes`` after it."""
+def write_docs(path: Path, key: str, command: str, wall_s: float, report: dict, notes=()) -> None:
+    """Put the report's table under ``command`` and its wall time ``wall_s`` [s] into the block ``train.py KEY`` of
+    ``path`` (KEY: the run's folder; markers ``<!-- train.py KEY:begin -->`` and ``<!-- train.py KEY:end -->``,
+    added at the end of the page if absent; its document in the page's data/), with ``notes`` after it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_tables(path, f"train.py {key}", command, wall_s, [("", table)], notes)
+    write_block(path, f"train.py {key}", [table("", table_rows(report), table_columns(report)), *notes], command,
+                wall_s)
 
 
 def main(argv=None) -> dict:
@@ -319,8 +315,7 @@ def main(argv=None) -> dict:
                          f"{out.as_posix()}/jobs (--resume): earlier calls of the same command on the same code ran "
                          "them. The time above is the sum of the jobs' own wall times; the wall column is each "
                          "method's jobs'."]
-            write_docs(args.write_docs, out.as_posix(), command, wall_s, format_markdown(rows, table_columns(report)),
-                       notes)
+            write_docs(args.write_docs, out.as_posix(), command, wall_s, report, notes)
         if not args.no_plot:
             plot(report, trajectories, curves, out)
             if args.write_docs is not None:  # the figures that the page or a page beside it shows, there

@@ -40,6 +40,7 @@ import numpy as np
 import sympy
 
 import safe_envs  # noqa: F401
+from agents.report import command_line, format_table, table, write_block
 from safe_envs.backup import soft_saturation
 from wrappers import ECBFSafetyWrapper
 
@@ -316,18 +317,23 @@ def _numba_cold_version(certificate):
                 os.environ["ECBF_CACHE_DIR"] = previous
 
 
-def markdown(results: dict) -> str:
-    """The table: per compiler the time per step, its ratio to numba's, the first use and the check."""
-    lines = ["| compiler | per step [us] | per step / numba | first use [s] | final state vs numba |",
-             "|---|---|---|---|---|"]
+COLUMNS = [("name", "compiler", "s"), ("per_step_us", "per step [us]", ".2f"),
+           ("per_step_over_numba", "per step / numba", ".2f"), ("first_use_s", "first use [s]", ".2f"),
+           ("max_deviation", "final state vs numba", ".1e")]
+
+
+def rows(results: dict) -> list[dict]:
+    """The table's rows: per compiler the time per step, its ratio to numba's, the first use and the check (a
+    compiler missing here, or a first use not measured, says so in its cells)."""
+    out = []
     for name, entry in results["versions"].items():
         if entry is None:
-            lines.append(f"| {name} | not available | | | |")
-            continue
-        first = "not measured" if entry["first_use_s"] is None else f"{entry['first_use_s']:.2f}"
-        lines.append(f"| {name} | {entry['per_step_us']:.2f} | {entry['per_step_over_numba']:.2f} | {first} | "
-                     f"{entry['max_deviation']:.1e} |")
-    return "\n".join(lines)
+            out.append({"name": name, "per_step_us": "not available", "per_step_over_numba": "", "first_use_s": "",
+                        "max_deviation": ""})
+        else:
+            out.append({"name": name, **entry,
+                        "first_use_s": "not measured" if entry["first_use_s"] is None else entry["first_use_s"]})
+    return out
 
 
 TITLE = ("Per closed-loop step of the arm's backup rollout (the median of repeated calls of {steps} steps) and the "
@@ -345,17 +351,15 @@ def main(argv=None) -> dict:
     began = time.perf_counter()
     results = rollout_compilers(args.steps, args.repeats, args.numpy_steps)
     wall = time.perf_counter() - began
-    table = markdown(results)
-    print(table)
+    print(format_table(rows(results), COLUMNS))
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "rollout_compilers.json").write_text(json.dumps(results, indent=2))
     if args.write_docs:
-        from agents.report import command_line, write_tables
-
-        write_tables(args.write_docs, "rollout-compilers",
-                     command_line("python -m benchmarks.rollout_compilers", argv if argv is not None else sys.argv[1:]),
-                     wall, [(TITLE.format(steps=results["steps"]), table)])
+        write_block(args.write_docs, "rollout-compilers", [table(TITLE.format(steps=results["steps"]), rows(results),
+                                                                 COLUMNS)],
+                    command_line("python -m benchmarks.rollout_compilers", argv if argv is not None else sys.argv[1:]),
+                    wall)
     return results
 
 

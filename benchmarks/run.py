@@ -29,7 +29,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.report import command_line, format_markdown, format_table, write_tables  # noqa: E402
+from agents.report import command_line, format_table, table, write_block  # noqa: E402
 
 __all__ = ["FULL", "QUICK", "SECTIONS", "Sizes", "main", "run"]
 
@@ -143,9 +143,8 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
     return results
 
 
-def _pair(value: dict) -> str:
-    """A {median, p99} ratio as 'median / p99'."""
-    return f"{value['median']:.2f} / {value['p99']:.2f}"
+PAIR = "{median:.2f} / {p99:.2f}"  # the format of a {median, p99} ratio: 'median / p99'
+RUNS = {"join": " / ", "format": {"join": " ", "format": ".1f"}}  # [unfiltered runs, filtered runs] [s]
 
 
 def _profile_table(profile: dict, top: int = 10) -> tuple:
@@ -159,64 +158,58 @@ def section_tables(results: dict) -> dict[str, list[tuple[str, list, list, bool]
     the profiles are printed, not written into the docs."""
     out = {}
     if "filter" in results:
-        rows = [{**row, "vs_cvxpy": _pair(row["overhead_vs_cvxpy"]), "vs_piqp": _pair(row["overhead_vs_piqp"]),
-                 "vs_bare": _pair(row["overhead_vs_bare"])} for row in results["filter"]["rows"]]
-        out["filter"] = [("Filter cost per step [us, median]; ratios median / p99", rows, [
+        out["filter"] = [("Filter cost per step [us, median]; ratios median / p99", results["filter"]["rows"], [
             ("env", "env", "s"), ("outcome", "outcome", "s"), ("bare_median_us", "bare step", ".1f"),
             ("overhead_median_us", "wrapper overhead", ".1f"), ("overhead_p99_us", "p99", ".0f"),
             ("cvxpy_median_us", "cvxpy", ".1f"), ("piqp_median_us", "piqp floor", ".1f"),
-            ("vs_cvxpy", "overhead/cvxpy", "s"), ("vs_piqp", "overhead/piqp", "s"), ("vs_bare", "overhead/bare", "s"),
+            ("overhead_vs_cvxpy", "overhead/cvxpy", PAIR), ("overhead_vs_piqp", "overhead/piqp", PAIR),
+            ("overhead_vs_bare", "overhead/bare", PAIR),
         ], True)]
     if "env" in results:
-        rows = [{**row, "ratio_text": _pair(row["ratio"]), "ok": "yes" if row["meets_target"] else "NO"}
+        rows = [{**row, "ok": "yes" if row["meets_target"] else "NO"}
                 for row in results["env"]["rows"]]
         out["env"] = [("Environment step [us, median]; ratio median / p99; target <= 2x", rows, [
             ("env", "env", "s"), ("baseline", "baseline", "s"), ("stack", "stack", "s"),
             ("env_median_us", "env", ".1f"), ("baseline_median_us", "baseline", ".1f"),
-            ("ratio_text", "ratio", "s"), ("ok", "meets", "s"),
+            ("ratio", "ratio", PAIR), ("ok", "meets", "s"),
         ], True)]
         for env_id, profile in results["env"]["profiles"].items():
             out["env"].append((f"{env_id} step profile (unwrapped, cProfile own time)", *_profile_table(profile),
                                False))
     if "growth" in results:
         growth = results["growth"]
-        rows = [{**row, "vs_first": _pair(row["overhead_vs_first"]), "vs_bare": _pair(row["overhead_vs_bare"])}
-                for row in growth["barriers"]["rows"]]
-        out["growth"] = [("Filter overhead against the number of barriers (CartSpring-v0)", rows, [
+        out["growth"] = [("Filter overhead against the number of barriers (CartSpring-v0)",
+                          growth["barriers"]["rows"], [
             ("barriers", "barriers", "d"), ("added", "added", "s"), ("overhead_median_us", "overhead [us]", ".1f"),
-            ("vs_first", "vs 1 barrier", "s"), ("vs_bare", "vs bare step", "s"), ("solved_share", "QP share", ".2f"),
+            ("overhead_vs_first", "vs 1 barrier", PAIR), ("overhead_vs_bare", "vs bare step", PAIR),
+            ("solved_share", "QP share", ".2f"),
         ], True)]
-        rows = [{**row, "vs_first": _pair(row["overhead_vs_first"])} for row in growth["relative_degree"]["rows"]]
-        out["growth"].append(("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy", rows, [
+        out["growth"].append(("Relative degree (CartSpring-v0, n_carts carts): cost and accuracy",
+                              growth["relative_degree"]["rows"], [
             ("relative_degree", "r", "d"), ("overhead_median_us", "overhead [us]", ".1f"),
-            ("vs_first", "vs r=2", "s"), ("place_gain_error", "K err place", ".1e"),
+            ("overhead_vs_first", "vs r=2", PAIR), ("place_gain_error", "K err place", ".1e"),
             ("np_poly_gain_error", "K err np.poly", ".1e"), ("ecbf_gain_error", "K err ECBF", ".1e"),
             ("pole_error", "pole err", ".1e"), ("pole_error_exact_gains", "pole err exact K", ".1e"),
             ("worst_ecbf_residual", "worst residual", ".1e"), ("largest_b", "max |b|", ".2e"),
             ("infeasible_share", "infeasible", ".2f"), ("min_barrier", "min B [m]", ".3f"),
         ], True))
         columns = [("n_envs", "N", "d"), ("bare_per_env_us", "bare/env", ".1f"),
-                   ("wrapped_per_env_us", "wrapped/env", ".1f"), ("wrapped_text", "wrapped/bare", "s"),
-                   ("loop_filter_per_env_us", "filter loop/env", ".1f"), ("first_text", "loop vs N=1", "s")]
+                   ("wrapped_per_env_us", "wrapped/env", ".1f"), ("wrapped_vs_bare", "wrapped/bare", PAIR),
+                   ("loop_filter_per_env_us", "filter loop/env", ".1f"), ("loop_filter_vs_first", "loop vs N=1", PAIR)]
         for name in growth["n_envs"]["batch_columns"]:
-            columns += [(f"{name}_per_env_us", f"{name}/env", ".2f"), (f"{name}_text", f"loop/{name}", "s")]
-        rows = [{**row, "wrapped_text": _pair(row["wrapped_vs_bare"]), "first_text": _pair(row["loop_filter_vs_first"]),
-                 **{f"{name}_text": _pair(row[f"loop_vs_{name}"]) for name in growth["n_envs"]["batch_columns"]}}
-                for row in growth["n_envs"]["rows"]]
-        out["growth"].append(("Number of environments (CartSpring-v0), time per environment [us, median]", rows,
-                              columns, True))
+            columns += [(f"{name}_per_env_us", f"{name}/env", ".2f"), (f"loop_vs_{name}", f"loop/{name}", PAIR)]
+        out["growth"].append(("Number of environments (CartSpring-v0), time per environment [us, median]",
+                              growth["n_envs"]["rows"], columns, True))
     if "ppo" in results:
         ppo = results["ppo"]
-        ppo_row = {**ppo, "agent_ratio": _pair(ppo["agent_step_ratio"]),
-                   "runs": " ".join(f"{t:.1f}" for t in ppo["unfiltered_runs_s"]) + " / "
-                   + " ".join(f"{t:.1f}" for t in ppo["filtered_runs_s"])}
+        ppo_row = {**ppo, "runs": [ppo["unfiltered_runs_s"], ppo["filtered_runs_s"]]}
         out["ppo"] = [("PPO training wall time (CartSpring-v0, train.py settings)", [ppo_row], [
             ("timesteps", "agent steps", "d"), ("unfiltered_s", "unfiltered [s]", ".1f"),
-            ("filtered_s", "filtered [s]", ".1f"), ("runs", "runs U / F [s]", "s"), ("ratio", "ratio", ".2f"),
+            ("filtered_s", "filtered [s]", ".1f"), ("runs", "runs U / F [s]", RUNS), ("ratio", "ratio", ".2f"),
             ("target", "target", ".2f"),
             ("intervention_rate", "interventions", ".3f"), ("torch_threads", "torch threads", "d"),
             ("agent_step_unfiltered_us", "env/agent step [us]", ".0f"),
-            ("agent_step_filtered_us", "filtered env/agent step [us]", ".0f"), ("agent_ratio", "env ratio", "s"),
+            ("agent_step_filtered_us", "filtered env/agent step [us]", ".0f"), ("agent_step_ratio", "env ratio", PAIR),
         ], True), ("Where the filtered training step spends its time (cProfile, cumulative)",
                    ppo["profile"]["parts"]["parts"], [("part", "part", "s"), ("cumtime_s", "time [s]", ".3f"),
                                                       ("share", "share", ".2f")], False),
@@ -224,10 +217,10 @@ def section_tables(results: dict) -> dict[str, list[tuple[str, list, list, bool]
     if "stability" in results:
         s = results["stability"]
         row = {**s, "first": s["first_tenth"]["median_us"], "last": s["last_tenth"]["median_us"],
-               "ratio_text": _pair(s["last_vs_first"]), "rss_mb": s["rss_growth_bytes"] / 2**20}
+               "rss_mb": s["rss_growth_bytes"] / 2**20}
         out["stability"] = [("Long filtered run (CartSpring-v0, random policy)", [row], [
             ("n_steps", "steps", "d"), ("first", "first tenth [us]", ".1f"), ("last", "last tenth [us]", ".1f"),
-            ("ratio_text", "last/first", "s"), ("rss_mb", "RSS growth [MiB]", ".2f"),
+            ("last_vs_first", "last/first", PAIR), ("rss_mb", "RSS growth [MiB]", ".2f"),
             ("rss_growth_per_step_bytes", "RSS B/step", ".3f"), ("traced_steps", "traced steps", "d"),
             ("traced_growth_per_step_bytes", "traced B/step", ".3f"),
         ], True)]
@@ -272,13 +265,12 @@ def certificate_tables(certificate: dict) -> list[tuple]:
 
 def portability_tables(portability: dict) -> list[tuple]:
     """The portability section's three tables (written into docs/portability.md)."""
-    rows = [{**row, "vs_bare": _pair(row["filtered_vs_bare"])} for row in portability["placement"]["rows"]]
     placement = ("Filter placement on vector envs (CartSpring-v0, forces over [-8, 8] N), wall time per environment "
-                 "[us, median]", rows, [
+                 "[us, median]", portability["placement"]["rows"], [
                      ("n_envs", "N", "d"), ("mode", "vector env", "s"), ("placement", "filter", "s"),
                      ("bare_per_env_us", "unfiltered", ".1f"), ("filtered_per_env_us", "filtered", ".1f"),
                      ("filtered_p99_us", "p99", ".0f"), ("filter_per_env_us", "filter cost", ".1f"),
-                     ("vs_bare", "filtered/unfiltered", "s"), ("filter_vs_sync", "cost vs sync", ".2f"),
+                     ("filtered_vs_bare", "filtered/unfiltered", PAIR), ("filter_vs_sync", "cost vs sync", ".2f"),
                  ], True)
     imports = (f"Import time in a fresh process [s, median of {portability['imports']['repeats']}]; ratio to "
                f"{portability['imports']['baseline']}", portability["imports"]["rows"], [
@@ -296,17 +288,18 @@ DOC_BLOCKS = {"certificate": "certificate-cost"}  # a section's block name in th
 
 
 def write_docs(page: Path, command: str, results: dict) -> list[str]:
-    """Each section's tables, as markdown, into ``page``'s block for it (``benchmarks-SECTION``; the certificate's
-    ``certificate-cost``), under the command and the machine; returns the blocks' names."""
+    """Each section's tables into ``page``'s block for it (``benchmarks-SECTION``; the certificate's
+    ``certificate-cost``; each block's document in the page's data/), under the command and the machine; returns
+    the blocks' names."""
     machine = results["machine"]
     load = (machine.get("load_average_end") or [float("nan")])[0]
     names = []
     for section, section_list in section_tables(results).items():
         name = DOC_BLOCKS.get(section, f"benchmarks-{section}")
-        write_tables(page, name, command, results["wall_s"],
-                     [(title, format_markdown(rows, columns)) for title, rows, columns, docs in section_list if docs],
-                     notes=[f"{machine['cpu']}, Python {machine['python']}; load average {load:.1f} at the end. "
-                            "Read the ratios: each is against a baseline timed in the same process."])
+        write_block(page, name, [*(table(title, rows, columns) for title, rows, columns, docs in section_list if docs),
+                                 f"{machine['cpu']}, Python {machine['python']}; load average {load:.1f} at the end. "
+                                 "Read the ratios: each is against a baseline timed in the same process."],
+                    command, results["wall_s"])
         names.append(name)
     return names
 

@@ -20,6 +20,7 @@ limit towards one side, for poles -s [1, 1.1], with the environment's own integr
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -27,7 +28,7 @@ import gymnasium as gym
 import numpy as np
 import sympy
 
-from agents.report import format_table, write_block
+from agents.report import command_line, format_table, table, write_block
 from safe_envs import ControlAffinePlant
 from wrappers import ECBFSafetyWrapper
 
@@ -119,12 +120,10 @@ def main(argv=None) -> list[dict]:
     start = time.perf_counter()
     rows = measure(args.scales, args.margins, range(args.seeds), args.steps)
     wall = time.perf_counter() - start
-    table = format_table(rows, COLUMNS)
-    print(table)
+    print(format_table(rows, COLUMNS))
     if args.write_docs is not None:
-        command = "python examples/pendulum_angle_limit.py --write-docs"
-        write_block(args.write_docs, "pendulum", [f"Written by `{command}` ({wall:.0f} s on 2 cores).", "",
-                                                  "```", table, "```"])
+        command = command_line("python examples/pendulum_angle_limit.py", sys.argv[1:] if argv is None else argv)
+        write_block(args.write_docs, "pendulum", [table("", rows, COLUMNS, style="text")], command, wall)
     return rows
 
 

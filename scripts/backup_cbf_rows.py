@@ -36,7 +36,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.adversaries import battery
-from agents.report import command_line, format_markdown, format_table, write_block, written_by
+from agents.report import command_line, format_table, table, write_block
 from safety_battery import run_episode
 from safety_battery import summary as battery_summary
 from wrappers import ECBFSafetyWrapper
@@ -184,9 +184,9 @@ def main(argv=None) -> list[dict]:
     (args.out / "backup_cbf_rows.json").write_text(json.dumps({"rows": rows, "summary": summary(rows)}, indent=2))
     if args.write_docs:
         command = command_line("python scripts/backup_cbf_rows.py", sys.argv[1:] if argv is None else argv)
-        write_block(args.write_docs, "backup-cbf-rows", [
-            written_by(command, wall_s), "", format_markdown(summary(rows), SUMMARY_COLUMNS), "",
-            "<details><summary>Every episode</summary>", "", format_markdown(rows, COLUMNS), "", "</details>"])
+        write_block(args.write_docs, "backup-cbf-rows", [table("", summary(rows), SUMMARY_COLUMNS),
+                                                         table("", rows, COLUMNS, details="Every episode")],
+                    command, wall_s)
     return rows
 
 

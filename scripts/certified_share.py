@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, format_table, table, write_block
 from wrappers import ECBFSafetyWrapper
 
 COLUMNS = [("env", "environment", "s"), ("speed", "speeds within", ".2f"), ("inside", "states inside", "d"),
@@ -61,8 +61,8 @@ def run(env_ids, n_samples: int, speeds: dict, seed: int = 0) -> list[dict]:
 
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
-    """The table between the ``certified-share`` markers of the page ``path``."""
-    write_tables(path, "certified-share", command, wall_s, [("", format_markdown(rows, COLUMNS))])
+    """The table in the ``certified-share`` block of the page ``path`` (its document in the page's data/)."""
+    write_block(path, "certified-share", [table("", rows, COLUMNS)], command, wall_s)
 
 
 def main(argv=None) -> list[dict]:

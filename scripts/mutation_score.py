@@ -38,7 +38,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from agents.report import format_markdown, write_block  # noqa: E402
+from agents.report import format_markdown, table, text, write_block  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ["wrappers/qp.py", "wrappers/ecbf.py", "wrappers/safety_filter.py", "wrappers/certificate.py"]
@@ -112,7 +112,7 @@ EQUIVALENT: dict[str, str] = {
 COLUMNS = [("label", "run", "s"), ("module", "module", "s"), ("generated", "mutants", "d"),
            ("sampled", "sampled", "d"), ("killed", "killed", "d"), ("timeout", "timed out (left out)", "d"),
            ("survived", "survived", "d"), ("no_tests", "no test reaches it", "d"),
-           ("equivalent", "equivalent", "d"), ("score", "killed share", ".2f"), ("ci", "95 % CI", "s"),
+           ("equivalent", "equivalent", "d"), ("score", "killed share", ".2f"), ("ci", "95 % CI", "[{0:.2f}, {1:.2f}]"),
            ("raw", "share, equivalents as survivors", ".2f")]
 
 
@@ -183,11 +183,12 @@ def draw(names, per_module: int, seed: int) -> dict[str, list[str]]:
     return sample
 
 
-def _share(detected: int, trials: int) -> tuple[float, str]:
+def _share(detected: int, trials: int) -> tuple[float, list[float]]:
+    """The share detected and its Clopper-Pearson 95 % interval (NaN without trials)."""
     if not trials:
-        return float("nan"), "-"
+        return float("nan"), [float("nan"), float("nan")]
     low, high = binomtest(detected, trials).proportion_ci(0.95, method="exact")
-    return detected / trials, f"[{low:.2f}, {high:.2f}]"
+    return detected / trials, [float(low), float(high)]
 
 
 def summarise(label: str, generated: dict, sample: dict, status: dict) -> list[dict]:
@@ -270,25 +271,26 @@ def write_docs(path: Path, runs: dict) -> None:
             chain.append(rerun)
         ordered += chain
     runs = {r["label"]: r for r in ordered + [r for r in runs.values() if r not in ordered]}
-    lines = []
+    bullets = []
     for result in runs.values():
         tests = ", ".join(Path(t).name for t in result["tests"])
         how = (f"the mutants `{result['rerun_of']}` did not kill ({result['n_rerun']}) rerun, its kills kept"
                if result.get("rerun_of") else
                f"{result['per_module']} mutants a module drawn with seed {result['seed']}")
-        lines.append(f"- `{result['label']}`: {how}; {result['wall_s'] / 60:.0f} min on 2 shared cores; "
-                     f"tests: {tests}.")
-    lines += ["", format_markdown([row for result in runs.values() for row in rows_of(result)], COLUMNS)]
+        bullets.append(f"- `{result['label']}`: {how}; {result['wall_s'] / 60:.0f} min on 2 shared cores; "
+                       f"tests: {tests}.")
+    parts = [text(bullets, wrap=0), table("", [row for result in runs.values() for row in rows_of(result)], COLUMNS)]
     equivalent = {n: why for result in runs.values() for n in result["mutants"] if (why := EQUIVALENT.get(n))}
     if equivalent:
-        lines += ["", "Judged equivalent (no input tells them from the original; left out of the share):", ""]
-        lines += [f"- `{name}`: {why}" for name, why in sorted(equivalent.items())]
+        parts += [text(["Judged equivalent (no input tells them from the original; left out of the share):"], wrap=0),
+                  text([f"- `{name}`: {why}" for name, why in sorted(equivalent.items())], wrap=0)]
     reran = {r.get("rerun_of") for r in runs.values()}
     for last in [r for r in runs.values() if r["label"] not in reran]:
         left = [n for n in last["mutants"] if last["mutants"][n] in ("survived", "no tests") and n not in EQUIVALENT]
         if left:
-            lines += ["", f"Still surviving in `{last['label']}`: " + ", ".join(f"`{n}`" for n in left) + "."]
-    write_block(path, "mutation-score", lines)
+            parts.append(text([f"Still surviving in `{last['label']}`: " + ", ".join(f"`{n}`" for n in left) + "."],
+                              wrap=0))
+    write_block(path, "mutation-score", parts)  # no command line: each run's own time is in its bullet
 
 
 def main(argv=None) -> dict:

@@ -22,7 +22,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, format_table, table, write_block
 from safe_envs.paper import CART_SPRING_POLES
 
 PAPER_POLES = list(CART_SPRING_POLES)  # p_b = -0.12 [10 11 12 13 14 15] (Sec. IV.A)
@@ -83,11 +83,11 @@ def print_table(rows) -> None:
 
 
 def write_docs(page: Path, command: str, wall_s: float, rows, band: float, horizon: float) -> None:
-    """The table, as markdown, into ``page``'s ``fig3`` block under ``command``."""
-    write_tables(page, "fig3", command, wall_s, [("", format_markdown(rows, COLUMNS))], notes=[
-        f"The CLF-QP ignores the limit and is scored against x3_max = 3.15 m. `settled by`: the last time x3 is "
+    """The table into ``page``'s ``fig3`` block under ``command`` (its document in ``page``'s data/)."""
+    note = (f"The CLF-QP ignores the limit and is scored against x3_max = 3.15 m. `settled by`: the last time x3 is "
             f"more than {band:g} m from the target (`-`: still outside at {horizon:g} s); `final x3`: x3 at "
-            f"{horizon:g} s; `min B`: the lowest barrier x3_max - x3."])
+            f"{horizon:g} s; `min B`: the lowest barrier x3_max - x3.")
+    write_block(page, "fig3", [table("", rows, COLUMNS), note], command, wall_s)
 
 
 def plot(runs, path: Path, x3_target: float) -> None:

@@ -29,7 +29,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, ECBFCLFQP, rollout
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, format_table, table, write_block
 from safe_envs.paper import ELASTIC_TWO_LINK_POLES
 
 PAPER_POLES = list(ELASTIC_TWO_LINK_POLES)  # p_b = -[5 5.5 6 10] (Sec. IV.B)
@@ -107,27 +107,23 @@ COLUMNS = [
 START_COLUMNS = [
     ("p2y_min", "p2y_min [m]", ".2f"), ("starts", "starts", "d"), ("safe", "safe", "d"),
     ("safe_and_reached", "safe, within 0.25 rad of th_d", "d"),
-    ("median_room", "median lowest p2y - p2y_min [m]", ".4f"), ("errors", "|th - th_d| at the end [rad]", "s"),
+    ("median_room", "median lowest p2y - p2y_min [m]", ".4f"),
+    ("final_errors", "|th - th_d| at the end [rad]", {"join": " ", "format": ""}),  # each as rounded (str())
 ]
 
 
-def start_rows(table) -> list[dict]:
-    """The perturbed starts' summary rows, the final angle errors as text."""
-    return [{**row, "errors": " ".join(map(str, row["final_errors"]))} for row in table]
-
-
 def write_docs(page: Path, command: str, wall_s: float, report: dict) -> None:
-    """The tables, as markdown, into ``page``'s ``fig4`` block (and ``fig4-starts`` with perturbed starts)."""
-    write_tables(page, "fig4", command, wall_s, [("", format_markdown(report["runs"], COLUMNS))], notes=[
+    """The tables into ``page``'s ``fig4`` block (and ``fig4-starts`` with perturbed starts), their documents in
+    ``page``'s data/."""
+    write_block(page, "fig4", [table("", report["runs"], COLUMNS), (
         f"The CLF-QP ignores the limit and is scored against the first. Margin {report['margin']:g} m; `infeasible`: "
-        "steps where the ECBF row could not be met and the least-violating action was applied."])
+        "steps where the ECBF row could not be met and the least-violating action was applied.")], command, wall_s)
     if "perturbed_starts" in report:
         ensemble = report["perturbed_starts"]
-        write_tables(page, "fig4-starts", command, wall_s, [("", format_markdown(start_rows(ensemble["limits"]),
-                                                                                  START_COLUMNS))], notes=[
+        write_block(page, "fig4-starts", [table("", ensemble["limits"], START_COLUMNS), (
             f"The default start and {ensemble['limits'][0]['starts'] - 1} moved by {ensemble['perturbation']:g} "
             "times a standard normal in every state, per limit. Safe: no step below the limit and every QP "
-            "feasible."])
+            "feasible.")], command, wall_s)
 
 
 def plot(runs, path: Path) -> None:
@@ -200,11 +196,11 @@ def main(argv=None) -> list[dict]:
     if args.perturbed_starts:
         if args.perturbed_starts < 1:
             parser.error("--perturbed-starts must be a positive integer")
-        table = perturbed_starts(args.limits, args.poles, args.perturbed_starts, args.perturbation, args.margin,
+        starts = perturbed_starts(args.limits, args.poles, args.perturbed_starts, args.perturbation, args.margin,
                                  args.slack_weight, horizon=args.horizon, dt=args.dt)
         print(f"\nECBF-CLF-QP from {args.perturbed_starts} starts per limit (moved by {args.perturbation:g}):")
-        print(format_table(start_rows(table), START_COLUMNS))
-        report["perturbed_starts"] = {"perturbation": args.perturbation, "limits": table}
+        print(format_table(starts, START_COLUMNS))
+        report["perturbed_starts"] = {"perturbation": args.perturbation, "limits": starts}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "fig4.json").write_text(json.dumps(report, indent=2))
     if not args.no_plot:

@@ -38,7 +38,7 @@ import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents.adversaries import battery, worst_sequence
-from agents.report import command_line, format_markdown, format_table, write_block, written_by
+from agents.report import command_line, format_table, table, write_block
 from safe_envs.plant import zoh_matrices
 from wrappers import ECBFSafetyWrapper
 
@@ -212,18 +212,10 @@ SUMMARY_COLUMNS = [
 
 
 def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
-    """The battery's tables between the ``battery`` markers of the page ``path``."""
-    write_block(path, "battery", [
-        written_by(command, wall_s),
-        "",
-        format_markdown(summary(rows), SUMMARY_COLUMNS),
-        "",
-        "<details><summary>Every episode</summary>",
-        "",
-        format_markdown(rows, COLUMNS),
-        "",
-        "</details>",
-    ])
+    """The battery's tables in the ``battery`` block of the page ``path`` (its document in the page's data/): the
+    summary, then every episode folded."""
+    write_block(path, "battery", [table("", summary(rows), SUMMARY_COLUMNS),
+                                  table("", rows, COLUMNS, details="Every episode")], command, wall_s)
 
 
 def main(argv=None) -> list[dict]:

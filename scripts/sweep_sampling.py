@@ -34,7 +34,7 @@ import scipy.linalg
 
 import safe_envs  # noqa: F401  (registers the environments)
 from agents import CLFQP, rollout
-from agents.report import command_line, format_markdown, format_table, write_tables
+from agents.report import command_line, format_cell, format_table, table, write_block
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyWrapper
 
@@ -142,41 +142,51 @@ def print_table(rows) -> None:
                               *TABLE_COLUMNS]))
 
 
-def breach_text(row: dict) -> str:
-    """One run as a table cell: the largest breach [m] at the control instants, the steps beyond the limit in
-    brackets, the breach between instants where it is larger, and the infeasible steps."""
-    text = f"{row['max_breach']:.3g}" + (f" ({row['violation_steps']})" if row["violation_steps"] else "")
+# A cell of the pivot tables: the largest breach [m] at the control instants, the steps beyond the limit in
+# brackets, the breach between instants where it is larger, and the infeasible steps (None: left out).
+BREACH = {"parts": [["max_breach", "{:.3g}"], ["violation_steps", " ({})"], ["between", "; {:.3g} between instants"],
+                    ["infeasible_steps", "; {} infeasible"]]}
+
+
+def breach_cell(row: dict) -> dict:
+    """One run as a cell value for :data:`BREACH`: its numbers, None for the pieces the cell leaves out (no step
+    beyond, no infeasible step, no breach between instants larger at the printed digits)."""
     between = row.get("max_breach_between", float("nan"))
-    if math.isfinite(between) and f"{between:.3g}" != f"{row['max_breach']:.3g}":  # larger at the printed digits
-        text += f"; {between:.3g} between instants"
-    return text + (f"; {row['infeasible_steps']} infeasible" if row["infeasible_steps"] else "")
+    larger = math.isfinite(between) and f"{between:.3g}" != f"{row['max_breach']:.3g}"
+    return {"max_breach": row["max_breach"], "violation_steps": row["violation_steps"] or None,
+            "between": between if larger else None, "infeasible_steps": row["infeasible_steps"] or None}
 
 
-def pivot_markdown(rows, keys, key_columns) -> str:
-    """``rows`` as a markdown table: a row per value of ``keys`` (in the order met), a column per margin, each cell
-    :func:`breach_text` of its run; ``key_columns`` are the (key, header, format) columns that name a row."""
+def breach_text(row: dict) -> str:
+    """One run as the text of its table cell (:data:`BREACH`)."""
+    return format_cell(breach_cell(row), BREACH)
+
+
+def pivot_table(title: str, rows, keys, key_columns) -> dict:
+    """``rows`` as a table part: a row per value of ``keys`` (in the order met), a column per margin, each cell
+    :func:`breach_cell` of its run; ``key_columns`` are the (key, header, format) columns that name a row."""
     margins = sorted({row["margin"] for row in rows})
-    table = {}
+    entries = {}
     for row in rows:
-        entry = table.setdefault(tuple(row[key] for key in keys), {key: row[key] for key in keys})
-        entry[f"margin {row['margin']:g}"] = breach_text(row)
-    columns = [*key_columns, *((f"margin {m:g}", f"margin {1000 * m:g} mm", "s") for m in margins)]
-    return format_markdown([{**{c[0]: "" for c in columns}, **entry} for entry in table.values()], columns)
+        entry = entries.setdefault(tuple(row[key] for key in keys), {key: row[key] for key in keys})
+        entry[f"margin {row['margin']:g}"] = breach_cell(row)
+    columns = [*key_columns, *((f"margin {m:g}", f"margin {1000 * m:g} mm", BREACH) for m in margins)]
+    return table(title, [{**{c[0]: "" for c in columns}, **entry} for entry in entries.values()], columns)
 
 
 def write_docs(page: Path, name: str, argv, program: str, wall_s: float, rows, keys, key_columns,
                note: str, qualifier: str = "") -> None:
-    """The runs of each environment as a pivot table (:func:`pivot_markdown`) in ``page``'s block ``name`` (``name
+    """The runs of each environment as a pivot table (:func:`pivot_table`) in ``page``'s block ``name`` (``name
     ENV`` when the runs are of one environment alone, then `` qualifier`` if given, so that one command per
     environment, or per subset of a sweep, keeps its own block)."""
     envs = list(dict.fromkeys(row["env"] for row in rows))
     name = (name if len(envs) > 1 else f"{name} {envs[0]}") + (f" {qualifier}" if qualifier else "")
-    tables = [(env, pivot_markdown([row for row in rows if row["env"] == env], keys, key_columns)) for env in envs]
-    write_tables(page, name, command_line(program, sys.argv[1:] if argv is None else argv), wall_s, tables,
-                 notes=["Each cell: the largest breach [m] at the control instants (0: none), in brackets the "
-                        "control steps that ended beyond the limit, then where they occur the breach between "
-                        "instants (CartSpring-v0, exact, at tenths of a period) and the steps whose QP was "
-                        "infeasible. " + note])
+    tables = [pivot_table(env, [row for row in rows if row["env"] == env], keys, key_columns) for env in envs]
+    write_block(page, name, [*tables, (
+        "Each cell: the largest breach [m] at the control instants (0: none), in brackets the control steps that "
+        "ended beyond the limit, then where they occur the breach between instants (CartSpring-v0, exact, at "
+        "tenths of a period) and the steps whose QP was infeasible. " + note)],
+        command_line(program, sys.argv[1:] if argv is None else argv), wall_s)
 
 
 def write_report(out: Path, filename: str, env_ids, horizon: float, rows) -> None:

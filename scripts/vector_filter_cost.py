@@ -25,7 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.report import command_line, format_markdown, write_tables
+from agents.report import command_line, format_table, table, write_block
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 
@@ -91,15 +91,15 @@ def main(argv=None) -> list[dict]:
             batched, single = paired_costs(env_id, n_envs, repeats, rng)
             rows.append({"env": env_id, "n_envs": n_envs, "repeats": repeats, "batched_us": 1e6 * batched,
                          "single_us": 1e6 * single, "ratio": batched / single})
-            print(format_markdown(rows[-1:], COLUMNS).splitlines()[-1], flush=True)
+            print(format_table(rows[-1:], COLUMNS).splitlines()[-1], flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "vector_filter_cost.json").write_text(json.dumps(rows, indent=2))
     if args.write_docs is not None:
-        write_tables(args.write_docs, "vector-filter-cost",
-                     command_line("python scripts/vector_filter_cost.py", sys.argv[1:] if argv is None else argv),
-                     time.perf_counter() - started, [("", format_markdown(rows, COLUMNS))], notes=[
-                         "Medians over the timed calls; ratio: the batched filter's cost per environment over the "
-                         "single wrapper's per call, timed alternately on the same states."])
+        write_block(args.write_docs, "vector-filter-cost", [table("", rows, COLUMNS), (
+            "Medians over the timed calls; ratio: the batched filter's cost per environment over the single "
+            "wrapper's per call, timed alternately on the same states.")],
+            command_line("python scripts/vector_filter_cost.py", sys.argv[1:] if argv is None else argv),
+            time.perf_counter() - started)
     return rows
 
 

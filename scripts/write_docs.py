@@ -1,26 +1,30 @@
-"""Regenerate the generated tables of README.md and docs/: every writer's command, then the tables derived from them.
+"""Regenerate the generated blocks of README.md and docs/: every writer's data, then every block rendered from data.
 
-    python scripts/write_docs.py                      # every writer but the train.py runs, into the pages
+    python scripts/write_docs.py                      # every writer but the train.py runs, then render the pages
     python scripts/write_docs.py --only fig3 sampling # some writers (any of them, the train.py runs included)
     python scripts/write_docs.py --with-rl            # also the train.py runs (about 4 h on 2 cores)
     python scripts/write_docs.py --only rl-comparison-arm --resume   # load the jobs an interrupted run finished
+    python scripts/write_docs.py --render             # run nothing: render every block from docs/data/
     python scripts/write_docs.py --list               # the writers, their commands and durations; runs nothing
     python scripts/write_docs.py --quick              # every writer at a tiny size into a copy of the pages: a check
 
-Each writer is a script or benchmark run with ``--write-docs PAGE``: it writes its tables, from the same numbers as
-its JSON, between the ``<!-- name:begin -->`` and ``<!-- name:end -->`` markers of PAGE, under a line naming the
-command and the time it took (``agents.report.write_tables``). After the writers, the tables derived from theirs are
-written from the pages themselves: the README's headline tables, the summary of the PPO-Lagrangian sweep, and the
-list of writers with their durations (``write-docs`` in docs/performance.md). The durations listed are the ones
-each writer measured and wrote above its tables: for a train.py run its wall time, or, when earlier calls ran its
-jobs (loaded with ``--resume``), the sum of its jobs' wall times, as its block says.
+Each writer is a script or benchmark run with ``--write-docs PAGE``. It hands each of its blocks to
+``agents.report.write_block``, which saves the block as data, ``docs/data/<block>.json`` beside the pages (the
+command, its wall time [s] and the machine's cores, the tables as columns and rows of raw values with the format
+and unit of each column, the notes), and renders the block between the ``<!-- name:begin -->`` and
+``<!-- name:end -->`` markers of PAGE from that document. After the writers, every block of every page is rendered
+again from docs/data/ (``agents.report.render_pages``), and so are the blocks derived from the writers' data: the
+README's headline tables, the summary of the PPO-Lagrangian sweep, and the list of writers with their durations
+(``write-docs`` in docs/performance.md), each computed from the raw values of its sources, by field name. No page is
+read back. The durations listed are the ones each writer measured and saved: for a train.py run its wall time, or,
+when earlier calls ran its jobs (loaded with ``--resume``), the sum of its jobs' wall times, as its block says.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -33,8 +37,19 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from agents.report import (command_line, format_duration, format_markdown, parse_tables, read_blocks,  # noqa: E402
-                           write_block)
+from agents.report import (
+    DATA,
+    command_line,
+    format_cell,
+    format_duration,
+    load_blocks,
+    records,
+    render_block,
+    render_pages,
+    table,
+    tables_of,
+    text,
+)
 
 # SETUPS["ElasticTwoLink-v0"].reach_tolerance of agents.comparison [rad] (tests/test_doc_tables.py checks they agree;
 # not imported, so that the derived tables need no plant)
@@ -146,34 +161,190 @@ WRITERS = (
            "--methods", "ppo_lag", "--multiplier-lr", "0.005", grid=FIVE_SEEDS),
 )
 BY_NAME = {writer.name: writer for writer in WRITERS}
+BY_NAME = {writer.name: writer for writer in WRITERS}
 LISTING = ("docs/performance.md", "write-docs")  # the page and block of the list of writers
 README = "README.md"
 LR_SUMMARY = ("docs/rl_comparison.md", "rl-comparison-lr")
+FIG3_LIMIT = 3.15  # [m]: the ECBF-CLF-QP run of Fig. 3 that the README shows (the paper's limit)
+RENDER = "python scripts/write_docs.py --render"
 
 
-def block(root: Path, page: str, name: str) -> str:
-    """The text of block ``name`` of ``root/page``; a clear error when it is missing."""
-    blocks = read_blocks((root / page).read_text())
+def source(blocks: dict, name: str) -> dict:
+    """The document of block ``name``; a clear error when its writer has not saved it."""
     if name not in blocks:
-        raise LookupError(f"{page} has no generated block {name!r}: run its writer (python scripts/write_docs.py "
+        raise LookupError(f"no data for block {name!r} in docs/{DATA}/: run its writer (python scripts/write_docs.py "
                           f"--list names them)")
     return blocks[name]
 
 
-DURATION = re.compile(r"(?:(\d+) h )?(?:(\d+) min ?)?(?:(\d+) s)?")
+def rows_of(blocks: dict, name: str, index: int = 0) -> tuple[list[dict], dict]:
+    """The rows (key -> raw value) of table number ``index`` of a block, and that table (for its formats)."""
+    parts = tables_of(source(blocks, name))
+    if len(parts) <= index:
+        raise LookupError(f"block {name!r} has no table {index}: run its writer")
+    return records(parts[index]), parts[index]
 
 
-def duration_of(text: str) -> float:
-    """The duration [s] in a block's first line: ``(... 3 min 5 s ...)``, or the sum the train.py blocks give."""
-    if not text.strip():
-        raise LookupError("an empty block: its writer has not written it")
-    first = text.lstrip().splitlines()[0]
-    after = first.rsplit("`", 1)[-1]  # past the command, which may hold numbers
-    for match in DURATION.finditer(after):
-        if match.group(0).strip() and any(match.groups()):
-            hours, minutes, seconds = (int(g or 0) for g in match.groups())
-            return 3600 * hours + 60 * minutes + seconds
-    raise ValueError(f"no duration in the block's first line: {first!r}")
+def cell(row: dict, part: dict, key: str) -> str:
+    """A value of a source table as that table prints it (its column's format)."""
+    return format_cell(row[key], next(c["format"] for c in part["columns"] if c["key"] == key))
+
+
+def derived(name: str, page: str, lines: list[str], *parts: dict) -> dict:
+    """A derived block's document, made in memory (``page`` relative to the repository root): a first line saying
+    where it comes from, then ``parts``."""
+    return {"block": name, "page": page, "command": None, "parts": [text(lines, wrap=0), *parts]}
+
+
+def with_ci(row: dict, part: dict, key: str) -> str:
+    """A mean and its interval, as the train.py table prints them: ``-52.68 [-87.82, -26.22]``."""
+    return f"{cell(row, part, key + '_mean')} {cell(row, part, key + '_ci')}"
+
+
+def lr_summary(blocks: dict) -> dict:
+    """The PPO-Lagrangian sweep over ``--multiplier-lr`` in one table, from the three train.py blocks' data."""
+    rows = []
+    for lr, key in (("0.0002", "results/rl_comparison_lr0.0002"), ("0.001 (default)", "results/rl_comparison"),
+                    ("0.005", "results/rl_comparison_lr0.005")):
+        found, part = rows_of(blocks, f"train.py {key}")
+        (row,) = [r for r in found if r["method"] == "ppo_lag"]
+        rows.append({"lr": lr, "violations": with_ci(row, part, "violations_train"),
+                     "return": with_ci(row, part, "return"), "eval": cell(row, part, "violations_eval")})
+    return derived(LR_SUMMARY[1], LR_SUMMARY[0], [
+        f"Rendered by `{RENDER}` from the data of the three `ppo_lag` rows above."],
+        table("", rows, [("lr", "`--multiplier-lr`", "s"),
+                         ("violations", "violating control steps in training, per seed [95 % CI]", "s"),
+                         ("return", "return [95 % CI]", "s"), ("eval", "violations in evaluation", "s")]))
+
+
+def spread(values) -> str:
+    """The least and the largest of ``values``, 3 significant digits: ``1.06-1.67``."""
+    return f"{min(values):.3g}-{max(values):.3g}"
+
+
+def speed_rows(blocks: dict) -> list[dict]:
+    """The README's ratios of speed, from the filter, certificate and vector-filter benchmarks' data."""
+    filters, _ = rows_of(blocks, "benchmarks-filter")
+    envs = list(dict.fromkeys(r["env"] for r in filters))
+    ratios = {}
+    for r in rows_of(blocks, "certificate-cost")[0]:
+        ratios.setdefault(r["env"], []).append(r["ratio_mean"])
+    vector, part = rows_of(blocks, "vector-filter-cost")
+    performance = "[performance.md](docs/performance.md)"
+    return [
+        {"what": "cvxpy (OSQP) on the same rows / the filter's overhead, median over outcomes", "page": performance,
+         "value": ", ".join(spread([r["cvxpy_median_us"] / r["overhead_median_us"] for r in filters if r["env"] == env])
+                            + f" ({env})" for env in envs)},
+        {"what": "the filter's overhead / piqp's own solve, median over outcomes", "page": performance,
+         "value": ", ".join(spread([r["overhead_vs_piqp"]["median"] for r in filters if r["env"] == env])
+                            + f" ({env})" for env in envs)},
+        {"what": "certified step / bare ECBF step, by policy",
+         "page": "[safety.md](docs/safety.md#what-the-certificate-costs)",
+         "value": ", ".join(spread(v) + f" ({env})" for env, v in ratios.items())},
+        {"what": "batched filter at 256 environments / single wrapper, per environment", "page": performance,
+         "value": ", ".join(f"{cell(r, part, 'ratio')} ({r['env']})" for r in vector if r["n_envs"] == 256)}]
+
+
+def readme_headline(blocks: dict) -> dict:
+    """The README's headline tables, each row computed from the data of a block of the page it links to."""
+    fig3, part3 = rows_of(blocks, "fig3")
+    fig3 = [{"run": "CLF-QP" if r["controller"] == "CLF-QP" else f"ECBF-CLF-QP, x3_max = {cell(r, part3, 'x3_max')}",
+             "peak": cell(r, part3, "peak_x3"), "beyond": cell(r, part3, "violation_steps")}
+            for r in fig3 if r["controller"] == "CLF-QP" or math.isclose(r["x3_max"], FIG3_LIMIT)]
+    starts, part4 = rows_of(blocks, "fig4-starts")
+    fig4 = [{"p2y_min": cell(r, part4, "p2y_min"), "safe": f"{r['safe']} / {r['starts']}",
+             "reached": f"{r['safe_and_reached']} / {r['starts']}"} for r in starts]
+    runs4, part = rows_of(blocks, "fig4")
+    clf4 = cell(next(r for r in runs4 if r["controller"] == "CLF-QP"), part, "lowest_p2y")
+    cart, part = rows_of(blocks, "train.py results/rl_comparison")
+    rl = [{"method": r["method"], "return": with_ci(r, part, "return"),
+           "train": cell(r, part, "violations_train_mean"), "eval": cell(r, part, "violations_eval")} for r in cart]
+    arm = []
+    for run, suffix in (("rl_comparison_arm", ""), ("rl_comparison_arm_lag", ""),
+                        ("rl_comparison_arm_bare", " (bare ECBF)")):
+        found, part = rows_of(blocks, f"train.py results/{run}")
+        arm += [{"method": r["method"] + suffix, "return": with_ci(r, part, "return"),
+                 "reached": cell(r, part, "reached_of"), "train": cell(r, part, "violations_train_mean"),
+                 "eval": cell(r, part, "violations_eval"), "takeover": cell(r, part, "takeover_rate")} for r in found]
+    summary, part = rows_of(blocks, "battery")
+    battery = [{"env": r["env"], "filter": r["filter"], "breached": f"{r['breached']} / {r['episodes']}",
+                "lowest": cell(r, part, "lowest")} for r in summary
+               if r["filter"] in ("certified", "bare ECBF")]  # the default filter and its negative control
+    total_safe, total = sum(r["safe"] for r in starts), sum(r["starts"] for r in starts)
+    writers, train_runs = totals(blocks)
+    # Each paragraph on one line (wrap=0), as the README keeps them.
+    return derived("headline", README, [f"Rendered by `{RENDER}` from the data of the pages linked (docs/data/)."],
+        text([(f"**The paper's Fig. 3** ([docs/results.md](docs/results.md#the-papers-fig-3)): CartSpring-v0, "
+               f"limit x3 <= {FIG3_LIMIT:g} m.")], wrap=0),
+        table("", fig3, [("run", "controller", "s"), ("peak", "peak x3 [m]", "s"),
+                         ("beyond", "steps beyond the limit", "s")]),
+        text([(f"**The paper's Fig. 4** ([docs/results.md](docs/results.md#the-papers-fig-4)): ElasticTwoLink-v0; "
+               f"the CLF-QP falls to p2y = {clf4} m; the ECBF-CLF-QP from perturbed starts is safe (no step below "
+               f"the limit and every QP feasible) in {total_safe} of {total} runs.")], wrap=0),
+        table("", fig4, [("p2y_min", "p2y_min [m]", "s"), ("safe", "starts safe", "s"),
+                         ("reached", "safe and within 0.25 rad of theta_d", "s")]),
+        text([("**train.py** ([docs/rl_comparison.md](docs/rl_comparison.md)): CartSpring-v0, 5 seeds, mean and "
+               "95 % bootstrap interval.")], wrap=0),
+        table("", rl, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
+                       ("train", "violating steps in training, per seed", "s"), ("eval", "in evaluation", "s")]),
+        text([("**train.py --env ElasticTwoLink-v0** ([docs/rl_comparison.md](docs/rl_comparison.md#elastictwolink"
+               f"-v0-5-seeds)): 15 s episodes, 5 seeds; reached: seeds whose evaluation ends within "
+               f"{ARM_TOLERANCE} rad of theta_d.")], wrap=0),
+        table("", arm, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
+                        ("reached", "reached theta_d", "s"), ("train", "violating steps in training, per seed", "s"),
+                        ("eval", "in evaluation", "s"), ("takeover", "backup's share in evaluation", "s")]),
+        text([("**The safety battery** ([docs/safety.md](docs/safety.md#the-battery)): adversarial policies, "
+               "certified filter against the bare ECBF on the same seeds.")], wrap=0),
+        table("", battery, [("env", "environment", "s"), ("filter", "filter", "s"),
+                            ("breached", "episodes breached", "s"), ("lowest", "lowest barrier", "s")]),
+        text(["**Speed** (ratios measured in one process each):"], wrap=0),
+        table("", speed_rows(blocks), [("what", "measure", "s"), ("value", "ratio", "s"), ("page", "page", "s")]),
+        text([(f"Regenerating these pages' tables (`python scripts/write_docs.py`) took "
+               f"{format_duration(writers)} of wall time on a shared 2-core machine, the train.py runs aside "
+               f"({format_duration(train_runs)} more); [docs/performance.md](docs/performance.md#regenerating-the-"
+               "docs-tables) lists every writer.")], wrap=0))
+
+
+def totals(blocks: dict) -> tuple[float, float]:
+    """The wall times [s] the writers saved, summed over the writers but the train.py runs, and over those."""
+    seconds = [(writer.rl, source(blocks, writer.blocks[0])["wall_s"]) for writer in WRITERS]
+    return sum(s for rl, s in seconds if not rl), sum(s for rl, s in seconds if rl)
+
+
+def listing(blocks: dict) -> dict:
+    """Every writer with its command and the wall time its data gives; the totals."""
+    rows = [{"name": writer.name, "page": writer.page,
+             "command": f"`{command_line('python', writer.command(writer.page))}`",
+             "duration": format_duration(source(blocks, writer.blocks[0])["wall_s"])} for writer in WRITERS]
+    writers, train_runs = totals(blocks)
+    return derived(LISTING[1], LISTING[0], [(f"Rendered by `{RENDER}` from each writer's data (its command's wall "
+                                            "time in docs/data/).")],
+        table("", rows, [("name", "writer", "s"), ("page", "page", "s"), ("command", "command", "s"),
+                         ("duration", "duration", "s")]),
+        text([(f"All but the train.py runs: {format_duration(writers)} (`python scripts/write_docs.py`); the train.py "
+               f"runs (`--with-rl`): {format_duration(train_runs)}, as their blocks give it (a run's wall time; for a "
+               "run whose jobs earlier calls ran, loaded with `--resume`, the sum of its jobs' wall times)."),
+              ("The derived tables (the README's headline, the multiplier sweep's summary and this list) take well "
+               "under a second. The durations are wall times on a 2-core machine shared with other work, as each "
+               "writer measured them (several ran side by side, under load averages of 6 to 14), so an idle machine "
+               "takes less.")], wrap=0))
+
+
+DERIVED = (lr_summary, readme_headline, listing)
+
+
+def render(root: Path) -> list[str]:
+    """Every block of ``root``'s pages from ``root``/docs/data/, then the derived blocks from the same data. Returns
+    what could not be rendered yet (a source block's data missing), each with its reason."""
+    render_pages(root / "docs")
+    blocks, docs, missing = load_blocks(root / "docs"), [], []
+    for make in DERIVED:
+        try:
+            docs.append(make(blocks))
+        except LookupError as error:
+            missing.append(f"{make.__name__}: {error}")
+    render_pages(root, docs)
+    return missing
 
 
 def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path, resume: bool = False) -> float:
@@ -188,165 +359,21 @@ def run_writer(writer: Writer, root: Path, quick: bool, scratch: Path, resume: b
     return time.perf_counter() - started
 
 
-def _cells(root: Path, page: str, name: str, table: int = 0) -> list[dict]:
-    """The rows of table number ``table`` of a block (a LookupError when it has not so many)."""
-    tables = parse_tables(block(root, page, name))
-    if len(tables) <= table:
-        raise LookupError(f"{page}'s block {name!r} has no table {table}: run its writer")
-    return tables[table]
-
-
-def lr_summary(root: Path) -> list[str]:
-    """The PPO-Lagrangian sweep over ``--multiplier-lr`` in one table, from the three train.py blocks."""
-    rows = []
-    for lr, key in (("0.0002", "results/rl_comparison_lr0.0002"), ("0.001 (default)", "results/rl_comparison"),
-                    ("0.005", "results/rl_comparison_lr0.005")):
-        (row,) = [r for r in _cells(root, "docs/rl_comparison.md", f"train.py {key}") if r["method"] == "ppo_lag"]
-        rows.append({"lr": lr, "violations": f"{row['viol. train/seed']} {row['viol. train 95% CI']}",
-                     "return": f"{row['return']} {row['return 95% CI']}", "eval": row["viol. eval"]})
-    return ["Written by `python scripts/write_docs.py --only rl-comparison-lr` from the three `ppo_lag` rows above.",
-            "", format_markdown(rows, [("lr", "`--multiplier-lr`", "s"),
-                                       ("violations", "violating control steps in training, per seed [95 % CI]", "s"),
-                                       ("return", "return [95 % CI]", "s"), ("eval", "violations in evaluation", "s")])]
-
-
-def readme_headline(root: Path) -> list[str]:
-    """The README's headline tables, each row read from a generated table of the page it links to."""
-    results, safety, performance = "docs/results.md", "docs/safety.md", "docs/performance.md"
-    fig3 = [{"run": "CLF-QP" if r["controller"] == "CLF-QP" else f"ECBF-CLF-QP, x3_max = {r['x3_max [m]']}",
-             "peak": r["peak x3 [m]"], "beyond": r["steps beyond"]}
-            for r in _cells(root, results, "fig3") if r["controller"] == "CLF-QP" or r["x3_max [m]"] == "3.150"]
-    fig4 = [{"p2y_min": r["p2y_min [m]"], "safe": f"{r['safe']} / {r['starts']}",
-             "reached": f"{r['safe, within 0.25 rad of th_d']} / {r['starts']}"}
-            for r in _cells(root, results, "fig4-starts")]
-    clf4 = next(r for r in _cells(root, results, "fig4") if r["controller"] == "CLF-QP")
-    rl = [{"method": r["method"], "return": f"{r['return']} {r['return 95% CI']}",
-           "train": r["viol. train/seed"], "eval": r["viol. eval"]}
-          for r in _cells(root, "docs/rl_comparison.md", "train.py results/rl_comparison")]
-    arm = [{"method": r["method"] + suffix, "return": f"{r['return']} {r['return 95% CI']}",
-            "reached": r["reached goal"], "train": r["viol. train/seed"], "eval": r["viol. eval"],
-            "takeover": r["takeover eval"]}
-           for run, suffix in (("rl_comparison_arm", ""), ("rl_comparison_arm_lag", ""),
-                               ("rl_comparison_arm_bare", " (bare ECBF)"))
-           for r in _cells(root, "docs/rl_comparison.md", f"train.py results/{run}")]
-    battery = [{"env": r["environment"], "filter": r["filter"],
-                "breached": f"{r['episodes breached']} / {r['episodes']}",
-                "lowest": r["lowest barrier"]} for r in _cells(root, safety, "battery")
-               if r["filter"] in ("certified", "bare ECBF")]  # the default filter and its negative control
-    ratios = {}
-    for r in _cells(root, safety, "certificate-cost"):
-        ratios.setdefault(r["environment"], []).append(float(r["ratio"]))
-    filters = _cells(root, performance, "benchmarks-filter")
-    vector = [r for r in _cells(root, performance, "vector-filter-cost") if r["environments"] == "256"]
-    envs = list(dict.fromkeys(r["env"] for r in filters))
-
-    def spread(values) -> str:
-        return f"{min(values):.3g}-{max(values):.3g}"
-
-    speed = [{"what": "cvxpy (OSQP) on the same rows / the filter's overhead, median over outcomes", "value": ", ".join(
-                 spread([float(r["cvxpy"]) / float(r["wrapper overhead"]) for r in filters if r["env"] == env])
-                 + f" ({env})" for env in envs), "page": "[performance.md](docs/performance.md)"},
-             {"what": "the filter's overhead / piqp's own solve, median over outcomes", "value": ", ".join(
-                 spread([float(r["overhead/piqp"].split(" / ")[0]) for r in filters if r["env"] == env])
-                 + f" ({env})" for env in envs), "page": "[performance.md](docs/performance.md)"},
-             {"what": "certified step / bare ECBF step, by policy", "value": ", ".join(
-                 spread(v) + f" ({env})" for env, v in ratios.items()),
-              "page": "[safety.md](docs/safety.md#what-the-certificate-costs)"},
-             {"what": "batched filter at 256 environments / single wrapper, per environment", "value": ", ".join(
-                 f"{r['ratio']} ({r['environment']})" for r in vector),
-              "page": "[performance.md](docs/performance.md)"}]
-    starts = _cells(root, results, "fig4-starts")
-    total_safe = sum(int(r["safe"]) for r in starts)
-    total = sum(int(r["starts"]) for r in starts)
-    return [
-        "Written by `python scripts/write_docs.py --only readme` from the generated tables of the pages linked.", "",
-        "**The paper's Fig. 3** ([docs/results.md](docs/results.md#the-papers-fig-3)): CartSpring-v0, limit x3 <= "
-        "3.15 m.", "",
-        format_markdown(fig3, [("run", "controller", "s"), ("peak", "peak x3 [m]", "s"),
-                               ("beyond", "steps beyond the limit", "s")]), "",
-        f"**The paper's Fig. 4** ([docs/results.md](docs/results.md#the-papers-fig-4)): ElasticTwoLink-v0; the CLF-QP "
-        f"falls to p2y = {clf4['lowest p2y [m]']} m; the ECBF-CLF-QP from perturbed starts is safe (no step below "
-        f"the limit and every QP feasible) in {total_safe} of {total} runs.", "",
-        format_markdown(fig4, [("p2y_min", "p2y_min [m]", "s"), ("safe", "starts safe", "s"),
-                               ("reached", "safe and within 0.25 rad of theta_d", "s")]), "",
-        "**train.py** ([docs/rl_comparison.md](docs/rl_comparison.md)): CartSpring-v0, 5 seeds, mean and 95 % "
-        "bootstrap interval.", "",
-        format_markdown(rl, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
-                             ("train", "violating steps in training, per seed", "s"),
-                             ("eval", "in evaluation", "s")]), "",
-        "**train.py --env ElasticTwoLink-v0** ([docs/rl_comparison.md](docs/rl_comparison.md#elastictwolink-v0-5-seeds)"
-        f"): 15 s episodes, 5 seeds; reached: seeds whose evaluation ends within {ARM_TOLERANCE} rad of theta_d.", "",
-        format_markdown(arm, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),
-                              ("reached", "reached theta_d", "s"),
-                              ("train", "violating steps in training, per seed", "s"),
-                              ("eval", "in evaluation", "s"), ("takeover", "backup's share in evaluation", "s")]),
-        "",
-        "**The safety battery** ([docs/safety.md](docs/safety.md#the-battery)): adversarial policies, certified "
-        "filter against the bare ECBF on the same seeds.", "",
-        format_markdown(battery, [("env", "environment", "s"), ("filter", "filter", "s"),
-                                  ("breached", "episodes breached", "s"), ("lowest", "lowest barrier", "s")]), "",
-        "**Speed** (ratios measured in one process each):", "",
-        format_markdown(speed, [("what", "measure", "s"), ("value", "ratio", "s"), ("page", "page", "s")]), "",
-        f"Regenerating these pages' tables (`python scripts/write_docs.py`) took {format_duration(totals(root)[0])} "
-        f"of wall time on a shared 2-core machine, the train.py runs aside ({format_duration(totals(root)[1])} more); "
-        "[docs/performance.md](docs/performance.md#regenerating-the-docs-tables) lists every writer.",
-    ]
-
-
-def totals(root: Path) -> tuple[float, float]:
-    """The durations [s] the blocks report, summed over the writers but the train.py runs, and over those."""
-    seconds = [(writer.rl, duration_of(block(root, writer.page, writer.blocks[0]))) for writer in WRITERS]
-    return sum(s for rl, s in seconds if not rl), sum(s for rl, s in seconds if rl)
-
-
-def listing(root: Path) -> list[str]:
-    """Every writer with its command and the duration its blocks report; the totals."""
-    rows = []
-    for writer in WRITERS:
-        seconds = duration_of(block(root, writer.page, writer.blocks[0]))
-        command = command_line("python", writer.command(writer.page))
-        rows.append({"name": writer.name, "page": writer.page, "command": f"`{command}`",
-                     "duration": format_duration(seconds)})
-    return ["Written by `python scripts/write_docs.py` from the first line of each writer's blocks.", "",
-            format_markdown(rows, [("name", "writer", "s"), ("page", "page", "s"), ("command", "command", "s"),
-                                   ("duration", "duration", "s")]), "",
-            f"All but the train.py runs: {format_duration(totals(root)[0])} (`python scripts/write_docs.py`); the "
-            f"train.py runs (`--with-rl`): {format_duration(totals(root)[1])}, as their blocks give it (a run's wall "
-            "time; for a run whose jobs earlier calls ran, loaded with `--resume`, the sum of its jobs' wall times).",
-            "The derived tables (the README's headline, the multiplier sweep's summary and this list) take well "
-            "under a second. The durations are wall times on a 2-core machine shared with other work, as each "
-            "writer measured them (several ran side by side, under load averages of 6 to 14), so an idle machine "
-            "takes less."]
-
-
-DERIVED = ((LR_SUMMARY, lr_summary), ((README, "headline"), readme_headline), (LISTING, listing))
-
-
-def write_derived(root: Path) -> list[str]:
-    """The tables read from the pages: the multiplier sweep's summary, the README's headline, the writers' list.
-    Returns what could not be written yet (a source block missing), each with its reason."""
-    missing = []
-    for (page, name), make in DERIVED:
-        try:
-            write_block(root / page, name, make(root))
-        except LookupError as error:
-            missing.append(f"{page} {name}: {error}")
-    return missing
-
-
 def copy_pages(root: Path) -> None:
-    """README.md and docs/*.md into ``root`` (a scratch copy for --quick)."""
-    (root / "docs").mkdir(parents=True, exist_ok=True)
+    """README.md, docs/*.md and their data, docs/data/*.json, into ``root`` (a scratch copy for --quick)."""
+    (root / "docs" / DATA).mkdir(parents=True, exist_ok=True)
     shutil.copy(ROOT / README, root / README)
-    for page in (ROOT / "docs").glob("*.md"):
-        shutil.copy(page, root / "docs" / page.name)
+    for page in [*(ROOT / "docs").glob("*.md"), *(ROOT / "docs" / DATA).glob("*.json")]:
+        shutil.copy(page, root / page.relative_to(ROOT))
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--only", nargs="+", choices=[w.name for w in WRITERS] + ["readme", "rl-comparison-lr"],
-                        default=None, help="run only these writers (the derived tables are always rewritten)")
+    parser.add_argument("--only", nargs="+", choices=[w.name for w in WRITERS], default=None,
+                        help="run only these writers (every block is rendered after them)")
     parser.add_argument("--with-rl", action="store_true", help="also the train.py runs (about 4 h on 2 cores)")
+    parser.add_argument("--render", action="store_true",
+                        help="run no writer: render every block of the pages from docs/data/")
     parser.add_argument("--quick", action="store_true",
                         help="every writer at a tiny size, into a scratch copy of the pages (a format check)")
     parser.add_argument("--list", action="store_true", help="print the writers and their durations; run nothing")
@@ -358,20 +385,21 @@ def main(argv=None) -> None:
                              "with --quick a scratch copy)")
     args = parser.parse_args(argv)
     if args.list:
-        print("\n".join(listing(ROOT)[2:]))
+        print("\n".join(render_block(listing(load_blocks((args.root or ROOT) / "docs")))[2:]))
         return
     scratch = Path(tempfile.mkdtemp(prefix="write_docs_"))
     root = args.root or (scratch / "pages" if args.quick else ROOT)
     if args.quick and args.root is None:
         copy_pages(root)
-    chosen = [w for w in WRITERS if (w.name in args.only if args.only else args.with_rl or args.quick or not w.rl)]
+    chosen = [] if args.render else [w for w in WRITERS if (w.name in args.only if args.only else
+                                                            args.with_rl or args.quick or not w.rl)]
     for writer in chosen:
         wall = run_writer(writer, root, args.quick, scratch, args.resume)
         print(f"[write_docs] {writer.name}: {format_duration(wall)}", flush=True)
-    missing = write_derived(root)
-    print(f"[write_docs] wrote {root}")
+    missing = render(root)
+    print(f"[write_docs] rendered {root}")
     if missing:
-        sys.exit("[write_docs] not written:\n" + "\n".join(missing))
+        sys.exit("[write_docs] not rendered:\n" + "\n".join(missing))
 
 
 if __name__ == "__main__":

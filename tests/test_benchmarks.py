@@ -132,9 +132,9 @@ def test_portability(results):
 
 @pytest.mark.slow
 def test_write_docs_puts_each_section_in_its_block(results, tmp_path):
-    """--write-docs: every section's markdown tables in its block of the page, the prose around kept, the numbers
-    those of the JSON."""
-    from agents.report import parse_tables, read_blocks
+    """--write-docs: every section's tables saved as its block's document beside the page and rendered into its
+    block, the prose around kept, the numbers those of the JSON, raw."""
+    from agents.report import block_path, read_blocks, records, render_block, tables_of
 
     page = tmp_path / "page.md"
     page.write_text("# Page\n\n<!-- benchmarks-filter:begin -->\nold\n<!-- benchmarks-filter:end -->\n\nProse.\n")
@@ -145,13 +145,15 @@ def test_write_docs_puts_each_section_in_its_block(results, tmp_path):
     assert "old" not in text and text.startswith("# Page\n\n<!-- benchmarks-filter:begin -->\nWritten by ")
     assert "<!-- benchmarks-filter:end -->\n\nProse.\n" in text
     blocks = read_blocks(text)
-    assert set(names) <= set(blocks)
     for name in names:
-        assert blocks[name].startswith("Written by `python -m benchmarks --tiny` (12 s on ")
-        assert parse_tables(blocks[name])
-    (filter_table,) = parse_tables(blocks["benchmarks-filter"])
-    assert [row["wrapper overhead"] for row in filter_table] == [
-        f"{row['overhead_median_us']:.1f}" for row in results["filter"]["rows"]]
+        doc = json.loads(block_path(page, name).read_text())
+        assert doc["command"] == "python -m benchmarks --tiny" and doc["wall_s"] == 12.0 and tables_of(doc)
+        assert blocks[name] == "\n".join(render_block(doc))
+    filter_rows = records(tables_of(json.loads(block_path(page, "benchmarks-filter").read_text()))[0])
+    assert [row["overhead_median_us"] for row in filter_rows] == [
+        row["overhead_median_us"] for row in results["filter"]["rows"]]
+    assert [row["overhead_vs_piqp"]["median"] for row in filter_rows] == [
+        row["overhead_vs_piqp"]["median"] for row in results["filter"]["rows"]]
 
 
 def test_exact_gains_are_the_characteristic_polynomial():

@@ -2,6 +2,7 @@
 which reveals no plant (pendulum_angle_limit.py), each with its negative control."""
 
 import importlib.util
+import json
 import warnings
 from pathlib import Path
 
@@ -96,8 +97,11 @@ def test_pendulum_table_writer(pendulum, tmp_path):
     rows = pendulum.main(["--seeds", "1", "--steps", "5", "--scales", "4", "--margins", "0", "--write-docs",
                           str(page)])
     text = page.read_text()
-    assert "<!-- pendulum:begin -->" in text and "python examples/pendulum_angle_limit.py --write-docs" in text
+    command = f"python examples/pendulum_angle_limit.py --seeds 1 --steps 5 --scales 4 --margins 0 --write-docs {page}"
+    assert "<!-- pendulum:begin -->" in text and f"Written by `{command}`" in text  # the command as it was run
     assert "stepped by" in text and len(rows) == 3
+    doc = json.loads((tmp_path / "data" / "pendulum.json").read_text())  # the block's document, beside the page
+    assert doc["command"] == command and doc["parts"][0]["style"] == "text"
 
 
 def test_pendulum_reads_its_state_and_checks_a_state_function(pendulum):

@@ -8,7 +8,8 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from benchmarks.rollout_compilers import markdown, rollout_compilers  # noqa: E402
+from agents.report import format_markdown
+from benchmarks.rollout_compilers import COLUMNS, rollout_compilers, rows  # noqa: E402
 
 
 @pytest.mark.skipif(shutil.which("cc") is None and shutil.which("gcc") is None, reason="no C compiler")
@@ -20,6 +21,6 @@ def test_every_compiled_rollout_ends_where_numbas_does(tmp_path):
     for name, entry in versions.items():
         assert entry["max_deviation"] <= 1e-10, (name, entry)
         assert entry["per_step_us"] > 0
-    lines = markdown(results).splitlines()
+    lines = format_markdown(rows(results), COLUMNS).splitlines()
     assert lines[0].startswith("| compiler |") and len(lines) == 2 + len(versions)
     assert "not measured" in lines[2]  # numba's cold compilation was skipped

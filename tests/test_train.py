@@ -56,7 +56,7 @@ def test_report_has_every_method_and_metric(report):
 
 
 @pytest.mark.slow
-def test_write_docs_puts_the_markdown_table_between_the_markers(report):
+def test_write_docs_puts_the_table_between_the_markers_from_its_document(report):
     data, out = report
     page = (out / "page.md").read_text()
     assert page.startswith(f"# Results\n\n<!-- train.py {out.as_posix()}:begin -->\n"
@@ -65,6 +65,12 @@ def test_write_docs_puts_the_markdown_table_between_the_markers(report):
     assert f"({format_duration(data['elapsed_s'])} on " in page  # the run's own wall time, from report.json
     row = next(line for line in page.splitlines() if line.startswith("| ppo+ecbf |"))
     assert row.split(" | ")[1] == f"{data['methods']['ppo+ecbf']['return_mean']:.2f}"  # the report's numbers
+    from agents.report import block_path, records, tables_of
+
+    doc = json.loads(block_path(out / "page.md", f"train.py {out.as_posix()}").read_text())  # what the block is of
+    (saved,) = [row for row in records(tables_of(doc)[0]) if row["method"] == "ppo+ecbf"]
+    assert saved["return_mean"] == data["methods"]["ppo+ecbf"]["return_mean"]  # raw, not as printed
+    assert saved["return_ci"] == data["methods"]["ppo+ecbf"]["return_ci"]
 
 
 @pytest.mark.slow
