@@ -52,7 +52,7 @@ def test_report_has_every_method_and_metric(report):
         assert min(metrics["returns"]) <= low <= metrics["return_mean"] <= high <= max(metrics["returns"])
     assert data["args"]["timesteps"] == 256 and data["versions"]["stable_baselines3"]
     from agents.comparison import SETUPS
-    from agents.report import describe_filter
+    from agents.filter_description import describe_filter
 
     for name in ("controller_filter", "learning_filter"):  # the run's filters, as they were built
         assert data["setup"][name] == describe_filter(getattr(SETUPS["CartSpring-v0"], name))
@@ -61,7 +61,7 @@ def test_report_has_every_method_and_metric(report):
 
 
 @pytest.mark.slow
-def test_write_docs_puts_the_markdown_table_between_the_markers(report):
+def test_write_docs_puts_the_table_between_the_markers_from_its_document(report):
     data, out = report
     page = (out / "page.md").read_text()
     assert page.startswith(f"# Results\n\n<!-- train.py {out.as_posix()}:begin -->\n"
@@ -70,6 +70,12 @@ def test_write_docs_puts_the_markdown_table_between_the_markers(report):
     assert f"({format_duration(data['elapsed_s'])} on " in page  # the run's own wall time, from report.json
     row = next(line for line in page.splitlines() if line.startswith("| ppo+ecbf |"))
     assert row.split(" | ")[1] == f"{data['methods']['ppo+ecbf']['return_mean']:.2f}"  # the report's numbers
+    from agents.report import block_path, records, tables_of
+
+    doc = json.loads(block_path(out / "page.md", f"train.py {out.as_posix()}").read_text())  # what the block is of
+    (saved,) = [row for row in records(tables_of(doc)[0]) if row["method"] == "ppo+ecbf"]
+    assert saved["return_mean"] == data["methods"]["ppo+ecbf"]["return_mean"]  # raw, not as printed
+    assert saved["return_ci"] == data["methods"]["ppo+ecbf"]["return_ci"]
 
 
 @pytest.mark.slow
@@ -299,7 +305,7 @@ def test_the_report_describes_every_option_of_each_filter():
     """describe_filter: every FilterOptions field, barriers as their expressions (the arm's motor speeds) or the
     environment's own, JSON-able; a barrier callable needs the plant to be written out."""
     from agents.comparison import SETUPS
-    from agents.report import describe_filter
+    from agents.filter_description import describe_filter
 
     arm = SETUPS["ElasticTwoLink-v0"]
     plant = arm.make(None).unwrapped.plant
