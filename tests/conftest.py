@@ -1,5 +1,6 @@
-"""Shared fixtures: the paper's CartSpring settings; headless rendering."""
+"""Shared fixtures: the paper's CartSpring settings; headless rendering; results computed once per session."""
 
+import json
 import os
 
 import pytest
@@ -15,3 +16,28 @@ PAPER_POLES = list(CART_SPRING_POLES)  # p_b of Sec. IV.A
 @pytest.fixture
 def paper_poles():
     return list(PAPER_POLES)
+
+
+def computed_once(tmp_path_factory, name: str, compute):
+    """``compute(folder)`` -> a JSON-able value, run once per test session even under pytest-xdist, whose workers
+    would each run a module-scoped fixture again (a minute each for train.py's and the benchmarks' runs): the first
+    worker computes it in a folder all workers share, under a lock, and the others read its result and folder.
+    Without xdist (or without ``fcntl``) it simply computes. Returns (value, folder)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: each worker computes its own
+        worker = None
+    if worker is None:
+        folder = tmp_path_factory.mktemp(name)
+        return compute(folder), folder
+    shared = tmp_path_factory.getbasetemp().parent  # the session's folder, above each worker's
+    folder, result = shared / name, shared / f"{name}.json"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if result.exists():
+            return json.loads(result.read_text()), folder
+        folder.mkdir(exist_ok=True)
+        value = compute(folder)
+        result.write_text(json.dumps(value))
+        return value, folder

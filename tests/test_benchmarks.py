@@ -9,6 +9,8 @@ import math
 import numpy as np
 import pytest
 
+from tests.conftest import computed_once
+
 pytest.importorskip("cvxpy")
 pytest.importorskip("stable_baselines3")
 
@@ -33,13 +35,16 @@ def assert_ratio(value):
     assert set(value) == {"median", "p99"} and all(positive_finite(v) for v in value.values()), value
 
 
-@pytest.fixture(scope="module")
-def results(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bench")
+def bench_once(out):
     results = bench.run(TINY)
     (out / "benchmarks.json").write_text(json.dumps(bench._finite_or_null(results), allow_nan=False))
     bench.tables(results)  # every table formats
     return json.loads((out / "benchmarks.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    return computed_once(tmp_path_factory, "bench", bench_once)[0]  # one run for every xdist worker
 
 
 @pytest.mark.slow

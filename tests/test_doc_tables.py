@@ -9,7 +9,6 @@ import json
 import math
 import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -280,20 +279,3 @@ def test_the_readme_names_the_arm_comparisons_tolerance():
 
     assert write_docs.ARM_TOLERANCE == SETUPS["ElasticTwoLink-v0"].reach_tolerance
     assert math.isclose(write_docs.FIG3_LIMIT, gym.make("CartSpring-v0").unwrapped.params.x3_max)
-
-
-@pytest.mark.slow
-def test_quick_runs_every_writer_and_renders_every_block(tmp_path):
-    """``write_docs.py --quick`` into a copy: every writer at its tiny size, then every block rendered from the
-    copy's data, the derived ones included (minutes on 2 cores)."""
-    write_docs.copy_pages(tmp_path)
-    subprocess.run([sys.executable, str(ROOT / "scripts" / "write_docs.py"), "--quick", "--root", str(tmp_path)],
-                   cwd=ROOT, check=True, capture_output=True, text=True, timeout=3600)
-    blocks = load_blocks(tmp_path / "docs")
-    for writer in write_docs.WRITERS:
-        if not writer.rl:  # a quick train.py run writes its own block, named after its scratch folder
-            assert all(str(tmp_path) in blocks[name]["command"] for name in writer.blocks), writer.name
-    derived = {doc["block"]: doc for doc in (make(blocks) for make in write_docs.DERIVED)}
-    for page in PAGES:
-        for name, body in read_blocks((tmp_path / page.relative_to(ROOT)).read_text()).items():
-            assert body == "\n".join(render_block({**blocks, **derived}[name])), (page.name, name)

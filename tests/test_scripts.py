@@ -61,24 +61,33 @@ def test_fig4_script_perturbed_starts(tmp_path):
 
 
 def test_safety_battery_writes_its_table_and_the_bare_ecbf_breaches(tmp_path):
-    """A small battery on CartSpring-v0: the certified filters (plain, blending, a longer horizon) never breach; on
-    the same seeds
-    the bare ECBF does (from the resonant square wave at a random certified start), and the table lands between
-    the page's markers."""
+    """A small battery on CartSpring-v0: the certified filter never breaches; on the same seeds the bare ECBF does
+    (from the resonant square wave at a random certified start), and the table lands between the page's markers."""
     page = tmp_path / "safety.md"
     page.write_text("# page\n<!-- battery:begin -->\nold\n<!-- battery:end -->\ntail\n")
     run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "20",
-               "--search", "1", "--seed", "0", "--blend-steps", "2", "--cart-backup-horizon", "48",
-               "--out", str(tmp_path), "--write-docs", str(page))
+               "--search", "1", "--seed", "0", "--out", str(tmp_path), "--write-docs", str(page))
     report = json.loads((tmp_path / "battery.json").read_text())
-    certified = [r for r in report["rows"] if r["filter"] != "bare ECBF"]
-    assert {r["filter"] for r in certified} == {"certified", "certified, blend 2", "certified, backup horizon 48 s"}
+    assert {r["filter"] for r in report["rows"]} == {"certified", "bare ECBF"}
+    certified = [r for r in report["rows"] if r["filter"] == "certified"]
     bare = [r for r in report["rows"] if r["filter"] == "bare ECBF"]
     assert certified and all(r["violations"] == 0 and r["between"] == 0 for r in certified)
     assert any(r["violations"] + r["between"] > 0 for r in bare)
     text = page.read_text()
     assert "old" not in text and text.endswith("tail\n") and "python scripts/safety_battery.py --env" in text
     assert "episodes breached" in text
+
+
+def test_safety_battery_runs_the_certificate_variants_it_is_asked_for(tmp_path):
+    """--blend-steps and --cart-backup-horizon add their filters to the same episodes (short ones here: the
+    variants' safety is the certificate's tests' and the full battery's, docs/safety.md)."""
+    run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "0", "--cart-horizon", "3",
+               "--search", "0", "--seed", "0", "--blend-steps", "2", "--cart-backup-horizon", "48",
+               "--out", str(tmp_path))
+    rows = json.loads((tmp_path / "battery.json").read_text())["rows"]
+    assert {r["filter"] for r in rows} == {"certified", "certified, blend 2", "certified, backup horizon 48 s",
+                                           "bare ECBF"}
+    assert all(r["violations"] == 0 and r["between"] == 0 for r in rows if r["filter"] != "bare ECBF")
 
 
 def test_certified_share_script(tmp_path):

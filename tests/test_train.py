@@ -14,6 +14,7 @@ pytest.importorskip("stable_baselines3")
 
 import safe_envs  # noqa: F401
 from agents.comparison import DEFAULT_METHODS, METHODS, HeldPolicy
+from tests.conftest import computed_once
 from agents.ppo import ActionRepeat, make_rl_env, train_ppo
 from agents.report import format_duration
 from safe_envs.paper import CART_SPRING_POLES
@@ -25,9 +26,7 @@ KEYS = {"return_mean", "return_std", "violations_train", "violations_eval", "max
         "violations_eval_mean", "violations_eval_ci"}
 
 
-@pytest.fixture(scope="module")
-def report(tmp_path_factory):
-    out = tmp_path_factory.mktemp("train")
+def train_once(out):
     # A page whose table train.py replaces between its markers, keeping the prose around it.
     (out / "page.md").write_text(f"# Results\n\n<!-- train.py {out.as_posix()}:begin -->\nold\n"
                                  f"<!-- train.py {out.as_posix()}:end -->\n\nProse after.\n")
@@ -37,7 +36,12 @@ def report(tmp_path_factory):
         capture_output=True, text=True, timeout=300, check=True,
     )
     assert "ppo+ecbf" in completed.stdout  # the table is printed
-    return json.loads((out / "report.json").read_text()), out
+    return json.loads((out / "report.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    return computed_once(tmp_path_factory, "train", train_once)  # one train.py run for every xdist worker
 
 
 @pytest.mark.slow
