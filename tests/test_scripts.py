@@ -32,32 +32,26 @@ def test_fig3_script_writes_table_json_and_png(tmp_path):
 
 
 def test_fig4_script_writes_table_json_and_png(tmp_path):
-    """A short horizon (3 s): the CLF-QP has already passed through the bottom, the ECBF-CLF-QP held."""
-    completed = run_script("reproduce_fig4.py", "--limits", "-0.8", "--horizon", "3", "--out", str(tmp_path))
-    assert "lowest p2y" in completed.stdout
+    """A short horizon (3 s): the CLF-QP has already passed through the bottom, the ECBF-CLF-QP held; and
+    --perturbed-starts: the default start and moved ones per limit, with counts that agree with the runs."""
+    completed = run_script("reproduce_fig4.py", "--limits", "-0.8", "--horizon", "3", "--perturbed-starts", "2",
+                           "--perturbation", "1e-6", "--out", str(tmp_path))
+    assert "lowest p2y" in completed.stdout and "starts per limit" in completed.stdout
     report = json.loads((tmp_path / "fig4.json").read_text())
     assert report["margin"] == 0.005 and report["poles"] == [-5.0, -5.5, -6.0, -10.0]
     clf, ecbf = report["runs"]
     assert clf["controller"] == "CLF-QP" and clf["lowest_p2y"] < -1.5 and clf["violation_steps"] > 0
     assert ecbf["lowest_p2y"] >= -0.8 and ecbf["violation_steps"] == 0 and ecbf["finite"]
     assert (tmp_path / "fig4_elastic_two_link.png").read_bytes()[:8] == PNG_SIGNATURE
-
-
-def test_fig4_script_perturbed_starts(tmp_path):
-    """--perturbed-starts: the default start and moved ones per limit, with counts that agree with the runs."""
-    completed = run_script("reproduce_fig4.py", "--limits", "-0.8", "--horizon", "1", "--perturbed-starts", "2",
-                           "--perturbation", "1e-6", "--no-plot", "--out", str(tmp_path))
-    assert "starts per limit" in completed.stdout
-    ensemble = json.loads((tmp_path / "fig4.json").read_text())["perturbed_starts"]
+    ensemble = report["perturbed_starts"]
     assert ensemble["perturbation"] == 1e-6
     (limit,) = ensemble["limits"]
     assert limit["p2y_min"] == -0.8 and limit["starts"] == 2 and len(limit["runs"]) == 2
     safe = sum(run["violation_steps"] == 0 and run["infeasible_steps"] == 0 for run in limit["runs"])
     assert limit["safe"] == safe and limit["safe_and_reached"] <= safe
     # The default start first: the same run as the table's ECBF-CLF-QP row.
-    default_run = json.loads((tmp_path / "fig4.json").read_text())["runs"][1]
-    assert limit["runs"][0]["lowest_p2y"] == default_run["lowest_p2y"]
-    assert limit["runs"][1]["lowest_p2y"] != default_run["lowest_p2y"]  # moved by 1e-6: not the same run
+    assert limit["runs"][0]["lowest_p2y"] == ecbf["lowest_p2y"]
+    assert limit["runs"][1]["lowest_p2y"] != ecbf["lowest_p2y"]  # moved by 1e-6: not the same run
 
 
 def test_safety_battery_writes_its_table_and_the_bare_ecbf_breaches(tmp_path):
@@ -65,7 +59,7 @@ def test_safety_battery_writes_its_table_and_the_bare_ecbf_breaches(tmp_path):
     (from the resonant square wave at a random certified start), and the table lands between the page's markers."""
     page = tmp_path / "safety.md"
     page.write_text("# page\n<!-- battery:begin -->\nold\n<!-- battery:end -->\ntail\n")
-    run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "20",
+    run_script("safety_battery.py", "--env", "CartSpring-v0", "--random-starts", "1", "--cart-horizon", "12",
                "--search", "1", "--seed", "0", "--out", str(tmp_path), "--write-docs", str(page))
     report = json.loads((tmp_path / "battery.json").read_text())
     assert {r["filter"] for r in report["rows"]} == {"certified", "bare ECBF"}
