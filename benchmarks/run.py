@@ -59,6 +59,7 @@ class Sizes:
     certificate_steps: tuple = (4000, 2000)  # certified and bare steps per policy (CartSpring-v0, ElasticTwoLink-v0)
     certificate_batch: int = 256  # vector size of the batched certified filter
     certificate_compile_envs: tuple = ("CartSpring-v0", "ElasticTwoLink-v0")  # built in fresh processes
+    unpickle_envs: tuple = ("CartSpring-v0", "ElasticTwoLink-v0")  # filtered environments loaded in fresh processes
 
 
 FULL = Sizes(500, 2000, 20000, tuple(range(1, 9)), 2000, tuple(range(1, 9)), 3000, (1, 4, 16, 64, 256, 1024), 8192,
@@ -136,7 +137,7 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         results["portability"] = {
             "placement": vector_filter_placement(sizes.placement_n_envs, sizes.placement_steps),
             "imports": import_times(repeats=sizes.import_repeats),
-            "unpickle": unpickle_cost(repeats=sizes.import_repeats),
+            "unpickle": unpickle_cost(sizes.unpickle_envs, repeats=sizes.import_repeats),
         }
     results["wall_s"] = time.perf_counter() - started
     results["machine"]["load_average_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None

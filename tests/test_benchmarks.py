@@ -23,7 +23,7 @@ TINY = bench.Sizes(
     ppo_timesteps=32, ppo_profile_agent_steps=3, stability_steps=300,
     ppo_kwargs={"n_steps": 32, "batch_size": 32, "n_epochs": 1}, placement_n_envs=(2,), placement_steps=10,
     import_repeats=1, certificate_steps=(60, 60), certificate_batch=4,
-    certificate_compile_envs=("CartSpring-v0",),
+    certificate_compile_envs=("CartSpring-v0",), unpickle_envs=("CartSpring-v0",),
 )
 
 
@@ -130,7 +130,7 @@ def test_portability(results):
     assert [row["module"] for row in portability["imports"]["rows"]] == ["gymnasium", "safe_envs", "wrappers"]
     assert all(positive_finite(row["median_s"]) and positive_finite(row["vs_baseline"])
                for row in portability["imports"]["rows"])
-    assert {row["env"] for row in portability["unpickle"]["rows"]} == {"CartSpring-v0", "ElasticTwoLink-v0"}
+    assert {row["env"] for row in portability["unpickle"]["rows"]} == set(TINY.unpickle_envs)
     for row in portability["unpickle"]["rows"]:
         assert all(positive_finite(row[key]) for key in ("first_load_s", "second_load_s", "build_s", "pickle_bytes"))
 
