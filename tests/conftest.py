@@ -1,7 +1,13 @@
 """Shared fixtures: the paper's CartSpring settings; headless rendering; results computed once per session."""
 
+import contextlib
+import io
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -11,6 +17,7 @@ from safe_envs.paper import CART_SPRING_POLES
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 PAPER_POLES = list(CART_SPRING_POLES)  # p_b of Sec. IV.A
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
@@ -41,3 +48,26 @@ def computed_once(tmp_path_factory, name: str, compute):
         value = compute(folder)
         result.write_text(json.dumps(value))
         return value, folder
+
+
+def script_module(name: str):
+    """The script ``scripts/<name>.py`` as a module of this process (its main(argv) called directly)."""
+    import importlib
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+
+
+def run_script(name, *args, fresh=False):
+    """Run ``scripts/<name>`` with ``args``: as a user does, in a fresh interpreter (``fresh=True``), or its
+    ``main(argv)`` in this process (the same code, seconds of imports spared); ``.stdout`` is what it printed."""
+    if fresh:
+        return subprocess.run([sys.executable, str(ROOT / "scripts" / name), *args], capture_output=True, text=True,
+                              check=True, timeout=300)
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        script_module(name.removesuffix(".py")).main(list(args))
+    return SimpleNamespace(stdout=printed.getvalue())

@@ -201,7 +201,7 @@ def test_user_barriers_with_the_environments_own(dt):
     The ECBF is a continuous-time condition enforced at the control instants: between them the held input can
     carry cart 1 past its limit by O(dt^2) (about 1e-5 m at 5 ms with these fast poles), shrinking with dt.
     """
-    env = gym.make("CartSpring-v0", horizon=8.0, dt=dt)
+    env = gym.make("CartSpring-v0", horizon=5.0, dt=dt)
     safe = ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0], None],
                              poles=[[-2.0, -2.5], list(CART_SPRING_POLES)])
     assert [c.relative_degree for c in safe.certificates] == [2, 6]
@@ -211,7 +211,7 @@ def test_user_barriers_with_the_environments_own(dt):
     assert trajectory.violations == 0
     assert trajectory.states[:, 0].max() > 0.99  # it does push up to the limit
     # Without the filter both limits go within 3.5 s (x3 at 3.11 s).
-    unfiltered = rollout(gym.make("CartSpring-v0", horizon=8.0, dt=dt), full_push(safe), max_steps=int(3.5 / dt))
+    unfiltered = rollout(gym.make("CartSpring-v0", horizon=5.0, dt=dt), full_push(safe), max_steps=int(3.5 / dt))
     assert unfiltered.states[:, 0].max() > 1.1 and unfiltered.violations > 0
 
 

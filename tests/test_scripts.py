@@ -1,26 +1,21 @@
 """The scripts end to end (Fig. 3, Fig. 4, the battery, the certified share): tables, JSON and PNGs; bad options."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow  # every test here runs a script in a subprocess
+from tests.conftest import run_script, script_module
+
+pytestmark = pytest.mark.slow  # every test here runs a script's whole main
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def run_script(name, *args):
-    return subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / name), *args], capture_output=True, text=True, check=True, timeout=300
-    )
-
-
 def test_fig3_script_writes_table_json_and_png(tmp_path):
-    completed = run_script("reproduce_fig3.py", "--limits", "3.0", "3.15", "--horizon", "12", "--out", str(tmp_path))
+    completed = run_script("reproduce_fig3.py", "--limits", "3.0", "3.15", "--horizon", "12", "--out", str(tmp_path),
+                           fresh=True)  # one script as a user runs it
     assert "CLF-QP" in completed.stdout and "ECBF-CLF-QP" in completed.stdout
     runs = json.loads((tmp_path / "fig3.json").read_text())["runs"]
     clf, *ecbf = runs
@@ -94,15 +89,10 @@ def test_certified_share_script(tmp_path):
 
 def test_battery_and_backup_cbf_rows_reject_bad_options(capsys):
     """Bad values of the certificate variants' options stop the scripts with a message naming the option."""
-    import importlib
 
     import pytest
 
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        battery, rows = importlib.import_module("safety_battery"), importlib.import_module("backup_cbf_rows")
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
+    battery, rows = script_module("safety_battery"), script_module("backup_cbf_rows")
     for module, argv, message in ((battery, ["--cart-backup-horizon", "0"], "--cart-backup-horizon must be"),
                                   (battery, ["--cart-backup-horizon", "nan"], "--cart-backup-horizon must be"),
                                   (rows, ["--gammas", "0.1", "1.5"], "--gammas must lie in (0, 1]")):

@@ -7,15 +7,11 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = pytest.mark.slow  # every test here runs a script in a subprocess
+from tests.conftest import run_script
+
+pytestmark = pytest.mark.slow  # every test here runs a script's whole main
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_script(name, *args):
-    return subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / name), *args], capture_output=True, text=True, check=True, timeout=300
-    )
 
 
 def test_sampling_sweep_both_environments(tmp_path):
