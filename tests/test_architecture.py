@@ -118,10 +118,10 @@ def shape_lines(source: str) -> list[tuple[int, str]]:
             text = token.string
         lines.setdefault(token.start[0], []).append(text)
     shapes = [(number, " ".join(parts)) for number, parts in sorted(lines.items())]
-    return [(number, shape) for number, shape in shapes if not THIN(shape)]
+    return [(number, shape) for number, shape in shapes if not thin(shape)]
 
 
-def THIN(shape: str) -> bool:
+def thin(shape: str) -> bool:
     """Lines that carry no logic of their own: imports, docstrings, decorators, and the headers of classes and
     functions (what follows them is the block)."""
     return shape.startswith(("import ", "from ", "@ ", "class ", "def ")) or shape == "S"

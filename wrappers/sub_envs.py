@@ -183,7 +183,6 @@ def filter_over(sub_envs, action_space, owner: str, options: FilterOptions, plan
 
 def started_after(batch_filter: SafetyFilter, states: np.ndarray, done) -> None:
     """Check and start the environments ``done`` marks, at their ``states`` after the vector environment's
-    autoreset (none when nothing is done)."""
+    autoreset."""
     done = np.asarray(done, dtype=bool)
-    if done.any():
-        batch_filter.reset(states[done], np.flatnonzero(done))
+    batch_filter.reset(states[done], np.flatnonzero(done))
