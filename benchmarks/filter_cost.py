@@ -98,8 +98,11 @@ def paired_step_times(wrapped, bare, states, actions, extra=None) -> dict:
     extra = extra or {}
     times = {name: np.empty(len(states)) for name in ("wrapped", "bare", *extra)}
     wrapped_base, bare_base = wrapped.unwrapped, bare.unwrapped
+    certificate = getattr(wrapped, "backup_certificate", None)
     for i, (state, action) in enumerate(zip(states, actions)):
         wrapped_base.state = state.copy()
+        if certificate is not None:
+            certificate.forget_predictions()  # placed here by hand: not a state the plant reached
         start = cpu_clock()
         _, _, _, _, info = wrapped.step(action)
         times["wrapped"][i] = cpu_clock() - start

@@ -297,6 +297,8 @@ def n_envs_cost(n_envs_list=(1, 4, 16, 64, 256, 1024), env_steps: int = 4096, mi
             for name, envs in (("wrapped", wrappers), ("bare", bare_envs)):
                 for k, env in enumerate(envs):
                     env.unwrapped.state = states[k].copy()
+                    if getattr(env, "backup_certificate", None) is not None:
+                        env.backup_certificate.forget_predictions()  # placed by hand, not reached by the plant
                 start = cpu_clock()
                 for k, env in enumerate(envs):
                     env.step(actions[k])

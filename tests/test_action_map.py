@@ -17,7 +17,7 @@ from gymnasium.wrappers import ClipAction, RescaleAction, StickyAction, Transfor
 import safe_envs  # noqa: F401 - registers the environments
 import wrappers.safety_filter as safety_filter
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
-from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
+from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper, ModelMismatchWarning
 from wrappers.action_map import ActionMap, ActionMapError, action_map_of
 from wrappers.filter_record import STATUS_CODES, STATUS_NAMES, numeric_record, status_code
 
@@ -54,7 +54,14 @@ def test_rescale_action_under_the_filter_is_composed_and_holds_where_ignoring_it
     assert record["intervened"] and abs(record["plant_input"][0]) <= 5.0
     with monkeypatch.context() as patch:
         blind_to_wrappers(patch)
-        assert lowest_barrier(make(), [10.0], 3000) < -1e-3  # negative control
+        blind = make()
+        # The mismatch monitor sees that the plant gets half the force planned (and the backup then holds the
+        # limit); blinded to that too, the filter is the negative control.
+        blind.backup_certificate.MISMATCH_TOLERANCE = np.inf
+        assert lowest_barrier(blind, [10.0], 3000) < -1e-3
+        watched = make()
+        with pytest.warns(ModelMismatchWarning):
+            assert lowest_barrier(watched, [10.0], 3000) >= 0.0
 
 
 @pytest.mark.parametrize("backup", ["auto", None], ids=["certified", "bare"])

@@ -263,7 +263,9 @@ def test_certified_is_false_outside_the_safe_set_and_reset_warns():
     with pytest.warns(BackupWarning, match="no certified backup trajectory"):
         safe.reset(options={"state": outside})
     _, _, _, _, info = safe.step(np.array([5.0]))
-    assert info["safety_filter"]["certified"] is False and info["safety_filter"]["backup"] is False
+    # No plan stands and the push is not certified: the backup law from the state itself, reported uncertified.
+    assert info["safety_filter"]["certified"] is False and info["safety_filter"]["backup"] is True
+    assert info["safety_filter"]["plant_input"][0] < 5.0
 
 
 def test_backup_none_is_the_bare_ecbf():

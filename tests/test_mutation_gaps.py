@@ -392,8 +392,9 @@ def test_an_uncertified_start_warns_with_the_whole_message():
         safe.reset(options={"state": np.array([2.7, 2.8, 2.9, 0.4, 0.4, 0.4])})
     messages = [str(w.message) for w in record if issubclass(w.category, BackupWarning)]
     assert any(re.fullmatch(r"the initial state \[.*\] has no certified backup trajectory: the filter cannot "
-                            r"guarantee safety from it \(the backup brakes, and the proposal is applied once it is "
-                            r"certified\)", m, flags=re.S) for m in messages), messages
+                            r"guarantee safety from it \(the backup law is applied from each measured state, and a "
+                            r"proposal once it is certified; info\['safety_filter'\]\['certified'\] says when\)", m,
+                            flags=re.S) for m in messages), messages
 
 
 def test_the_certificate_refuses_a_push_at_the_edge_and_accepts_a_brake():
@@ -459,10 +460,10 @@ def test_decide_on_n_states_is_decide_for_each_environment(blend_steps):
         assert new_plan[k] == certificate.has_plan
         if certificate.has_plan:
             np.testing.assert_array_equal(new_anchors[k], certificate.anchor)
-    # The cases are the intended ones; with the bisection the refused push at the edge is blended, and nothing is
-    # certified from the fast state.
-    np.testing.assert_array_equal(backup, [False, blend_steps == 0, False, True, False])
-    assert share[3] == 0.0 and (0.0 < share[1] < 1.0 if blend_steps else share[1] == 0.0)
+    # The cases are the intended ones; with the bisection the refused push at the edge is blended (where a plan
+    # stands), nothing is certified from the fast state, and without a plan a refused push gets the backup law.
+    np.testing.assert_array_equal(backup, [False, blend_steps == 0, True, True, False])
+    assert share[3] == 0.0 and share[2] == 0.0 and (0.0 < share[1] < 1.0 if blend_steps else share[1] == 0.0)
     np.testing.assert_array_equal(certified, [True, True, False, True, True])
     # Integer proposals (a discrete policy's): the same floats, the backup's actions not truncated to integers.
     certificate.anchors, certificate.has_plans = anchors.copy(), has_plan.copy()

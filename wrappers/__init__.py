@@ -5,7 +5,7 @@
 """
 
 from wrappers.action_map import ActionMap, ActionMapError, action_map_of
-from wrappers.certificate import BackupCertificate, BackupWarning
+from wrappers.certificate import BackupCertificate, BackupWarning, ModelMismatchWarning
 from wrappers.clf import RESCLF
 from wrappers.ecbf import Corollary2Warning, ExponentialCBF
 from wrappers.filter_core import SafetyFilter
@@ -43,6 +43,7 @@ __all__ = [
     "FeasibilityReport",
     "FilterOptions",
     "LieDerivatives",
+    "ModelMismatchWarning",
     "PoleChoice",
     "PoleChoiceError",
     "QPResult",

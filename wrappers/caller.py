@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 
-__all__ = ["user_stacklevel"]
+__all__ = ["user_stacklevel", "warn_once"]
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _PACKAGES = tuple(os.path.join(_ROOT, name) + os.sep for name in ("wrappers", "agents"))
@@ -26,3 +27,11 @@ def user_stacklevel() -> int:
         frame = frame.f_back
         level += 1
     return level
+
+
+def warn_once(holder, flag: str, message: str, category: type[Warning]) -> None:
+    """Warn with ``message`` (naming the user's line) unless ``holder``'s attribute ``flag`` says it was shown
+    already; then set it: the filters' once-per-object warnings."""
+    if not getattr(holder, flag, False):
+        warnings.warn(message, category, stacklevel=user_stacklevel())
+        setattr(holder, flag, True)

@@ -24,7 +24,6 @@ The rollout stops as soon as it enters the backup set.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -34,16 +33,22 @@ import sympy
 from safe_envs.backup import BackupController
 from safe_envs.base import SampledModel
 from safe_envs.plant import ControlAffinePlant
-from wrappers.caller import user_stacklevel
+from wrappers.caller import warn_once
 from wrappers.certificate_codegen import certificate_source
 from wrappers.certificate_kernel import BREACHED, CERTIFIED, HORIZON_EXCEEDED
 from wrappers.kernel_cache import compiled_module
 
-__all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "CERTIFIED", "BREACHED", "HORIZON_EXCEEDED"]
+__all__ = ["BackupCertificate", "BackupDecision", "BackupWarning", "ModelMismatchWarning", "CERTIFIED", "BREACHED",
+           "HORIZON_EXCEEDED"]
 
 
 class BackupWarning(UserWarning):
     """A state has no certified backup trajectory, or the backup misbehaved: safety is no longer guaranteed."""
+
+
+class ModelMismatchWarning(BackupWarning):
+    """A measured state left the set the model predicted for it: the plant is not the model the certificate was
+    given, and its guarantee is void until a proposal is certified again from a measured state."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +71,9 @@ class BackupDecision:
     proposal_share : float
         Where ``u`` lies on the segment from the backup action (0) to the proposal (1): 1 when the proposal was
         applied, 0 when the backup action was, in between for a certified blend (``blend_steps`` > 0).
+    model_mismatch : bool
+        The state (a measurement, ``observed=True``) lay outside the set the model predicted for it at the decision
+        before: the backup action was applied from it, reported uncertified.
     """
 
     u: np.ndarray
@@ -74,6 +82,7 @@ class BackupDecision:
     backup_invalid: bool | np.ndarray
     rollout_steps: int | np.ndarray
     proposal_share: float | np.ndarray = 1.0
+    model_mismatch: bool | np.ndarray = False
 
 
 class BackupCertificate:
@@ -120,7 +129,23 @@ class BackupCertificate:
     a control instant keeps every B_i >= margin, whatever the proposals. It does not cover model error (the
     environment differing from ``plant``): that needs a robust rollout (reachable tubes, or a margin grown with
     the horizon by the error's Lipschitz bound).
+
+    What it does where the guarantee does not reach:
+
+    - **No plan** (a start that cannot be certified, or after a mismatch), when the proposal is not certified
+      either: the backup law from the state itself, for the state's own first candidate anchor (the best recovery
+      known), reported ``backup=True, certified=False``, until a proposal is certified.
+    - **A model mismatch** (with ``observed=True``: the states are the measurements the plant reached after the
+      actions of the decision before): each is compared with the model's prediction for it, the environment's
+      integrator from the state before under the action applied. A state further from it than
+      :attr:`MISMATCH_TOLERANCE` (relative, in every entry) is not the model's: the stored plan is dropped, the
+      backup action is applied from the state, the decision says ``model_mismatch=True, certified=False``, and a
+      :class:`ModelMismatchWarning` is shown once. The tolerance is rounding's: on the exact model it never flags.
     """
+
+    #: How far (relative to 1 + |x|, in every entry) a measured state may lie from the model's prediction before it
+    #: is a mismatch: the environment's integrator and the compiled one differ only by rounding.
+    MISMATCH_TOLERANCE = 1e-9
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, backup: BackupController, barriers,
                  u_min, u_max, horizon: float | None = None, margin: float | Sequence[float] = 1e-4,
@@ -157,7 +182,11 @@ class BackupCertificate:
         # of the plan certified last, and whether there is one (an uncertified start has none).
         self.anchors = np.zeros((0, len(backup.anchor_symbols)))
         self.has_plans = np.zeros(0, dtype=bool)
+        # The model's prediction of each environment's next state under the action applied at the last observed
+        # decision (NaN: none to compare with, after a reset).
+        self.predictions = np.zeros((0, plant.n_states))
         self._warned_invalid = False
+        self._warned_mismatch = False
 
     def __getstate__(self):
         # The compiled kernel is a module: pickle the definition and compile (or load numba's cache) on load.
@@ -249,19 +278,26 @@ class BackupCertificate:
         if single or indices is None:
             self.anchors = np.zeros((len(rows), self.anchors.shape[1]))
             self.has_plans = np.zeros(len(rows), dtype=bool)
+            self.predictions = np.full((len(rows), self.plant.n_states), np.nan)
             indices = np.arange(len(rows))
         certified = np.zeros(len(rows), dtype=bool)
         for row, (index, x) in enumerate(zip(np.atleast_1d(indices), rows)):
             # An uncertified plan's anchor is kept too, though no decision reads it (has_plans guards it).
             certified[row], self.anchors[index] = self.plan(x)
             self.has_plans[index] = certified[row]
+            self.predictions[index] = np.nan  # a new start: nothing predicted it
         return bool(certified[0]) if single else certified
 
-    def decide(self, states, proposals) -> BackupDecision:
+    def forget_predictions(self, indices=None) -> None:
+        """Compare the next observed state of environments ``indices`` (default all) with nothing: for a state set
+        by hand (a benchmark placing the plant, a test's jump) rather than reached by the plant."""
+        self.predictions[slice(None) if indices is None else np.atleast_1d(indices)] = np.nan
+
+    def decide(self, states, proposals, *, observed: bool = False) -> BackupDecision:
         """The action to apply at each state: its proposal if the trajectory after it is certified, else the backup
         action of the plan certified before (whose trajectory continues from the state, on the model). With no plan
-        (an uncertified start, before any proposal has been certified) the proposal is applied and reported
-        uncertified. A certified action's plan becomes the stored one.
+        (an uncertified start, or after a mismatch) and a proposal that is not certified, the backup law from the
+        state itself, reported uncertified. A certified action's plan becomes the stored one.
 
         Parameters
         ----------
@@ -270,6 +306,10 @@ class BackupCertificate:
             :meth:`reset` with N states first).
         proposals : array_like, shape (m,) or (N, m)
             The actions proposed [plant units].
+        observed : bool
+            The states are what the plants reached after the actions of the last observed decision (the filters'
+            adapters, every step): each is checked against the model's prediction for it (the mismatch monitor,
+            see the Notes of :class:`BackupCertificate`), and the prediction of the action applied now is stored.
 
         Returns
         -------
@@ -278,57 +318,75 @@ class BackupCertificate:
         """
         states = np.asarray(states, dtype=float)
         if states.ndim == 1:
-            return self._decide_one(states, proposals)
+            return self._decide_one(states, proposals, observed)
         if len(states) != len(self.has_plans):
             raise ValueError(f"states must have one row per stored plan ({len(self.has_plans)}; reset() with the "
                              f"environments' states starts them); got {len(states)}")
         proposals = np.asarray(proposals, dtype=float)
+        mismatch = self._mismatched(states) if observed else np.zeros(len(states), dtype=bool)
+        had_plan = self.has_plans
+        self.has_plans = had_plan & ~mismatch  # a plan predicted a state the plant did not reach: void
         outcomes, steps, new_anchors = self._kernel.certify_actions(states, proposals, *self._settings)
-        accepted = outcomes == CERTIFIED
+        accepted = (outcomes == CERTIFIED) & ~mismatch
         has_plan = self.has_plans
-        rejected = ~accepted & has_plan  # without a plan the proposal is applied, as for one state
+        rejected = ~accepted
         u = proposals.copy()
         backup = np.zeros(len(states), dtype=bool)
         certified = accepted | has_plan
         invalid = np.zeros(len(states), dtype=bool)
         if rejected.any():
-            fallback = self._kernel.backup_actions(states[rejected], self.anchors[rejected], self._centre, self._half,
-                                                   self._fraction)
-            finite = np.isfinite(fallback).all(axis=1)
             index = np.flatnonzero(rejected)
+            fallback = self._kernel.backup_actions(states[index], self._recovery_anchors(states[index],
+                                                                                         had_plan[index], index),
+                                                   self._centre, self._half, self._fraction)
+            finite = np.isfinite(fallback).all(axis=1)
             u[index[finite]] = fallback[finite]
             backup[index[finite]] = True
             invalid[index[~finite]] = True
             certified[index[~finite]] = False
         anchors = np.where(accepted[:, None], new_anchors, self.anchors)
         share = np.where(backup, 0.0, 1.0)
-        if self.blend_steps and backup.any():
-            index = np.flatnonzero(backup)
+        blendable = backup & has_plan  # a blend is certified against a standing plan's backup action only
+        if self.blend_steps and blendable.any():
+            index = np.flatnonzero(blendable)
             share[index], u[index], anchors[index] = self._blend_batch(states[index], u[index], proposals[index],
                                                                        anchors[index])
             backup[index] = share[index] == 0.0
         self.anchors, self.has_plans = anchors, has_plan | accepted
-        return BackupDecision(u, backup, certified, invalid, steps, share)
+        if observed:
+            self.predictions = np.array([self._kernel.step(x, action) for x, action in zip(states, u)])
+        if invalid.any():
+            self._warn_invalid(states[np.flatnonzero(invalid)[0]])
+        return BackupDecision(u, backup, certified, invalid, steps, share, mismatch)
 
-    def _decide_one(self, x: np.ndarray, proposal) -> BackupDecision:
+    def _decide_one(self, x: np.ndarray, proposal, observed: bool) -> BackupDecision:
         """:meth:`decide` at one state, on floats where it can: the single filter's path, every control period."""
         if len(self.has_plans) != 1:  # no reset yet: one environment, without a plan
             self.anchors, self.has_plans = np.zeros((1, self.anchors.shape[1])), np.zeros(1, dtype=bool)
+            self.predictions = np.full((1, self.plant.n_states), np.nan)
+        if observed and self._mismatched(x[None])[0]:
+            anchor = self._recovery_anchors(x[None], self.has_plans, [0])[0]
+            self.has_plans[0] = False
+            decision = self._recover(x, proposal, anchor, 0, mismatch=True)
+        else:
+            decision = self._decide_planned(x, proposal)
+        if observed:
+            self.predictions[0] = self._kernel.step(x, decision.u)
+        return decision
+
+    def _decide_planned(self, x: np.ndarray, proposal) -> BackupDecision:
+        """The decision at one state whose measurement agrees with the model."""
         outcome, steps, anchor = self._kernel.certify_action(x, proposal, *self._settings)
         if outcome == CERTIFIED:
             self.anchors[0], self.has_plans[0] = anchor, True
             return BackupDecision(proposal, False, True, False, int(steps))
         if not self.has_plans[0]:
-            # No plan stands behind this state (an uncertified start): nothing is guaranteed, and the QP's answer,
-            # the bare ECBF's, is applied until a proposal is certified.
-            return BackupDecision(proposal, False, False, False, int(steps))
+            # No plan stands behind this state (an uncertified start, or after a mismatch): nothing is guaranteed,
+            # and the backup law from here is the best recovery known, until a proposal is certified.
+            return self._recover(x, proposal, self._recovery_anchors(x[None], self.has_plans, [0])[0], int(steps))
         u = self._kernel.saturated_law(x, self.anchors[0], self._centre, self._half, self._fraction)
         if not np.isfinite(u).all():
-            if not self._warned_invalid:
-                warnings.warn(f"the backup action at state {x} is not finite; the proposal is applied instead "
-                              "(info['safety_filter']['backup_invalid']; shown once)", BackupWarning,
-                              stacklevel=user_stacklevel())
-                self._warned_invalid = True
+            self._warn_invalid(x)
             return BackupDecision(proposal, False, False, True, int(steps))
         if not self.blend_steps:
             return BackupDecision(u, True, True, False, int(steps), 0.0)
@@ -339,6 +397,47 @@ class BackupCertificate:
         if share > 0.0:
             self.anchors[0] = anchors[0]
         return BackupDecision(actions[0], share == 0.0, True, False, int(steps), share)
+
+    def _recover(self, x: np.ndarray, proposal, anchor: np.ndarray, steps: int, mismatch: bool = False):
+        """The uncertified decision at one state without a plan: the backup action for ``anchor`` from ``x``
+        (the proposal, flagged ``backup_invalid``, if that is not finite)."""
+        u = self._kernel.saturated_law(x, anchor, self._centre, self._half, self._fraction)
+        if not np.isfinite(u).all():
+            self._warn_invalid(x)
+            return BackupDecision(proposal, False, False, True, steps, 1.0, mismatch)
+        return BackupDecision(u, True, False, False, steps, 0.0, mismatch)
+
+    def _recovery_anchors(self, states: np.ndarray, had_plan, index) -> np.ndarray:
+        """The anchors the backup acts for at ``states``, of environments ``index``: the stored plan's where one stood
+        before this decision (``had_plan``, even if a mismatch has just voided it), else each state's own first
+        candidate."""
+        anchors = self.anchors[index].copy()
+        k = anchors.shape[1]
+        for row, (x, planned) in enumerate(zip(states, had_plan)):
+            if not planned:
+                anchors[row] = self._kernel.anchors(x)[:k]
+        return anchors
+
+    def _mismatched(self, states: np.ndarray) -> np.ndarray:
+        """Which measured ``states`` lie outside the model's prediction for them (rows without one: False); warns
+        once (:class:`ModelMismatchWarning`)."""
+        predicted = self.predictions
+        known = np.isfinite(predicted).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            far = ~(np.abs(states - predicted) <= self.MISMATCH_TOLERANCE * (1.0 + np.abs(predicted))).all(axis=1)
+        mismatch = known & far
+        if mismatch.any():
+            row = int(np.flatnonzero(mismatch)[0])
+            warn_once(self, "_warned_mismatch",
+                      f"the measured state {states[row]} is not the model's prediction {predicted[row]} (environment "
+                      f"{row}): the plant is not the certificate's model, and its guarantee is void; the backup is "
+                      "applied from the measured state until a proposal is certified again "
+                      "(info['safety_filter']['model_mismatch']; shown once)", ModelMismatchWarning)
+        return mismatch
+
+    def _warn_invalid(self, x) -> None:
+        warn_once(self, "_warned_invalid", f"the backup action at state {x} is not finite; the proposal is applied "
+                  "instead (info['safety_filter']['backup_invalid']; shown once)", BackupWarning)
 
     def _blend_batch(self, states, backup_actions, proposals, anchors):
         """The bisection of ``blend_steps`` steps for N states at once: (shares, actions, anchors), the anchors

@@ -30,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 
 from wrappers.action_map import ActionMap
-from wrappers.caller import user_stacklevel
+from wrappers.caller import user_stacklevel, warn_once
 from wrappers.certificate import BackupDecision, BackupWarning
 from wrappers.filter_options import FilterOptions
 from wrappers.filter_parts import RevealedModel, barriers_of, build_certificate, output_chains, recorded_options
@@ -154,12 +154,14 @@ class SafetyFilter:
         certified = np.atleast_1d(self.backup_certificate.reset(states, indices))
         if states.ndim == 1 and not certified[0]:
             warnings.warn(f"the initial state {states} has no certified backup trajectory: {self.owner} cannot "
-                          "guarantee safety from it (the backup brakes, and the proposal is applied once it is "
-                          "certified)", BackupWarning, stacklevel=user_stacklevel())
+                          "guarantee safety from it (the backup law is applied from each measured state, and a "
+                          "proposal once it is certified; info['safety_filter']['certified'] says when)",
+                          BackupWarning, stacklevel=user_stacklevel())
         elif not certified.all():
             starts = np.arange(len(rows)) if indices is None else np.atleast_1d(indices)
             warnings.warn(f"the initial states of environments {starts[~certified].tolist()} have no certified backup "
-                          f"trajectory: {self.owner} cannot guarantee safety from them", BackupWarning,
+                          f"trajectory: {self.owner} cannot guarantee safety from them (the backup law is applied "
+                          "from each measured state, and a proposal once it is certified)", BackupWarning,
                           stacklevel=user_stacklevel())
         return certified
 
@@ -197,21 +199,21 @@ class SafetyFilter:
 
     def _warn_invalid_nominal(self, which: str) -> None:
         """Once per filter: a nominal action was not finite, and 0 (the plant input) was filtered in its place."""
-        if not self._warned_invalid:
-            warnings.warn(f"{which} not finite; the filter uses the plant input 0 as the nominal instead (reported "
-                          "as info['safety_filter']['nominal_invalid']; this warning is shown once)", RuntimeWarning,
-                          stacklevel=user_stacklevel())
-            self._warned_invalid = True
+        warn_once(self, "_warned_invalid", f"{which} not finite; the filter uses the plant input 0 as the nominal "
+                  "instead (reported as info['safety_filter']['nominal_invalid']; this warning is shown once)",
+                  RuntimeWarning)
 
     # -- one state -----------------------------------------------------------------------------------------------------
 
-    def filter_one(self, state, action) -> tuple[np.ndarray, dict]:
+    def filter_one(self, state, action, *, observed: bool = False) -> tuple[np.ndarray, dict]:
         """The safe action at one ``state`` (shape (n,)) for the nominal ``action`` [action units], and the record
-        (``info["safety_filter"]``, the fields of :class:`wrappers.ECBFSafetyWrapper`'s Notes)."""
+        (``info["safety_filter"]``, the fields of :class:`wrappers.ECBFSafetyWrapper`'s Notes). ``observed``: the
+        state is the one the plant reached under the action this filter returned last (the adapters' steps), to be
+        checked against the model's prediction (:meth:`wrappers.BackupCertificate.decide`)."""
         u_action, u_plant, report = self.propose_one(state, action)
         if self.backup_certificate is None:
             return u_action, report
-        decision = self.backup_certificate.decide(state, u_plant)
+        decision = self.backup_certificate.decide(state, u_plant, observed=observed)
         if decision.proposal_share < 1.0:  # the backup action, or a certified blend of it with the proposal
             u_action = decision.u if self._plant_units else self.action_map.to_action(decision.u)
             report["u_safe"] = u_action.copy()
@@ -220,6 +222,7 @@ class SafetyFilter:
         report["backup"], report["certified"] = decision.backup, decision.certified
         report["backup_invalid"] = decision.backup_invalid
         report["proposal_share"] = decision.proposal_share
+        report["model_mismatch"] = decision.model_mismatch
         return u_action, report
 
     def decide_one(self, state, u_plant) -> BackupDecision | None:
@@ -301,8 +304,9 @@ class SafetyFilter:
 
     # -- N states ------------------------------------------------------------------------------------------------------
 
-    def filter(self, states, actions) -> tuple[np.ndarray, BatchFilterReport]:
-        """The safe actions at ``states`` (shape (N, n)) for the nominal ``actions`` (shape (N, m)) [action units].
+    def filter(self, states, actions, *, observed: bool = False) -> tuple[np.ndarray, BatchFilterReport]:
+        """The safe actions at ``states`` (shape (N, n)) for the nominal ``actions`` (shape (N, m)) [action units];
+        ``observed`` as for :meth:`filter_one`.
 
         Returns u_safe, shape (N, m) [action units], and the record of each environment. The certificate decides
         with the environments' stored plans (started at these states, with a warning for the uncertified ones, when
@@ -344,7 +348,7 @@ class SafetyFilter:
         if self.backup_certificate is not None:
             if len(self.backup_certificate.has_plans) != n_batch:
                 self.start(states)  # the first call without a reset: the plans start here
-            decision = self.backup_certificate.decide(states, u_plant)
+            decision = self.backup_certificate.decide(states, u_plant, observed=observed)
             u_plant = decision.u
         intervened = nominal_invalid | (u_plant != reference).any(axis=1)
         # An action the filter left alone goes down as it came, with no rounding through the map and back.
@@ -364,6 +368,7 @@ class SafetyFilter:
             certified=None if decision is None else decision.certified,
             backup_invalid=None if decision is None else decision.backup_invalid,
             proposal_share=None if decision is None else decision.proposal_share,
+            model_mismatch=None if decision is None else decision.model_mismatch,
         )
 
     def _project_each(self, reference, row):

@@ -174,19 +174,36 @@ def output_chains(plant, metric: str):
 
 @dataclass(frozen=True)
 class RevealedModel:
-    """What an environment reveals to a certificate beyond its plant: its backup controller and how it steps the
-    plant over one control period (None where it reveals none; :class:`safe_envs.PlantEnv` declares both), and its
-    name, for the messages. A worker process's environment is read into one through ``get_attr``."""
+    """What an environment reveals to a certificate beyond its plant: its backup controller, how it steps the
+    plant over one control period and that period ``dt`` [s] (None where it reveals none; :class:`safe_envs.PlantEnv`
+    declares all three), and its name, for the messages. A worker process's environment is read into one through
+    ``get_attr``."""
 
     name: str
     backup: object = None
     sampled_model: object = None
+    dt: float | None = None
 
     @classmethod
     def of(cls, env) -> RevealedModel:
         """What ``env.unwrapped`` reveals."""
         base = env.unwrapped
-        return cls(type(base).__name__, getattr(base, "backup", None), getattr(base, "sampled_model", None))
+        return cls(type(base).__name__, getattr(base, "backup", None), getattr(base, "sampled_model", None),
+                   getattr(base, "dt", None))
+
+
+def _check_period(sampled_model: SampledModel, revealed: RevealedModel) -> None:
+    """A certificate that predicts over another period than the environment's control period certifies nothing:
+    refuse it where the environment says its period, warn where it does not."""
+    period = revealed.dt
+    if period is None:
+        warnings.warn(f"{revealed.name} does not say its control period (no 'dt'): the certificate predicts over "
+                      f"sampled_model.dt = {sampled_model.dt} s, and certifies nothing if the environment steps by "
+                      "another period", BackupWarning, stacklevel=user_stacklevel())
+    elif not (isinstance(period, (int, float, np.floating, np.integer)) and math.isclose(
+            sampled_model.dt, float(period), rel_tol=1e-9)):
+        raise ValueError(f"sampled_model.dt must be {revealed.name}'s control period dt = {period} s (the "
+                         f"certificate predicts one control period ahead); got {sampled_model.dt} s")
 
 
 def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max,
@@ -230,6 +247,7 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
                         "bare ECBF")
     if not isinstance(sampled_model, SampledModel):
         raise TypeError(f"sampled_model must be a safe_envs.SampledModel; got {type(sampled_model).__name__}")
+    _check_period(sampled_model, revealed)
     if not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
         # The backup laws saturate into the box, and the certificate's promise is "whatever the policy does within
         # the bounds": neither means anything without them.

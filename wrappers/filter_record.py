@@ -30,7 +30,8 @@ STATUS_CODES = {"unconstrained": 0, "solved": 1, "relaxed": 2, "non-finite": 3, 
 #: The names of :data:`STATUS_CODES`, by code.
 STATUS_NAMES = tuple(sorted(STATUS_CODES, key=STATUS_CODES.get))
 
-_BOOLEAN_FIELDS = ("intervened", "feasible", "nominal_invalid", "backup", "certified", "backup_invalid")
+_BOOLEAN_FIELDS = ("intervened", "feasible", "nominal_invalid", "backup", "certified", "backup_invalid",
+                   "model_mismatch")
 
 
 def status_code(status: str) -> int:
@@ -66,7 +67,8 @@ def reset_record(n_inputs: int, barriers, certified: bool | None) -> dict:
         "barriers": barriers,
     }
     if certified is not None:
-        record.update(backup=False, certified=bool(certified), backup_invalid=False, proposal_share=float("nan"))
+        record.update(backup=False, certified=bool(certified), backup_invalid=False, proposal_share=float("nan"),
+                      model_mismatch=False)
     return record
 
 
@@ -118,6 +120,8 @@ class BatchFilterReport:
         behind the applied action; the backup action was not finite. None without one.
     proposal_share : ndarray, shape (N,), or None
         With a certificate: where the applied action lies from the backup action (0) to the QP's answer (1).
+    model_mismatch : ndarray of bool, shape (N,), or None
+        With a certificate: the state lay outside the model's prediction for it (the backup was applied).
     """
 
     u_nominal: np.ndarray
@@ -133,6 +137,7 @@ class BatchFilterReport:
     certified: np.ndarray | None = None
     backup_invalid: np.ndarray | None = None
     proposal_share: np.ndarray | None = None
+    model_mismatch: np.ndarray | None = None
 
     @classmethod
     def at_reset(cls, n_inputs: int, barriers: np.ndarray, certified: np.ndarray | None) -> BatchFilterReport:
@@ -165,7 +170,8 @@ class BatchFilterReport:
         if self.backup is not None:  # with a certificate, as the single wrapper reports
             entry.update(backup=bool(self.backup[index]), certified=bool(self.certified[index]),
                          backup_invalid=bool(self.backup_invalid[index]),
-                         proposal_share=float(self.proposal_share[index]))
+                         proposal_share=float(self.proposal_share[index]),
+                         model_mismatch=bool(self.model_mismatch[index]))
         return entry
 
     def vector_info(self) -> dict:

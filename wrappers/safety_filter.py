@@ -73,14 +73,16 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     not finite and was replaced by zero before filtering), ``barrier_slack`` (violation of each row, 0 when
     feasible), ``barriers`` (B_i at the state filtered), ``backup`` (the backup action replaced the QP's answer),
     ``certified`` (a certified backup trajectory stands behind the applied action), ``backup_invalid`` (the backup
-    action was not finite) and ``proposal_share`` (where the applied action lies from the backup action, 0, to the
-    QP's answer, 1).
+    action was not finite), ``proposal_share`` (where the applied action lies from the backup action, 0, to the
+    QP's answer, 1) and ``model_mismatch`` (the state was not the model's prediction from the step before: the
+    backup was applied, uncertified; see :class:`wrappers.BackupCertificate`).
     ``reset`` puts a record there too (:func:`wrappers.filter_record.reset_record`: status ``"reset"``, nothing
     applied, and whether the start is certified), so vector environments' infos carry the key at every step.
 
     Guarantee: with a backup, if :meth:`certified` holds after ``reset``, every state at a control instant keeps
     every barrier >= ``certificate_margin``, whatever the nominal actions, on the model (``plant``) within the
-    action bounds. Model error is not covered.
+    action bounds. Model error is not covered, but it is detected: a state the model did not predict is reported
+    (``model_mismatch``, a :class:`wrappers.ModelMismatchWarning` once) and met with the backup.
 
     Examples
     --------
@@ -173,7 +175,8 @@ class ECBFSafetyWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return u_action, report
 
     def step(self, action):
-        u_safe, report = self.core.filter_one(self._read_state(), action)
+        # observed: the state is what the plant reached under this filter's last action, checked against the model
+        u_safe, report = self.core.filter_one(self._read_state(), action, observed=True)
         # The report holds its own copy of u_safe: the plant may take this one as it is.
         obs, reward, terminated, truncated, info = self.env.step(
             u_safe if u_safe.dtype == self._action_dtype else u_safe.astype(self._action_dtype))

@@ -77,7 +77,7 @@ class ECBFSafetyVecEnv(VecEnvWrapper):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        u_safe, self._report = self.batch_filter.filter(self.states(), actions)
+        u_safe, self._report = self.batch_filter.filter(self.states(), actions, observed=True)
         self.venv.step_async(u_safe.astype(self.action_space.dtype))
 
     def step_wait(self):

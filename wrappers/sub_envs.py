@@ -118,9 +118,9 @@ class WorkerSubEnvs:
 
     def revealed(self) -> RevealedModel:
         """What the workers' environments reveal to a certificate (the first worker's stands for all)."""
-        backup, sampled_model = (None if values is None else values[0]
-                                 for values in (self._all_or_none("backup"), self._all_or_none("sampled_model")))
-        return RevealedModel("the workers' environment", backup, sampled_model)
+        backup, sampled_model, dt = (None if values is None else values[0] for values in (
+            self._all_or_none("backup"), self._all_or_none("sampled_model"), self._all_or_none("dt")))
+        return RevealedModel("the workers' environment", backup, sampled_model, dt)
 
     def states(self) -> np.ndarray:
         """The true states, shape (num_envs, n) [state units], fetched from the workers."""

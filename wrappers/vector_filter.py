@@ -117,7 +117,8 @@ class ECBFSafetyVectorWrapper(gym.vector.VectorWrapper, gym.utils.RecordConstruc
         return obs, info
 
     def step(self, actions):
-        u_safe, report = self.filter(actions)
+        # observed: the states are what the plants reached under this filter's last actions, checked against the model
+        u_safe, report = self.batch_filter.filter(self.states(), actions, observed=True)
         obs, rewards, terminations, truncations, info = self.env.step(
             u_safe.astype(self.single_action_space.dtype)
         )
