@@ -92,6 +92,30 @@ class PlantEnv(gym.Env):
         """The state one control period after ``state`` with ``u`` held, by the environment's integrator."""
         raise NotImplementedError(f"{type(self).__name__} must define _advance_from(state, u)")
 
+    def _with_parameters(self, values: dict) -> None:
+        """Rebuild the plant (and what is computed from it) with the physical parameters ``values`` (names of
+        ``plant.parameters``, already checked) changed and the others kept; raise before anything changes if a value
+        is invalid. Optional: without it, ``reset(options={"parameters": ...})`` raises."""
+        raise NotImplementedError(f"{type(self).__name__} does not take new parameters at reset")
+
+    def _validated_parameters(self, parameters) -> dict:
+        """``options["parameters"]`` as a dict of floats, or a ValueError naming what is wrong."""
+        known = self.plant.parameters
+        if not hasattr(parameters, "items"):
+            raise ValueError(f'options["parameters"] must be a mapping from parameter names to values; got '
+                             f"{parameters!r}")
+        unknown = sorted(set(parameters) - set(known))
+        if unknown:
+            raise ValueError(f'options["parameters"] has unknown names {unknown}; {type(self).__name__} has '
+                             f"{sorted(known)}")
+        values = {}
+        for name, value in parameters.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(value):
+                raise ValueError(f'options["parameters"]["{name}"] must be a finite number; got {value!r}')
+            values[name] = float(value)
+        return values
+
     def transition(self, state, action) -> np.ndarray:
         """The state one control period after ``state`` with ``action`` held, by the environment's own integrator.
 
@@ -115,12 +139,20 @@ class PlantEnv(gym.Env):
         return int(round(self.horizon / self.dt))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode. ``options["state"]``: the start (default :meth:`_default_state`);
+        ``options["parameters"]``: the true physical parameters from this episode on, a mapping from names of
+        ``plant.parameters`` to values (the others kept), for model error and domain randomisation. The plant is
+        rebuilt with them (``env.unwrapped.plant`` is the truth's; a filter built before keeps the model it was given).
+        Bad options raise a ValueError naming them before anything changes."""
         super().reset(seed=seed)
         state = None if options is None else options.get("state")
+        parameters = None if options is None else options.get("parameters")
+        if state is not None:
+            state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
+        if parameters is not None:
+            self._with_parameters(self._validated_parameters(parameters))
         if state is None:
             state = self._default_state()
-        else:
-            state = validated_vector(state, self.plant.n_states, 'options["state"]').copy()
         self.state, self.time, self._step_count = state, 0.0, 0
         self._on_reset()
         if self.render_mode == "human":

@@ -90,7 +90,14 @@ def cart_spring_plant(params: CartSpringParams) -> ControlAffinePlant:
         state_units=["m"] * n + ["m/s"] * n,
         input_labels=["force on cart 1"],
         input_units=["N"],
+        parameters=cart_spring_parameters(params),
     )
+
+
+def cart_spring_parameters(params: CartSpringParams) -> dict[str, float]:
+    """The chain's physical parameters by name: ``mass_1`` .. ``mass_N`` [kg], ``stiffness_1`` .. [N/m]."""
+    return {**{f"mass_{i}": m for i, m in enumerate(params.masses, 1)},
+            **{f"stiffness_{i}": k for i, k in enumerate(params.stiffness, 1)}}
 
 
 class CartSpringEnv(PlantEnv):
@@ -201,11 +208,8 @@ class CartSpringEnv(PlantEnv):
             "CartSpring-v0",
         )
 
-        self.plant = cart_spring_plant(self.params)
-        a, b = self.plant.linear_matrices()
-        # Exact zero-order-hold discretisation: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]].
-        n, m = b.shape
-        self._a_discrete, self._b_discrete = zoh_matrices(a, b, self.dt)  # exact zero-order hold
+        self._use_params(self.params)
+        n, m = self.plant.n_states, self.plant.n_inputs
 
         self.action_space = spaces.Box(-self.max_force, self.max_force, shape=(m,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
@@ -213,6 +217,21 @@ class CartSpringEnv(PlantEnv):
         self.last_action = np.zeros(m)
         self.time = 0.0
         self._backup = None
+
+    def _use_params(self, params: CartSpringParams) -> None:
+        """Build the plant of ``params`` and its exact zero-order hold: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]."""
+        plant = cart_spring_plant(params)
+        self._a_discrete, self._b_discrete = zoh_matrices(*plant.linear_matrices(), self.dt)
+        self.params, self.plant, self._backup = params, plant, None
+
+    def _with_parameters(self, values: dict) -> None:
+        for name, value in values.items():
+            if not value > 0:
+                raise ValueError(f'options["parameters"]["{name}"] must be positive [kg or N/m]; got {value!r}')
+        p = self.params
+        masses = tuple(values.get(f"mass_{i}", m) for i, m in enumerate(p.masses, 1))
+        stiffness = tuple(values.get(f"stiffness_{i}", k) for i, k in enumerate(p.stiffness, 1))
+        self._use_params(CartSpringParams(masses, stiffness, p.x3_max, p.x3_target))  # validates before it changes
 
     def _default_state(self) -> np.ndarray:
         return np.zeros(self.plant.n_states)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -121,25 +122,33 @@ class ElasticTwoLinkEnv(PlantEnv):
             self.render_mode, (self._render_layout.size,) * 2, self.metadata["render_fps"], "ElasticTwoLink-v0"
         )
         self.plant = elastic_two_link_plant(self.params)
-        self._validated_integration_step()
+        self._validated_integration_step(self.plant)
         self.action_space = spaces.Box(-self.max_torque, self.max_torque, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64)
         self.state = self.initial_state
         self.time = 0.0
         self._backup = None
 
-    def _validated_integration_step(self) -> None:
+    def _with_parameters(self, values: dict) -> None:
+        params = dataclasses.replace(self.params, **values)  # validates: each error names its parameter
+        plant = elastic_two_link_plant(params)
+        self._validated_integration_step(plant)
+        self.params, self.plant, self._backup = params, plant, None
+        self._render_layout = rendering.ElasticTwoLinkLayout(params.link_length_1, params.link_length_2,
+                                                             params.p2y_min)
+
+    def _validated_integration_step(self, plant) -> None:
         """RK4 at dt / substeps must not blow up the arm's fastest modes (the springs': 50 rad/s with the default
         parameters). Their linearisation at the hanging rest, where every input leaves them, gives a bound beyond
         which the integrator diverges for certain: refused. Fast links add velocity-dependent terms that shrink it
         further; beyond a tenth of it, saturated torques were seen to diverge (0.01 s: within 267 steps of random
         600 N m torques with the default parameters, 0.005 s not in 15 s): warned."""
-        rest = np.zeros(self.plant.n_states)
+        rest = np.zeros(plant.n_states)
         jacobian = np.empty((rest.size, rest.size))
         for i in range(rest.size):  # central differences of the drift: the linearisation, to about 1e-8
             offset = np.zeros(rest.size)
             offset[i] = 1e-6
-            jacobian[:, i] = (self.plant.f(rest + offset) - self.plant.f(rest - offset)) / 2e-6
+            jacobian[:, i] = (plant.f(rest + offset) - plant.f(rest - offset)) / 2e-6
         bound = rk4_stable_step(np.linalg.eigvals(jacobian))
         step = self.dt / self.substeps
         if step > bound:

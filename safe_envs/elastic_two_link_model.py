@@ -185,4 +185,18 @@ def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
         state_units=["rad"] * 4 + ["rad/s"] * 4,
         input_labels=["motor torque 1", "motor torque 2"],
         input_units=["N m", "N m"],
+        parameters=arm_parameters(p),
     )
+
+
+#: The arm's physical parameters, by the environment's keyword names (a centre of mass or inertia left None is the
+#: uniform rod's value, given here).
+ARM_PARAMETER_NAMES = ("link_length_1", "link_length_2", "link_mass_1", "link_mass_2", "link_com_1", "link_com_2",
+                       "link_inertia_1", "link_inertia_2", "motor_inertia", "stiffness", "damping", "gravity")
+
+
+def arm_parameters(params: ElasticTwoLinkParams) -> dict[str, float]:
+    """The arm's physical parameters by name (:data:`ARM_PARAMETER_NAMES`), as the model uses them."""
+    resolved = {"link_com_1": params.com_1, "link_com_2": params.com_2, "link_inertia_1": params.inertia_1,
+                "link_inertia_2": params.inertia_2}
+    return {name: float(resolved[name] if name in resolved else getattr(params, name)) for name in ARM_PARAMETER_NAMES}

@@ -7,7 +7,7 @@ the symbolic model (for exact Lie derivatives), numeric ``f`` and ``g`` compiled
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -47,6 +47,9 @@ class ControlAffinePlant:
         The tracking output y = h(x) whose zero is the control goal (paper eq. 2).
     state_labels, state_units, input_labels, input_units : sequence of str, optional
         Names and units of the state and input entries, for plots and docs.
+    parameters : mapping of str to float, optional
+        The physical parameters the model was built from, by name (the environment's keyword names), with their
+        values in the model: what a declared model error refers to. Default: none declared.
 
     Notes
     -----
@@ -68,6 +71,7 @@ class ControlAffinePlant:
         state_units: Sequence[str] | None = None,
         input_labels: Sequence[str] | None = None,
         input_units: Sequence[str] | None = None,
+        parameters: Mapping[str, float] | None = None,
     ):
         self.name = name
         self.state_symbols = tuple(state_symbols)
@@ -87,6 +91,7 @@ class ControlAffinePlant:
         m = self.input_matrix.shape[1]
         self.input_labels = tuple(input_labels) if input_labels else tuple(f"u{i + 1}" for i in range(m))
         self.input_units = tuple(input_units) if input_units else ("",) * m
+        self.parameters = {str(key): float(value) for key, value in (parameters or {}).items()}
 
         self._compile()
 

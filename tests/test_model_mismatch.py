@@ -182,3 +182,16 @@ def test_a_sampled_model_of_another_period_is_refused_and_an_unknown_period_warn
     with pytest.raises(ValueError, match="sampled_model.dt must be"):  # the workers' period is read too
         ECBFSafetyVectorWrapper(gym.vector.SyncVectorEnv([lambda: gym.make("CartSpring-v0")]),
                                 sampled_model=SampledModel("zoh-linear", 0.01))
+
+
+def test_true_parameters_set_at_reset_are_off_the_filters_model_and_flagged():
+    """``reset(options={"parameters": ...})`` changes the truth, not the model of a filter built before it."""
+    safe = ECBFSafetyWrapper(gym.make("CartSpring-v0"))
+    model = safe.core.plant
+    safe.reset(options={"parameters": {"mass_2": 1.2}})
+    assert safe.core.plant is model and safe.unwrapped.plant is not model
+    with pytest.warns(ModelMismatchWarning):
+        flags = [safe.step(np.array([5.0]))[4]["safety_filter"]["model_mismatch"] for _ in range(3)]
+    assert flags == [False, True, True]  # nothing predicted the start; every step after it is off the model
+    safe.reset(options={"parameters": {"mass_2": 1.0}})  # the nominal again: the model's
+    assert not any(safe.step(np.array([5.0]))[4]["safety_filter"]["model_mismatch"] for _ in range(50))
