@@ -216,7 +216,6 @@ class CartSpringEnv(PlantEnv):
         self.state = np.zeros(n)
         self.last_action = np.zeros(m)
         self.time = 0.0
-        self._backup = None
 
     def _use_params(self, params: CartSpringParams) -> None:
         """Build the plant of ``params`` and its exact zero-order hold: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]."""

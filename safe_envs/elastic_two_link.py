@@ -115,27 +115,26 @@ class ElasticTwoLinkEnv(PlantEnv):
         self.terminate_on_violation = validated_flag(terminate_on_violation, "terminate_on_violation")
         # Human mode draws every `_render_every` steps, so that frames come at render_fps of simulated time.
         self._render_every = rendering.steps_per_frame(self.metadata["render_fps"], self.dt)
-        self._render_layout = rendering.ElasticTwoLinkLayout(
-            self.params.link_length_1, self.params.link_length_2, self.params.p2y_min
-        )
+        self._use_params(self.params)  # the plant, its integration step checked, the drawing's layout
         self._canvas = None if self.render_mode is None else rendering.PygameCanvas(
             self.render_mode, (self._render_layout.size,) * 2, self.metadata["render_fps"], "ElasticTwoLink-v0"
         )
-        self.plant = elastic_two_link_plant(self.params)
-        self._validated_integration_step(self.plant)
         self.action_space = spaces.Box(-self.max_torque, self.max_torque, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(8,), dtype=np.float64)
         self.state = self.initial_state
         self.time = 0.0
-        self._backup = None
 
-    def _with_parameters(self, values: dict) -> None:
-        params = dataclasses.replace(self.params, **values)  # validates: each error names its parameter
+    def _use_params(self, params: ElasticTwoLinkParams) -> None:
+        """Build the plant of ``params`` and check RK4's step on it (raising before anything changes), then take
+        both, with the drawing's layout; the backup is built again on first use."""
         plant = elastic_two_link_plant(params)
         self._validated_integration_step(plant)
         self.params, self.plant, self._backup = params, plant, None
         self._render_layout = rendering.ElasticTwoLinkLayout(params.link_length_1, params.link_length_2,
                                                              params.p2y_min)
+
+    def _with_parameters(self, values: dict) -> None:
+        self._use_params(dataclasses.replace(self.params, **values))  # validates: each error names its parameter
 
     def _validated_integration_step(self, plant) -> None:
         """RK4 at dt / substeps must not blow up the arm's fastest modes (the springs': 50 rad/s with the default
@@ -157,7 +156,7 @@ class ElasticTwoLinkEnv(PlantEnv):
         if step > bound / 10:
             warnings.warn(f"dt / substeps = {step!r} s is above a tenth of RK4's stability bound at rest "
                           f"({bound:.4g} s): saturated torques spin the links up until RK4 diverges (at 0.01 s with "
-                          "the default parameters); lower dt or raise substeps", UserWarning, stacklevel=3)
+                          "the default parameters); lower dt or raise substeps", UserWarning, stacklevel=4)
 
     @property
     def initial_state(self) -> np.ndarray:

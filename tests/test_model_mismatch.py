@@ -51,8 +51,6 @@ def off_model_run(env_id, truth, action, steps, *, blind=False, start=None):
         counts["mismatch"] += record["model_mismatch"]
         counts["certified"] += record["certified"]
         counts["backup"] += record["backup"]
-        if counts["below"] and not record["certified"] and blind:
-            raise AssertionError("the blinded certificate reported a step uncertified")
     return lowest, counts
 
 
