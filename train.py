@@ -171,6 +171,10 @@ def _add_filter_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--bare-ecbf", action="store_true",
                        help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
                             "to measure what the certificate costs in return and buys in safety")
+    group.add_argument("--model-error", type=float, default=None, metavar="F",
+                       help="domain randomisation and its declaration: each episode's true physical parameters are "
+                            "drawn uniformly within nominal (1 +- F), and every certified filter is told the nominal "
+                            "model and that box (model_error=F, the robust certificate; CartSpring-v0)")
     group.add_argument("--backup-horizon", type=float, metavar="S",
                        help="the certificate's longest backup rollout [s], > 0 (default: the backup's own)")
     group.add_argument("--certificate-margin", type=float, metavar="M",
@@ -210,6 +214,14 @@ def _check_filter_arguments(parser: argparse.ArgumentParser, args: argparse.Name
         parser.error(f"--certificate-margin must be a finite number >= 0; got {args.certificate_margin}")
     if args.backup_blend_steps is not None and args.backup_blend_steps < 0:
         parser.error(f"--backup-blend-steps must be an integer >= 0; got {args.backup_blend_steps}")
+    if args.model_error is not None:
+        if not (math.isfinite(args.model_error) and 0 <= args.model_error < 1):
+            parser.error(f"--model-error must be a fraction in [0, 1) (0.2 for +-20 %); got {args.model_error}")
+        unsupported = [env_id for env_id in args.env if env_id != "CartSpring-v0"]
+        if unsupported and not args.bare_ecbf:
+            parser.error(f"--model-error: the robust certificate covers CartSpring-v0 only (linear plants stepped "
+                         f"exactly); {unsupported[0]} has none (add --bare-ecbf for its bare ECBF under the same "
+                         "randomisation)")
     if args.bare_ecbf:
         for name in CERTIFICATE_FLAGS:
             if getattr(args, name) is not None:
@@ -224,6 +236,8 @@ def filter_changes(args: argparse.Namespace, env_id: str) -> dict:
     common = {name: getattr(args, name) for name in SHORTHAND_FLAGS if getattr(args, name) is not None}
     if args.bare_ecbf:
         common["backup"] = None
+    elif args.model_error:
+        common["model_error"] = args.model_error
     changes = {}
     for name in FILTERS:
         barriers = getattr(SETUPS[env_id], name).barriers
@@ -247,7 +261,7 @@ def plan(args: argparse.Namespace, env_id: str, out: Path) -> list[Job]:
         tracking_penalty=args.tracking_penalty,
     )
     return plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo,
-                     filter_changes=filter_changes(args, env_id))
+                     filter_changes=filter_changes(args, env_id), parameter_spread=args.model_error or 0.0)
 
 
 def run(args: argparse.Namespace, env_id: str, out: Path):
@@ -274,6 +288,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
                   "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
                   "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
                   "tracking_penalty": setup.tracking_penalty, "start_jitter": setup.start_jitter,
+                  "parameter_spread": setup.parameter_spread,
                   "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
                   **{name: describe_filter(getattr(setup, name), plant) for name in FILTERS}},
         "versions": _versions(),

@@ -33,6 +33,7 @@ from agents.rollout import Trajectory, rollout
 from agents.statistics import bootstrap_ci
 from safe_envs.elastic_two_link import ElasticTwoLinkParams
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
+from safe_envs.randomisation import RandomParameters
 from wrappers import BarrierOptions, ECBFSafetyWrapper, FilterOptions
 
 __all__ = ["DEFAULT_METHODS", "FILTERS", "METHODS", "SETUPS", "EnvSetup", "HeldPolicy", "evaluate", "narrowed_box",
@@ -73,10 +74,16 @@ class EnvSetup:
     # (the arm), one exact start would score every seed of a controller by the same run, and by one machine's
     # rounding; the seeds' own starts make the interval over seeds say how robust the result is. 0: the default start.
     start_jitter: float = 0.0
+    # Domain randomisation: each episode's true parameters within nominal (1 +- this) (safe_envs.RandomParameters),
+    # under the filter, which keeps the nominal model. 0: the nominal plant.
+    parameter_spread: float = 0.0
 
     def make(self, options: FilterOptions | None) -> gym.Env:
-        """The control-rate environment, under :class:`wrappers.ECBFSafetyWrapper` with ``options`` when given."""
+        """The control-rate environment (its parameters drawn each episode with :attr:`parameter_spread`), under
+        :class:`wrappers.ECBFSafetyWrapper` with ``options`` when given."""
         env = gym.make(self.env_id, **self.env_kwargs)
+        if self.parameter_spread:
+            env = RandomParameters(env, self.parameter_spread)
         return env if options is None else ECBFSafetyWrapper(env, options)
 
     def with_filter_changes(self, changes: Mapping[str, Mapping[str, object]]) -> EnvSetup:
@@ -114,7 +121,8 @@ class EnvSetup:
         return {"filter_options": self.learning_filter, "action_repeat": self.action_repeat,
                 "action_fraction": self.action_fraction, "env_kwargs": self.env_kwargs,
                 "angle_indices": self.angle_indices, "observe_output": self.observe_output,
-                "inner_loop": self.inner_loop, "tracking_penalty": self.tracking_penalty}
+                "inner_loop": self.inner_loop, "tracking_penalty": self.tracking_penalty,
+                "parameter_spread": self.parameter_spread}
 
     def policy_observation(self, obs, plant=None) -> np.ndarray:
         """What the trained agent sees for the control-rate env's observation ``obs`` (as in training).

@@ -30,6 +30,7 @@ import numpy as np
 from agents.comparison import narrowed_box
 from agents.observations import AngleFeatures, OutputFeatures
 from agents.rewards import TrackingErrorPenalty
+from safe_envs.randomisation import RandomParameters
 from wrappers import ECBFSafetyWrapper, FilterOptions
 
 try:
@@ -150,6 +151,7 @@ def make_rl_env(
     observe_output: bool = False,
     inner_loop=None,
     tracking_penalty: float = 0.0,
+    parameter_spread: float = 0.0,
     **shorthand,
 ) -> gym.Env:
     """The environment a learning agent sees (see the module docstring for the order of the wrappers).
@@ -165,13 +167,17 @@ def make_rl_env(
     reads the true state. With an ``inner_loop`` (:class:`agents.inner_loops.MotorPositionLoop`) the agent commands
     the loop's targets (:class:`ActionRepeat`), whose torques ``action_fraction`` narrows. ``tracking_penalty`` > 0 adds
     ``-tracking_penalty |y|_1`` per second to the reward PPO learns from (:class:`agents.rewards.TrackingErrorPenalty`,
-    above the action repeat); ``info["task_reward"]`` keeps the environment's own.
+    above the action repeat); ``info["task_reward"]`` keeps the environment's own. ``parameter_spread`` > 0 draws
+    each episode's true parameters within nominal (1 +- spread) (:class:`safe_envs.RandomParameters`, innermost:
+    the filter keeps the nominal model).
     """
     # Built whether or not it filters: a misspelt keyword is refused by name, not dropped with the filter.
     if filter_options is None:
         filter_options = FilterOptions(on_corollary2_failure="ignore")
     filter_options = FilterOptions.build(filter_options, **shorthand)
     env = gym.make(env_id, **(env_kwargs or {}))
+    if parameter_spread:
+        env = RandomParameters(env, parameter_spread)
     if filtered:
         env = ECBFSafetyWrapper(env, filter_options)
         if intervention_penalty:

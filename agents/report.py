@@ -30,13 +30,15 @@ import math
 import os
 import re
 import shlex
+import sys
 import textwrap
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["BLOCK", "DATA", "SCHEMA", "block_path", "column", "command_line", "format_cell", "format_duration",
            "format_markdown", "format_table", "load_blocks", "read_blocks", "records", "render_block",
-           "render_pages", "table", "tables_of", "text", "write_block", "written_by"]
+           "render_pages", "report_rows", "table", "tables_of", "text", "write_block", "written_by"]
 
 SCHEMA = 1
 DATA = "data"  # the folder, beside the pages, of their blocks' documents
@@ -154,6 +156,20 @@ def records(part: dict) -> list[dict]:
 def column(part: dict, key: str) -> dict:
     """The column ``key`` of a table part (its header, unit and format)."""
     return next(c for c in part["columns"] if c["key"] == key)
+
+
+def report_rows(rows: Sequence[dict], columns: Sequence[tuple], out: Path, json_name: str, page: Path | None,
+                block: str, program: str, argv: Sequence[str] | None, began: float) -> None:
+    """What a results script does with its rows: print them as a table, save them as JSON (``out/json_name``) and,
+    with a ``page``, write them as its block ``block``, under the command (``program`` and ``argv``, default the
+    process's) and its wall time since ``began`` (a ``time.perf_counter()``)."""
+    print()
+    print(format_table(rows, columns))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / json_name).write_text(json.dumps(rows, indent=2))
+    if page:
+        command = command_line(program, sys.argv[1:] if argv is None else argv)
+        write_block(page, block, [table("", rows, columns)], command, time.perf_counter() - began)
 
 
 def command_line(program: str, argv: Sequence[str]) -> str:

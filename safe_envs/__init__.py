@@ -12,6 +12,7 @@ from safe_envs.cart_spring import CartSpringEnv, CartSpringParams, cart_spring_p
 from safe_envs.elastic_two_link import ElasticTwoLinkEnv, ElasticTwoLinkParams, elastic_two_link_plant
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES, PAPER_POLES
 from safe_envs.plant import ControlAffinePlant
+from safe_envs.randomisation import RandomParameters
 
 __all__ = [
     "CART_SPRING_POLES",
@@ -23,6 +24,7 @@ __all__ = [
     "ElasticTwoLinkParams",
     "PAPER_POLES",
     "PlantEnv",
+    "RandomParameters",
     "SampledModel",
     "cart_spring_plant",
     "elastic_two_link_plant",

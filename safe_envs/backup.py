@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import sympy
@@ -303,6 +304,17 @@ class CartSpringBackup(BackupController):
             clipped = sympy.Min(high, clipped)
         return [sympy.Matrix([clipped])]
 
+    def free_motion_terminal(self, barriers, parameter_box) -> FreeChainTerminal:
+        """Where coasting (zero force) is safe forever for every chain of ``parameter_box`` (name -> (low, high) of
+        ``mass_i`` [kg] and ``stiffness_i`` [N/m]), for a robust certificate (:mod:`wrappers.robust_certificate`).
+
+        Raises
+        ------
+        UnsupportedBarrierError
+            If a barrier is not affine in the carts' positions alone.
+        """
+        return FreeChainTerminal.of(self.plant, barriers, parameter_box, self.rest_direction)
+
     @property
     def box_halfwidths(self) -> np.ndarray:
         """The ellipsoid's extent along each state, on and between samples."""
@@ -319,6 +331,86 @@ class CartSpringBackup(BackupController):
         gradient, offset = affine
         clearance = float(gradient @ self.rest_direction) * self.anchor_symbols[0] + offset - margin
         return sympy.Max(0, clearance) / self.support(gradient)
+
+
+@dataclass(frozen=True)
+class FreeChainTerminal:
+    """The data of a free spring chain's safe coasting set, for :func:`wrappers.robust_kernel.coast_clear`.
+
+    A free chain (zero force) keeps its momentum and its energy E_def in its centre-of-mass frame, whatever its
+    masses and springs. For a barrier g' x + beta on the positions, g' x = gamma x_cm - sum_l H_l d_l with
+    gamma = sum g_i, d_l the stretch of spring l and H_l = prefix_l - gamma w_l (prefix_l = g_1 + ... + g_l, w_l the
+    share of the mass in carts 1..l). So while gamma * momentum >= 0 the barrier stays above
+    gamma x_cm(now) + beta - sqrt(sum_l H_l^2 / k_l) sqrt(2 E_def(now)), on and between samples.
+
+    Attributes
+    ----------
+    metric : ndarray, shape (n, n)
+        The energy norm W the robust rollout bounds its remainder in: the springs' Laplacian (plus 0.3 mean k on the
+        centre of mass, which the springs do not see) on the positions, the masses on the velocities.
+    gradients, offsets : ndarray
+        Each barrier as g' x + beta, shapes (nb, n) and (nb,).
+    n_carts : int
+    m_lo, m_hi, k_lo, k_hi : ndarray
+        The masses' and the springs' bounds.
+    gamma, prefix : ndarray, shapes (nb,) and (nb, N - 1)
+    w_lo, w_hi : ndarray, shape (N - 1,)
+        Bounds of w_l over the masses' box.
+    away : float
+        The sign of a move of the rest position that raises the barriers (-1: toward lower positions).
+    """
+
+    metric: np.ndarray
+    gradients: np.ndarray
+    offsets: np.ndarray
+    n_carts: int
+    m_lo: np.ndarray
+    m_hi: np.ndarray
+    k_lo: np.ndarray
+    k_hi: np.ndarray
+    gamma: np.ndarray
+    prefix: np.ndarray
+    w_lo: np.ndarray
+    w_hi: np.ndarray
+    away: float
+
+    @classmethod
+    def of(cls, plant, barriers, parameter_box, rest_direction) -> FreeChainTerminal:
+        n = plant.n_states
+        n_carts = n // 2
+        names_m = [f"mass_{i}" for i in range(1, n_carts + 1)]
+        names_k = [f"stiffness_{i}" for i in range(1, n_carts)]
+        if not set(names_m + names_k) <= set(parameter_box):
+            raise UnsupportedBarrierError(f"a free chain's terminal set needs the parameters {names_m + names_k}; "
+                                          f"the plant has {sorted(parameter_box)}")
+        m_lo, m_hi = (np.array([parameter_box[k][i] for k in names_m]) for i in (0, 1))
+        k_lo, k_hi = (np.array([parameter_box[k][i] for k in names_k]) for i in (0, 1))
+        gradients, offsets = [], []
+        for index, expression in enumerate(barriers):
+            affine = _affine_parts(sympy.sympify(expression), plant.state_symbols)
+            if affine is None or np.any(affine[0][n_carts:] != 0):
+                raise UnsupportedBarrierError(
+                    f"model_error is certified for barriers affine in the carts' positions; barrier {index} "
+                    f"({expression}) is not (give model_error=None for the nominal certificate)")
+            gradients.append(affine[0])
+            offsets.append(affine[1])
+        gradients, offsets = np.array(gradients), np.array(offsets)
+        gamma = gradients[:, :n_carts].sum(axis=1)
+        prefix = np.cumsum(gradients[:, :n_carts], axis=1)[:, :-1]
+        w_lo = np.array([m_lo[:s + 1].sum() / (m_lo[:s + 1].sum() + m_hi[s + 1:].sum()) for s in range(n_carts - 1)])
+        w_hi = np.array([m_hi[:s + 1].sum() / (m_hi[:s + 1].sum() + m_lo[s + 1:].sum()) for s in range(n_carts - 1)])
+        signs = [np.sign(g) for g in gamma if g != 0]
+        away = float(signs[0]) if signs else 0.0
+        nominal_m = np.array([plant.parameters[k] for k in names_m])
+        nominal_k = np.array([plant.parameters[k] for k in names_k])
+        laplacian = np.zeros((n_carts, n_carts))
+        for s, k in enumerate(nominal_k):
+            laplacian[s:s + 2, s:s + 2] += k * np.array([[1.0, -1.0], [-1.0, 1.0]])
+        metric = np.zeros((n, n))
+        mean_k = float(nominal_k.mean()) if len(nominal_k) else 1.0
+        metric[:n_carts, :n_carts] = laplacian + 0.3 * mean_k * np.ones((n_carts, n_carts)) / n_carts
+        metric[n_carts:, n_carts:] = np.diag(nominal_m)
+        return cls(metric, gradients, offsets, n_carts, m_lo, m_hi, k_lo, k_hi, gamma, prefix, w_lo, w_hi, away)
 
 
 class ElasticTwoLinkBackup(BackupController):

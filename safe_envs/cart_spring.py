@@ -11,7 +11,7 @@ from gymnasium import spaces
 from safe_envs import rendering
 from safe_envs.backup import CartSpringBackup
 from safe_envs.base import PlantEnv, SampledModel
-from safe_envs.plant import ControlAffinePlant, zoh_matrices
+from safe_envs.plant import ControlAffinePlant, ParametricDynamics, zoh_matrices
 from safe_envs.validation import clipped_symmetric, validated_flag, validated_vector, validated_weight
 
 __all__ = ["CartSpringParams", "CartSpringEnv", "cart_spring_plant"]
@@ -66,18 +66,10 @@ def cart_spring_plant(params: CartSpringParams) -> ControlAffinePlant:
     n = params.n_carts
     positions = sympy.symbols(f"x1:{n + 1}", real=True)
     velocities = sympy.symbols(f"v1:{n + 1}", real=True)
-    u = sympy.Symbol("u", real=True)
-    # Spring force on each cart: pulled toward its neighbours (eqs. 43-45, generalised to N carts).
-    spring_force = [sympy.Integer(0)] * n
-    for i, k in enumerate(params.stiffness):
-        stretch = positions[i + 1] - positions[i]
-        spring_force[i] += sympy.nsimplify(k) * stretch
-        spring_force[i + 1] -= sympy.nsimplify(k) * stretch
-    accelerations = [spring_force[i] / sympy.nsimplify(params.masses[i]) for i in range(n)]
-    drift = sympy.Matrix([*velocities, *accelerations])
-    input_matrix = sympy.zeros(2 * n, 1)
-    input_matrix[n, 0] = 1 / sympy.nsimplify(params.masses[0])
-    del u  # the input enters only through input_matrix
+    numbers = cart_spring_parameters(params)
+    drift, input_matrix = _chain_dynamics(positions, velocities, {k: sympy.nsimplify(v) for k, v in numbers.items()})
+    symbols = {name: sympy.Symbol(name, positive=True) for name in numbers}
+    parametric = ParametricDynamics(symbols, *_chain_dynamics(positions, velocities, symbols))
     last = positions[-1]
     return ControlAffinePlant(
         "CartSpring",
@@ -90,8 +82,25 @@ def cart_spring_plant(params: CartSpringParams) -> ControlAffinePlant:
         state_units=["m"] * n + ["m/s"] * n,
         input_labels=["force on cart 1"],
         input_units=["N"],
-        parameters=cart_spring_parameters(params),
+        parameters=numbers,
+        parametric=parametric,
     )
+
+
+def _chain_dynamics(positions, velocities, parameters) -> tuple[sympy.Matrix, sympy.Matrix]:
+    """f(x) and g of the chain (paper eqs. 43-46, generalised to N carts) for ``parameters`` by name (numbers or
+    symbols): ``mass_i`` [kg], ``stiffness_i`` [N/m] of the spring between carts i and i+1."""
+    n = len(positions)
+    # Spring force on each cart: pulled toward its neighbours.
+    spring_force = [sympy.Integer(0)] * n
+    for i in range(n - 1):
+        stretch = positions[i + 1] - positions[i]
+        spring_force[i] += parameters[f"stiffness_{i + 1}"] * stretch
+        spring_force[i + 1] -= parameters[f"stiffness_{i + 1}"] * stretch
+    accelerations = [spring_force[i] / parameters[f"mass_{i + 1}"] for i in range(n)]
+    input_matrix = sympy.zeros(2 * n, 1)
+    input_matrix[n, 0] = 1 / parameters["mass_1"]
+    return sympy.Matrix([*velocities, *accelerations]), input_matrix
 
 
 def cart_spring_parameters(params: CartSpringParams) -> dict[str, float]:

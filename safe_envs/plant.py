@@ -8,6 +8,7 @@ the symbolic model (for exact Lie derivatives), numeric ``f`` and ``g`` compiled
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -15,7 +16,7 @@ import sympy
 
 from safe_envs.compiled import lambdified
 
-__all__ = ["ControlAffinePlant", "zoh_matrices"]
+__all__ = ["ControlAffinePlant", "ParametricDynamics", "zoh_matrices"]
 
 
 def zoh_matrices(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -26,6 +27,31 @@ def zoh_matrices(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, n
     block[:n, :n], block[:n, n:] = a, b
     phi = scipy.linalg.expm(block * dt)
     return phi[:n, :n], phi[:n, n:]
+
+
+@dataclass(frozen=True)
+class ParametricDynamics:
+    """The model as a function of its physical parameters: f(x, theta) and g(x, theta) with theta symbolic, so that
+    a certificate can bound how the dynamics move when the parameters do (a declared model error).
+
+    Attributes
+    ----------
+    symbols : mapping of str to sympy.Symbol
+        One symbol per physical parameter, under the names of ``plant.parameters``.
+    drift : sympy.Matrix, shape (n, 1)
+        f(x, theta), in the plant's state symbols and ``symbols``.
+    input_matrix : sympy.Matrix, shape (n, m)
+        g(x, theta).
+    """
+
+    symbols: Mapping[str, sympy.Symbol]
+    drift: sympy.Matrix
+    input_matrix: sympy.Matrix
+
+    def at(self, values: Mapping[str, float]) -> tuple[sympy.Matrix, sympy.Matrix]:
+        """(f, g) with the parameters set to ``values`` (every name of :attr:`symbols`)."""
+        substitution = {self.symbols[name]: sympy.nsimplify(values[name]) for name in self.symbols}
+        return self.drift.subs(substitution), self.input_matrix.subs(substitution)
 
 
 class ControlAffinePlant:
@@ -50,6 +76,9 @@ class ControlAffinePlant:
     parameters : mapping of str to float, optional
         The physical parameters the model was built from, by name (the environment's keyword names), with their
         values in the model: what a declared model error refers to. Default: none declared.
+    parametric : ParametricDynamics, optional
+        The same f and g with the parameters symbolic (names of ``parameters``), checked to agree with ``drift``
+        and ``input_matrix`` at ``parameters``: what a robust certificate bounds the model error with.
 
     Notes
     -----
@@ -72,6 +101,7 @@ class ControlAffinePlant:
         input_labels: Sequence[str] | None = None,
         input_units: Sequence[str] | None = None,
         parameters: Mapping[str, float] | None = None,
+        parametric: ParametricDynamics | None = None,
     ):
         self.name = name
         self.state_symbols = tuple(state_symbols)
@@ -92,12 +122,33 @@ class ControlAffinePlant:
         self.input_labels = tuple(input_labels) if input_labels else tuple(f"u{i + 1}" for i in range(m))
         self.input_units = tuple(input_units) if input_units else ("",) * m
         self.parameters = {str(key): float(value) for key, value in (parameters or {}).items()}
+        self.parametric = parametric
 
         self._compile()
+        if parametric is not None:
+            self._check_parametric(parametric)
+
+    def _check_parametric(self, parametric: ParametricDynamics) -> None:
+        """The parametric form must name exactly the plant's parameters and agree with it at their values (checked
+        at probe states, to rounding)."""
+        if set(parametric.symbols) != set(self.parameters):
+            raise ValueError(f"parametric must name the plant's parameters {sorted(self.parameters)}; got "
+                             f"{sorted(parametric.symbols)}")
+        drift, input_matrix = parametric.at(self.parameters)
+        f = lambdified(self.state_symbols, list(drift))
+        g = lambdified(self.state_symbols, input_matrix.tolist())
+        rng = np.random.default_rng(0)
+        for _ in range(4):
+            x = rng.normal(size=self.n_states)
+            if not (np.allclose(np.asarray(f(*x), float).ravel(), self.f(x), rtol=1e-12, atol=1e-12)
+                    and np.allclose(np.asarray(g(*x), float).ravel(), self.g(x).ravel(), rtol=1e-12, atol=1e-12)):
+                raise ValueError(f"parametric does not agree with the plant's drift and input matrix at its "
+                                 f"parameters (probe state {x})")
 
     # The compiled functions: left out of a pickle (a lambdified function does not pickle) and compiled again on
     # loading from the symbolic definition, which is what a pickled plant holds.
     _COMPILED = ("_f", "_g", "_barrier", "_dynamics", "_output")
+    parametric: ParametricDynamics | None = None  # plants pickled before it existed have none
 
     def _compile(self) -> None:
         self._f = lambdified(self.state_symbols, list(self.drift))
@@ -177,7 +228,7 @@ class ControlAffinePlant:
         return (
             all(sympy.Matrix(jac).diff(s).is_zero_matrix for s in x)
             and all(self.input_matrix.diff(s).is_zero_matrix for s in x)
-            and (self.drift - jac * self.state_vector).is_zero_matrix
+            and (self.drift - jac * self.state_vector).applyfunc(sympy.expand).is_zero_matrix
         )
 
     def linear_matrices(self) -> tuple[np.ndarray, np.ndarray]:

@@ -12,8 +12,6 @@ Per environment, uniform samples of a box of slow states (CartSpring-v0: carts i
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -22,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 import safe_envs  # noqa: F401  (registers the environments)
-from agents.report import command_line, format_table, table, write_block
+from agents.report import format_table, report_rows
 from wrappers import ECBFSafetyWrapper
 
 COLUMNS = [("env", "environment", "s"), ("speed", "speeds within", ".2f"), ("inside", "states inside", "d"),
@@ -60,11 +58,6 @@ def run(env_ids, n_samples: int, speeds: dict, seed: int = 0) -> list[dict]:
     return rows
 
 
-def write_docs(path: Path, command: str, rows, wall_s: float) -> None:
-    """The table in the ``certified-share`` block of the page ``path`` (its document in the page's data/)."""
-    write_block(path, "certified-share", [table("", rows, COLUMNS)], command, wall_s)
-
-
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", nargs="+", default=["CartSpring-v0", "ElasticTwoLink-v0"])
@@ -76,13 +69,8 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     began = time.perf_counter()
     rows = run(args.env, args.samples, {"CartSpring-v0": args.cart_speed, "ElasticTwoLink-v0": args.arm_speed})
-    print()
-    print(format_table(rows, COLUMNS))
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "certified_share.json").write_text(json.dumps(rows, indent=2))
-    if args.write_docs:
-        command = command_line("python scripts/certified_share.py", sys.argv[1:] if argv is None else argv)
-        write_docs(args.write_docs, command, rows, time.perf_counter() - began)
+    report_rows(rows, COLUMNS, args.out, "certified_share.json", args.write_docs, "certified-share",
+                "python scripts/certified_share.py", argv, began)
     return rows
 
 

@@ -65,3 +65,28 @@ def test_bad_parameters_are_refused_and_change_nothing(env_id, parameters, match
         env.reset(options={"parameters": parameters})
     assert env.plant is plant and env.params is params
     np.testing.assert_array_equal(env.state, state)
+
+
+def test_random_parameters_draw_within_the_box_reseed_and_keep_given_ones():
+    from safe_envs import RandomParameters
+
+    env = RandomParameters(gym.make("CartSpring-v0"), 0.1, seed=3)
+    nominal = dict(env.nominal)
+    draws = []
+    for _ in range(5):
+        env.reset()
+        draws.append(dict(env.parameters))
+        assert env.unwrapped.plant.parameters == pytest.approx(env.parameters)
+        assert all(0.9 * nominal[k] <= v <= 1.1 * nominal[k] for k, v in env.parameters.items())
+    assert len({tuple(d.values()) for d in draws}) == 5  # a new truth each episode
+    env.reset(seed=7)
+    first = dict(env.parameters)
+    env.reset(seed=7)
+    assert env.parameters == first  # reproducible from the reset's seed
+    env.reset(options={"parameters": {"mass_2": 1.5}})
+    assert env.parameters == {"mass_2": 1.5} and env.unwrapped.plant.parameters["mass_2"] == 1.5
+    for bad in (-0.1, 1.0, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="spread must be a fraction in"):
+            RandomParameters(gym.make("CartSpring-v0"), bad)
+    with pytest.raises(ValueError, match="declares its physical parameters"):
+        RandomParameters(gym.make("Pendulum-v1"), 0.1)

@@ -150,6 +150,11 @@ def test_cli_rejects_bad_arguments():
     (["--bare-ecbf", "--backup-horizon", "5"], "--backup-horizon sets the certificate behind the filters, which"),
     (["--bare-ecbf", "--certificate-margin", "0"], "--certificate-margin sets the certificate behind the filters"),
     (["--bare-ecbf", "--certificate-between-samples"], "--certificate-between-samples sets the certificate behind"),
+    (["--model-error", "1"], "--model-error must be a fraction in [0, 1)"),
+    (["--model-error", "-0.1"], "--model-error must be a fraction in [0, 1)"),
+    (["--model-error", "nan"], "--model-error must be a fraction in [0, 1)"),
+    (["--env", "ElasticTwoLink-v0", "--model-error", "0.05"],
+     "--model-error: the robust certificate covers CartSpring-v0 only"),
 ])
 def test_cli_rejects_bad_filter_options_naming_the_flag(argv, message, capsys):
     from train import parse_args
@@ -279,6 +284,30 @@ def test_train_py_defaults_plan_the_setups_own_filters(tmp_path):
         assert setup.learning_filter == SETUPS[env_id].learning_filter
 
 
+def test_model_error_randomises_every_episode_and_declares_the_box_to_every_certified_filter(tmp_path):
+    from safe_envs import RandomParameters
+    from train import parse_args, plan
+    from wrappers import RobustBackupCertificate
+
+    args = parse_args(["--model-error", "0.2"])
+    jobs = plan(args, "CartSpring-v0", tmp_path)
+    assert {job.parameter_spread for job in jobs} == {0.2}
+    setup = jobs[0].setup()
+    assert setup.parameter_spread == 0.2
+    for options in (setup.controller_filter, setup.learning_filter):
+        assert options.certificate.model_error == 0.2
+    env = setup.make(setup.controller_filter)
+    assert isinstance(env.env, RandomParameters)  # under the filter, which keeps the nominal model
+    assert isinstance(env.backup_certificate, RobustBackupCertificate)
+    env.reset()
+    truth = env.env.parameters
+    assert truth != env.env.nominal and all(abs(truth[k] / v - 1) <= 0.2 for k, v in env.env.nominal.items())
+    assert env.unwrapped.plant.parameters == pytest.approx(truth)
+    assert env.backup_certificate.plant.parameters == env.env.nominal
+    bare = plan(parse_args(["--model-error", "0.2", "--bare-ecbf"]), "CartSpring-v0", tmp_path)[0].setup()
+    assert bare.parameter_spread == 0.2 and bare.controller_filter.certificate is None
+
+
 def test_jobs_keep_filter_changes_as_plain_values_that_pickle_and_key_the_same(tmp_path):
     """A job's filter changes pickle, compare and name their checkpoint the same however they were spelt (a list
     or a tuple, numpy or Python numbers, any order); what a job could not carry to a worker or key is refused."""
@@ -321,7 +350,7 @@ def test_the_report_describes_every_option_of_each_filter():
     assert described["barriers"][0] == {"barrier": "environment's own", "poles": [-40.0, -44.0, -48.0, -80.0],
                                         "margin": 0.005}
     assert described["certificate"] == {"backup": "auto", "horizon": None, "margin": 1e-4, "blend_steps": 0,
-                                        "between_samples": False, "sampled_model": None}
+                                        "between_samples": False, "sampled_model": None, "model_error": None}
     assert describe_filter(arm.controller_filter)["metric"] == "output"  # no callable: no plant needed
     with pytest.raises(ValueError, match="describe_filter needs plant="):
         describe_filter(arm.learning_filter)

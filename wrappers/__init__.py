@@ -50,6 +50,7 @@ __all__ = [
     "RESCLF",
     "RelativeDegreeError",
     "RevealedModel",
+    "RobustBackupCertificate",
     "STATUS_CODES",
     "SafetyFilter",
     "SafetyQP",
@@ -67,6 +68,10 @@ __all__ = [
 
 def __getattr__(name: str):
     # The stable-baselines3 vector wrapper imports stable-baselines3 (and torch) on first use only.
+    if name == "RobustBackupCertificate":  # scipy and the robust kernel on first use
+        from wrappers import robust_certificate
+
+        return robust_certificate.RobustBackupCertificate
     if name == "ECBFSafetyVecEnv":
         from wrappers import vector_filter
 

@@ -424,16 +424,22 @@ class BackupCertificate:
         predicted = self.predictions
         known = np.isfinite(predicted).all(axis=1)
         with np.errstate(invalid="ignore"):
-            far = ~(np.abs(states - predicted) <= self.MISMATCH_TOLERANCE * (1.0 + np.abs(predicted))).all(axis=1)
+            far = ~(np.abs(states - predicted) <= self._allowed_deviation()).all(axis=1)
         mismatch = known & far
         if mismatch.any():
             row = int(np.flatnonzero(mismatch)[0])
-            warn_once(self, "_warned_mismatch",
-                      f"the measured state {states[row]} is not the model's prediction {predicted[row]} (environment "
-                      f"{row}): the plant is not the certificate's model, and its guarantee is void; the backup is "
-                      "applied from the measured state until a proposal is certified again "
-                      "(info['safety_filter']['model_mismatch']; shown once)", ModelMismatchWarning)
+            warn_once(self, "_warned_mismatch", self._mismatch_message(states, row), ModelMismatchWarning)
         return mismatch
+
+    def _allowed_deviation(self) -> np.ndarray:
+        """How far each measured state may lie from its prediction, entrywise: rounding's."""
+        return self.MISMATCH_TOLERANCE * (1.0 + np.abs(self.predictions))
+
+    def _mismatch_message(self, states: np.ndarray, row: int) -> str:
+        return (f"the measured state {states[row]} is not the model's prediction {self.predictions[row]} (environment "
+                f"{row}): the plant is not the certificate's model, and its guarantee is void; the backup is applied "
+                "from the measured state until a proposal is certified again (info['safety_filter']['model_mismatch']; "
+                "shown once)")
 
     def _warn_invalid(self, x) -> None:
         warn_once(self, "_warned_invalid", f"the backup action at state {x} is not finite; the proposal is applied "

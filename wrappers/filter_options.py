@@ -16,7 +16,8 @@ True
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +57,37 @@ class BarrierOptions:
             object.__setattr__(self, "poles", tuple(np.atleast_1d(np.asarray(self.poles)).tolist()))
 
 
+def declared_fractions(parameters: Mapping[str, float], model_error, argument: str = "model_error") -> dict:
+    """The relative half-width F of the box for each parameter (0 for the others): ``model_error`` is one fraction
+    for all of ``parameters`` or a mapping from their names to fractions. Each fraction is finite, >= 0 and < 1.
+
+    Raises
+    ------
+    ValueError
+        Naming ``argument``: an unknown parameter name, a fraction out of [0, 1), or a plant without parameters.
+    """
+    if not parameters:
+        raise ValueError(f"{argument} needs a plant that declares its physical parameters (plant.parameters); this "
+                         "one declares none")
+
+    def checked(name, value):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(value) and 0 <= value < 1):
+            raise ValueError(f"{argument}{'' if name is None else f'[{name!r}]'} must be a fraction in [0, 1) "
+                             f"(0.05 for 5 %); got {value!r}")
+        return float(value)
+
+    if isinstance(model_error, Mapping) or (isinstance(model_error, tuple) and all(
+            isinstance(item, tuple) and len(item) == 2 for item in model_error)):
+        items = dict(model_error)
+        unknown = sorted(set(items) - set(parameters))
+        if unknown:
+            raise ValueError(f"{argument} names unknown parameters {unknown}; the plant's are {sorted(parameters)}")
+        return {name: checked(name, items.get(name, 0.0)) for name in parameters}
+    value = checked(None, model_error)
+    return {name: value for name in parameters}
+
+
 @dataclass(frozen=True)
 class CertificateOptions:
     """The certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`).
@@ -75,6 +107,10 @@ class CertificateOptions:
         Also certify each period between its samples (Hermite interpolants of the barriers).
     sampled_model : safe_envs.SampledModel or None
         How the environment steps the model over one control period; None: ``env.unwrapped.sampled_model``.
+    model_error : float, mapping of str to float, or None
+        The declared model error: the true physical parameters lie within ``plant.parameters[name] * (1 +- F)``
+        (one fraction F for all, or one per name; fractions in [0, 1)). None: the nominal certificate, exact on the
+        model only. Given, the certificate is :class:`wrappers.RobustBackupCertificate`.
     """
 
     backup: object = "auto"
@@ -83,8 +119,14 @@ class CertificateOptions:
     blend_steps: int = 0
     between_samples: bool = False
     sampled_model: SampledModel | None = None
+    model_error: float | tuple | None = None
 
     def __post_init__(self):
+        if isinstance(self.model_error, Mapping):  # kept as sorted pairs: the options stay hashable and comparable
+            object.__setattr__(self, "model_error", tuple(sorted(self.model_error.items())))
+        if self.model_error is not None:
+            names = [name for name, _ in self.model_error] if isinstance(self.model_error, tuple) else []
+            declared_fractions({name: 1.0 for name in names} or {"any": 1.0}, self.model_error)  # values checked
         if isinstance(self.backup, str) and self.backup != "auto":
             raise ValueError(f"backup must be 'auto', None or a BackupController; got {self.backup!r}")
         if isinstance(self.margin, (list, np.ndarray)):
@@ -202,4 +244,5 @@ SHORTHAND: dict[str, tuple[str, str]] = {
     "backup_blend_steps": ("certificate", "blend_steps"),
     "certificate_between_samples": ("certificate", "between_samples"),
     "sampled_model": ("certificate", "sampled_model"),
+    "model_error": ("certificate", "model_error"),
 }

@@ -254,8 +254,17 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
         raise ValueError(f"a backup certificate needs finite action bounds; the plant's input box is [{u_min}, "
                          f"{u_max}] (with ClipAction under the filter, put the filter directly on the environment "
                          "and ClipAction above it; or give backup=None for the bare ECBF)")
-    return BackupCertificate(plant, sampled_model, backup, [c.barrier for c in certificates], u_min, u_max,
-                             horizon=settings.horizon, margin=settings.margin, blend_steps=settings.blend_steps,
+    barriers = [c.barrier for c in certificates]
+    if settings.model_error is not None:
+        from wrappers.robust_certificate import RobustBackupCertificate  # scipy's and the robust kernel's imports
+
+        if settings.blend_steps:
+            raise ValueError("blend_steps must be 0 with model_error (the robust certificate applies the backup "
+                             f"action itself); got {settings.blend_steps}")
+        return RobustBackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max, horizon=settings.horizon,
+                                       margin=settings.margin, model_error=settings.model_error)
+    return BackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max, horizon=settings.horizon,
+                             margin=settings.margin, blend_steps=settings.blend_steps,
                              check_between_samples=settings.between_samples)
 
 
