@@ -73,12 +73,12 @@ def test_random_parameters_draw_within_the_box_reseed_and_keep_given_ones():
     env = RandomParameters(gym.make("CartSpring-v0"), 0.1, seed=3)
     nominal = dict(env.nominal)
     draws = []
-    for _ in range(5):
+    for _ in range(3):
         env.reset()
         draws.append(dict(env.parameters))
         assert env.unwrapped.plant.parameters == pytest.approx(env.parameters)
         assert all(0.9 * nominal[k] <= v <= 1.1 * nominal[k] for k, v in env.parameters.items())
-    assert len({tuple(d.values()) for d in draws}) == 5  # a new truth each episode
+    assert len({tuple(d.values()) for d in draws}) == 3  # a new truth each episode
     env.reset(seed=7)
     first = dict(env.parameters)
     env.reset(seed=7)

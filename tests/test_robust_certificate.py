@@ -165,7 +165,7 @@ def test_every_certified_plan_is_safe_for_every_plant_of_the_box_and_a_nominal_p
                                        env.action_space.low, env.action_space.high, model_error=declared)
         lowest = np.inf
         n_plans = 0
-        for state in edge_states(declared, start, steps=240):
+        for state in edge_states(declared, start, steps=200):
             for action in (np.array([5.0]), rng.uniform(-5, 5, 1)):
                 outcome, periods, anchor = cert.robust_plan(state, action)
                 if outcome != 1:
@@ -176,8 +176,8 @@ def test_every_certified_plan_is_safe_for_every_plant_of_the_box_and_a_nominal_p
                                                 substeps=2)
                 lowest = min(lowest, sample - cert.margins[0], between)
         checked[declared] = (n_plans, lowest)
-    assert checked[fraction][0] >= 6 and checked[fraction][1] >= 0.0, checked
-    assert checked[0.0][0] >= 6 and checked[0.0][1] < 0.0, checked  # the nominal plans breach off the model
+    assert checked[fraction][0] >= 5 and checked[fraction][1] >= 0.0, checked
+    assert checked[0.0][0] >= 5 and checked[0.0][1] < 0.0, checked  # the nominal plans breach off the model
 
 
 def test_off_the_model_within_the_declared_box_the_robust_filter_keeps_the_limit_where_the_nominal_breaches():

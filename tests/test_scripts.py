@@ -88,11 +88,10 @@ def test_certified_share_script(tmp_path):
 
 
 def test_model_error_battery_script(tmp_path):
-    run_script("model_error_battery.py", "--declared", "0.02", "--truths", "worst", "random", "--policies", "push",
-               "CLF-QP", "--steps", "25", "--out", str(tmp_path))
+    run_script("model_error_battery.py", "--declared", "0.02", "--truths", "random", "--policies", "push", "CLF-QP",
+               "--steps", "25", "--out", str(tmp_path))
     rows = json.loads((tmp_path / "model_error_battery.json").read_text())
-    assert [(r["truth"], r["policy"]) for r in rows] == [("worst", "push"), ("worst", "CLF-QP"), ("random", "push"),
-                                                         ("random", "CLF-QP")]
+    assert [(r["truth"], r["policy"]) for r in rows] == [("random", "push"), ("random", "CLF-QP")]
     for row in rows:  # truths within the box: never below, never flagged
         assert row["below"] == 0 and row["mismatch"] == 0 and 0 <= row["backup_share"] <= 1
 

@@ -52,6 +52,7 @@ by outward rounding.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -60,9 +61,10 @@ import numpy as np
 import scipy.linalg
 import sympy
 
-from wrappers import robust_kernel
+import wrappers.robust_kernel
 from wrappers.certificate import BackupCertificate, BackupDecision
 from wrappers.filter_options import declared_fractions
+from wrappers.kernel_cache import compiled_module
 from wrappers.robust_kernel import CERTIFIED
 
 __all__ = ["RobustBackupCertificate", "LinearErrorBounds"]
@@ -71,6 +73,14 @@ __all__ = ["RobustBackupCertificate", "LinearErrorBounds"]
 ROUNDING = 1e-13
 #: Anchors tried for a plan, as offsets [m] of the rest position away from the limit: the first certified is kept.
 ANCHOR_OFFSETS = (0.0, 1.0, 6.0, 20.0)
+
+
+@functools.lru_cache(maxsize=None)
+def _robust_kernel():
+    """:mod:`wrappers.robust_kernel`, compiled from a copy in the kernels' cache directory (``ECBF_CACHE_DIR``), so
+    that numba's cache of it outlives a checkout, as the generated kernels' does."""
+    with open(wrappers.robust_kernel.__file__) as handle:
+        return compiled_module(handle.read())
 
 
 @dataclass(frozen=True)
@@ -295,7 +305,7 @@ class RobustBackupCertificate(BackupCertificate):
 
     def _rollout(self, z0, u0, xstar, beta):
         b, t = self.bounds, self._terminal
-        return robust_kernel.robust_rollout(
+        return _robust_kernel().robust_rollout(
             z0, u0, b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, b.half_widths, self._gain, self._half,
             self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv, self._slope_grid,
             self._slope_norms, self._coupling, self._gb, beta, self._g_winv, self.margins, self._dip1, self._dip2,
@@ -413,7 +423,7 @@ class RobustBackupCertificate(BackupCertificate):
                 result = (u, True, False, False, steps, 0.0)
         if observed:
             xstar = self._rest_state(self.anchors[i])
-            centre, radius = robust_kernel.one_step_box(
+            centre, radius = _robust_kernel().one_step_box(
                 x - xstar, np.asarray(u, dtype=float), self.bounds.ad, self.bounds.bd, self.bounds.sens_a,
                 self.bounds.sens_b, self.bounds.rem_a, self.bounds.rem_b, self.bounds.half_widths, self._winv_diag)
             self.predictions[i], self.prediction_radius[i] = centre + xstar, radius
