@@ -284,3 +284,22 @@ def test_the_vector_filter_and_the_ecbf_clf_qp_take_the_declared_error():
         action = controller(obs)
         assert np.all(np.isfinite(action)) and controller.last_decision.certified
         obs = nominal.transition(obs, action)
+
+
+def test_a_rest_state_that_is_not_every_plants_equilibrium_is_refused():
+    """The shifted bounds need A(theta) r = 0 for every plant: a ground spring of nominal stiffness 0 would move the
+    rest states of the perturbed plants."""
+    from safe_envs import SampledModel
+    from safe_envs.backup import CartSpringBackup
+
+    chain = cart_spring_plant(CartSpringParams())
+    symbols = dict(chain.parametric.symbols, ground=sympy.Symbol("ground", positive=True))
+    drift = chain.parametric.drift.copy()
+    drift[3, 0] += (symbols["ground"] - 1) * chain.state_symbols[0]  # zero at the nominal ground = 1
+    plant = ControlAffinePlant("grounded chain", chain.state_symbols, chain.drift, chain.input_matrix, chain.barrier,
+                               parameters={**chain.parameters, "ground": 1.0},
+                               parametric=ParametricDynamics(symbols, drift, chain.parametric.input_matrix))
+    backup = CartSpringBackup(plant, 0.005, 5.0)
+    with pytest.raises(ValueError, match="rest states to be equilibria of every plant"):
+        RobustBackupCertificate(plant, SampledModel("zoh-linear", 0.005), backup, [plant.barrier], [-5.0], [5.0],
+                                model_error=0.1)

@@ -80,11 +80,13 @@ def test_safety_battery_runs_the_certificate_variants_it_is_asked_for(tmp_path):
 
 
 def test_certified_share_script(tmp_path):
-    run_script("certified_share.py", "--samples", "40", "--out", str(tmp_path))
+    run_script("certified_share.py", "--samples", "40", "--model-error", "0.05", "--out", str(tmp_path))
     rows = json.loads((tmp_path / "certified_share.json").read_text())
+    assert [(r["env"], r["model_error"]) for r in rows] == [("CartSpring-v0", 0.0), ("CartSpring-v0", 0.05),
+                                                            ("ElasticTwoLink-v0", 0.0)]
     for row in rows:
         assert row["certified_outside"] == 0 and row["outside"] > 0  # never certified outside the safe set
-        assert row["certified_share"] > 0.5
+        assert row["certified_share"] > (0.5 if row["model_error"] == 0 else 0.1)
 
 
 def test_model_error_battery_script(tmp_path):

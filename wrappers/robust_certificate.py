@@ -226,6 +226,11 @@ class RobustBackupCertificate(BackupCertificate):
         if np.any(self._centre != 0):
             raise ValueError(f"model_error needs action bounds symmetric about 0 (the coasting end applies zero "
                              f"force); got [{u_min}, {u_max}]")
+        rest = sympy.Matrix(np.asarray(backup.rest_direction, dtype=float).tolist())
+        if plant.parametric is not None and not (plant.parametric.drift.jacobian(plant.state_symbols) * rest).applyfunc(
+                sympy.expand).is_zero_matrix:
+            raise ValueError("model_error needs the backup's rest states to be equilibria of every plant of the box "
+                             "(A(theta) r = 0 for the rest direction r); they are not for this plant")
         self.fractions = declared_fractions(plant.parameters, model_error)
         self.model_error = model_error
         dt = sampled_model.dt
@@ -262,7 +267,6 @@ class RobustBackupCertificate(BackupCertificate):
             self._slope_grid = np.zeros(1)
             self._slope_norms = np.array([max(w_norm(b.ad - b.bd @ np.diag(c) @ gain) for c in corners)])
         self._coupling = float(sum(h * w_norm(s) for h, s in zip(b.half_widths, b.sens_a)))
-        self._half = self._half.copy()
         knee = self._fraction * self._half
         # sat'' = tanh''(t) / (half - knee) beyond the knee, 0 within it; max |tanh''| = 4 / (3 sqrt 3)
         self._curvature = 4 / (3 * math.sqrt(3)) * (1 + 1e-9) / (self._half - knee)
