@@ -134,14 +134,17 @@ class ControlAffinePlant:
         if set(parametric.symbols) != set(self.parameters):
             raise ValueError(f"parametric must name the plant's parameters {sorted(self.parameters)}; got "
                              f"{sorted(parametric.symbols)}")
-        drift, input_matrix = parametric.at(self.parameters)
-        f = lambdified(self.state_symbols, list(drift))
-        g = lambdified(self.state_symbols, input_matrix.tolist())
+        # Compiled once per parametric definition (not per parameter set): f and g of (x, theta).
+        theta = [parametric.symbols[name] for name in parametric.symbols]
+        f = lambdified((*self.state_symbols, *theta), list(parametric.drift))
+        g = lambdified((*self.state_symbols, *theta), parametric.input_matrix.tolist())
+        values = [self.parameters[name] for name in parametric.symbols]
         rng = np.random.default_rng(0)
         for _ in range(4):
             x = rng.normal(size=self.n_states)
-            if not (np.allclose(np.asarray(f(*x), float).ravel(), self.f(x), rtol=1e-12, atol=1e-12)
-                    and np.allclose(np.asarray(g(*x), float).ravel(), self.g(x).ravel(), rtol=1e-12, atol=1e-12)):
+            if not (np.allclose(np.asarray(f(*x, *values), float).ravel(), self.f(x), rtol=1e-12, atol=1e-12)
+                    and np.allclose(np.asarray(g(*x, *values), float).ravel(), self.g(x).ravel(), rtol=1e-12,
+                                    atol=1e-12)):
                 raise ValueError(f"parametric does not agree with the plant's drift and input matrix at its "
                                  f"parameters (probe state {x})")
 

@@ -78,8 +78,10 @@ def test_off_the_model_the_monitor_flags_the_mismatch_and_the_backup_keeps_the_l
     ("CartSpring-v0", SquareWavePolicy([5.0], frequency=0.3, dt=0.005), 8.0),
     ("CartSpring-v0", EnergyPumpingPolicy([5.0], (3,)), 8.0),
     ("ElasticTwoLink-v0", ConstantPolicy([600.0, -600.0]), 0.5),
-    ("ElasticTwoLink-v0", HeldRandomPolicy(gym.spaces.Box(-600.0, 600.0, (2,)), hold_steps=50), 0.5),
-    ("ElasticTwoLink-v0", EnergyPumpingPolicy([600.0, 600.0], (6, 7)), 0.5),
+    # the arm's closed loops at 2 kHz take seconds each: the slow tier's
+    pytest.param("ElasticTwoLink-v0", HeldRandomPolicy(gym.spaces.Box(-600.0, 600.0, (2,)), hold_steps=50), 0.5,
+                 marks=pytest.mark.slow),
+    pytest.param("ElasticTwoLink-v0", EnergyPumpingPolicy([600.0, 600.0], (6, 7)), 0.5, marks=pytest.mark.slow),
 ])
 def test_on_the_exact_model_the_monitor_never_flags(env_id, policy, horizon):
     safe = ECBFSafetyWrapper(gym.make(env_id, horizon=horizon))

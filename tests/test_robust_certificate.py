@@ -152,6 +152,7 @@ def edge_states(model_error, start, steps):
     return states
 
 
+@pytest.mark.slow
 def test_every_certified_plan_is_safe_for_every_plant_of_the_box_and_a_nominal_plan_is_not():
     """The soundness check, independent of the rollout: plans certified for a 5 % box, simulated on the box's
     vertices and random plants for 15 s of coasting, keep the limit at and between samples. Negative control:
@@ -261,6 +262,7 @@ def test_the_options_stay_hashable_and_the_robust_filter_pickles_and_decides_ali
         assert a[4]["safety_filter"]["certified"] == b[4]["safety_filter"]["certified"]
 
 
+@pytest.mark.slow
 def test_the_vector_filter_and_the_ecbf_clf_qp_take_the_declared_error():
     from agents import ECBFCLFQP
     from wrappers import ECBFSafetyVectorWrapper
