@@ -7,17 +7,18 @@ exactly by zero-order hold, every true plant is
 
     x+ = Ad(theta) x + Bd(theta) u,    Ad(theta) = [e^(A~(theta) dt)]_x,   A~ = [[A, B], [0, 0]].
 
-**The bound.** With dtheta = theta - theta_0 and A~_i = dA~/dtheta_i at theta_0,
+**The bound.** A~ is exactly linear in the monomials phi_l of the parameters that its entries are sums of
+(k_i / m_j and 1 / m_1 on the chain): A~(phi) = A~_0 + sum_l dphi_l A~_l, each dphi_l within h_l over the box (a
+monomial of positive parameters is extreme at a corner). Then
 
-    e^(A~(theta) dt) - e^(A~_0 dt) = sum_i dtheta_i N_i + R(theta),    N_i = int_0^dt e^(A~_0 (dt-s)) A~_i e^(A~_0 s) ds
+    e^(A~ dt) - e^(A~_0 dt) = sum_l dphi_l N_l + R(phi),    N_l = int_0^dt e^(A~_0 (dt-s)) A~_l e^(A~_0 s) ds
 
-(the N_i from one matrix exponential each, Van Loan's block form), and entrywise, for every theta in the box,
+(the N_l from one matrix exponential each, Van Loan's block form), and entrywise, for every plant of the box,
 
-    |R(theta)| <= dt E R_c E + dt (e^((|A~_0| + D) dt) - E) D E,    E = e^(|A~_0| dt),
+    |R(phi)| <= dt (e^((|A~_0| + D) dt) - E) D E,    E = e^(|A~_0| dt),    D = sum_l h_l |A~_l|
 
-where R_c bounds the second-order part of A~(theta) over the box (interval arithmetic on its Hessian, mpmath.iv)
-and D = sum_i h_i |A~_i| + R_c bounds |A~(theta) - A~_0|. (From e^(X dt) - e^(Y dt) = int e^(X (dt-s)) (X - Y)
-e^(Y s) ds, and |e^((Y+Z)t) - e^(Y t)| <= e^((|Y|+|Z|)t) - e^(|Y| t) entrywise.)
+(from e^(X dt) - e^(Y dt) = int e^(X (dt-s)) (X - Y) e^(Y s) ds, and |e^((Y+Z)t) - e^(Y t)| <= e^((|Y|+|Z|)t)
+- e^(|Y| t) entrywise).
 
 **The rollout** (:func:`wrappers.robust_kernel.robust_rollout`) follows the nominal plan: the proposal for one
 period, then the backup u = sat(-K (x - x*(a))), then, once it is safe to, coasting (u = 0). At every sample it
@@ -138,12 +139,10 @@ class LinearErrorBounds:
         derivatives = [coefficients[monomial] for monomial in monomials]
         half = np.array([_monomial_half_width(monomial, nominal, box) for monomial in monomials])
         names = tuple(str(monomial) for monomial in monomials)
-        # A~ is linear in the monomials: no second-order part in continuous time.
-        second = np.zeros((n + m, n + m))
-        spread = sum((h * np.abs(d) for h, d in zip(half, derivatives)), np.zeros_like(a0)) + second
+        # A~ is linear in the monomials, so its spread over the box is D = sum h_l |A~_l| exactly.
+        spread = sum((h * np.abs(d) for h, d in zip(half, derivatives)), np.zeros_like(a0))
         exp0 = scipy.linalg.expm(np.abs(a0) * dt)
-        remainder = dt * exp0 @ second @ exp0 + dt * (scipy.linalg.expm((np.abs(a0) + spread) * dt) - exp0) @ spread \
-            @ exp0
+        remainder = dt * (scipy.linalg.expm((np.abs(a0) + spread) * dt) - exp0) @ spread @ exp0
         remainder = remainder * (1 + 1e-9) + ROUNDING
         step0 = scipy.linalg.expm(a0 * dt)
         sens = []
@@ -226,13 +225,14 @@ class RobustBackupCertificate(BackupCertificate):
         if np.any(self._centre != 0):
             raise ValueError(f"model_error needs action bounds symmetric about 0 (the coasting end applies zero "
                              f"force); got [{u_min}, {u_max}]")
-        rest = sympy.Matrix(np.asarray(backup.rest_direction, dtype=float).tolist())
+        self._rest = np.asarray(backup.rest_direction, dtype=float)
+        self._anchor_weights = self._rest @ np.asarray(backup.riccati, dtype=float)  # the metric P's projection
+        rest = sympy.Matrix(self._rest.tolist())
         if plant.parametric is not None and not (plant.parametric.drift.jacobian(plant.state_symbols) * rest).applyfunc(
                 sympy.expand).is_zero_matrix:
             raise ValueError("model_error needs the backup's rest states to be equilibria of every plant of the box "
                              "(A(theta) r = 0 for the rest direction r); they are not for this plant")
         self.fractions = declared_fractions(plant.parameters, model_error)
-        self.model_error = model_error
         dt = sampled_model.dt
         self.bounds = LinearErrorBounds.of(plant, self.fractions, dt)
         self._terminal = terminal(self.barriers, self._parameter_box())
@@ -296,9 +296,8 @@ class RobustBackupCertificate(BackupCertificate):
         """The rest positions a plan may hold: the nearest to ``x_next`` in the backup's metric (kept where its rest
         state clears every barrier's margin), then moved away from the limit by :data:`ANCHOR_OFFSETS`. Near the
         state, so that the robust bounds, which grow with the distance to the rest state, stay tight."""
-        r = np.asarray(self.backup.rest_direction, dtype=float)
-        weights = r @ np.asarray(self.backup.riccati, dtype=float)
-        p = float(weights @ x_next / (weights @ r))
+        weights = self._anchor_weights
+        p = float(weights @ x_next / (weights @ self._rest))
         t = self._terminal
         for gamma, beta, margin in zip(t.gamma, self._beta0, self.margins):
             if gamma < 0:
@@ -316,7 +315,7 @@ class RobustBackupCertificate(BackupCertificate):
             xstar, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi, self.max_steps)
 
     def _rest_state(self, anchor) -> np.ndarray:
-        return np.asarray(self.backup.rest_direction, dtype=float) * float(anchor[0])
+        return self._rest * float(anchor[0])
 
     def robust_plan(self, state, action) -> tuple[int, int, np.ndarray]:
         """(outcome, backup periods before coasting, anchor) of the plan that applies ``action`` at ``state``, for
