@@ -25,7 +25,7 @@ from benchmarks.timing import summary
 from safe_envs.paper import CART_SPRING_POLES, ELASTIC_TWO_LINK_POLES
 from wrappers import ECBFSafetyVectorWrapper, ECBFSafetyWrapper
 
-__all__ = ["certificate_cost", "compile_times"]
+__all__ = ["certificate_cost", "compile_times", "robust_cost"]
 
 POLES = {"CartSpring-v0": list(CART_SPRING_POLES), "ElasticTwoLink-v0": list(ELASTIC_TWO_LINK_POLES)}
 
@@ -114,6 +114,35 @@ def certificate_cost(n_steps=(4000, 2000), batch_envs: int = 256, batch_steps: i
                 "ratio_to_single": float((batched - unfiltered) / max(single_filter, 1e-12)),
             })
     return results
+
+
+def robust_cost(n_steps: int = 3000, fractions=(0.02, 0.05, 0.2)) -> list[dict]:
+    """CartSpring-v0 (the plant the robust certificate covers): the robust certified step (``model_error=F``)
+    against the nominal certified step and the bare ECBF's, per declared F and policy, from the same start on the
+    model. The policies are the certificate section's and a constant full push (the adversary that keeps the
+    certificate rejecting at the limit), in CPU time per step."""
+    rows = []
+    for fraction in fractions:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            make = dict(id="CartSpring-v0", horizon=1e6)
+            robust = ECBFSafetyWrapper(gym.make(**make), poles=POLES["CartSpring-v0"], model_error=fraction)
+            nominal = ECBFSafetyWrapper(gym.make(**make), poles=POLES["CartSpring-v0"])
+            bare = ECBFSafetyWrapper(gym.make(**make), poles=POLES["CartSpring-v0"], backup=None)
+            policies = {**_policies(robust.unwrapped), "constant max": ConstantPolicy(robust.action_space.high)}
+            for safe in (robust, nominal):
+                _step_times(safe, ConstantPolicy(np.zeros(safe.action_space.shape)), 5)  # compile first
+            for name, policy in policies.items():
+                times_r, takeovers = _step_times(robust, policy, n_steps)
+                times_n, _ = _step_times(nominal, policy, n_steps)
+                times_b, _ = _step_times(bare, policy, n_steps)
+                rows.append({"model_error": fraction, "policy": name, "steps": n_steps,
+                             "takeover_rate": takeovers / n_steps, "robust_us": float(times_r.mean() * 1e6),
+                             "robust_p99_us": float(np.percentile(times_r, 99) * 1e6),
+                             "nominal_us": float(times_n.mean() * 1e6), "bare_us": float(times_b.mean() * 1e6),
+                             "vs_nominal": float(times_r.mean() / times_n.mean()),
+                             "vs_bare": float(times_r.mean() / times_b.mean())})
+    return rows
 
 
 def rollout_step_times(n_steps: int = 2000) -> list[dict]:

@@ -96,11 +96,12 @@ def run(sizes: Sizes, sections=SECTIONS) -> dict:
         results["filter"] = filter_cost(n_samples=sizes.filter_samples, rollout_steps=sizes.filter_rollout_steps)
     if "certificate" in sections:
         _progress("certificate", started)
-        from benchmarks.certificate_cost import certificate_cost, compile_times, rollout_step_times
+        from benchmarks.certificate_cost import certificate_cost, compile_times, robust_cost, rollout_step_times
 
         results["certificate"] = certificate_cost(n_steps=sizes.certificate_steps, batch_envs=sizes.certificate_batch)
         results["certificate"]["compile"] = compile_times(sizes.certificate_compile_envs)
         results["certificate"]["rollout_step"] = rollout_step_times()
+        results["certificate"]["robust"] = robust_cost(sizes.certificate_steps[0])
     if "env" in sections:
         _progress("env", started)
         from benchmarks.env_step import env_step_cost, profile_env_step
@@ -261,7 +262,16 @@ def certificate_tables(certificate: dict) -> list[tuple]:
                    ("env", "environment", "s"), ("numpy_us", "numpy (transition)", ".2f"),
                    ("compiled_call_us", "numba, one call", ".2f"), ("in_rollout_us", "numba, in the rollout", ".3f"),
                    ("speedup", "speed-up", ".0f")], True)
-    return [steps, batched, first, rollout]
+    tables = [steps, batched, first, rollout]
+    if "robust" in certificate:
+        tables.append(("The robust certificate's step (CartSpring-v0, model_error=F, on the model) against the nominal "
+                       "certified step and the bare ECBF's [us, CPU time per step, mean]", certificate["robust"], [
+                           ("model_error", "F", ".2f"), ("policy", "policy", "s"),
+                           ("takeover_rate", "takeovers", ".3f"), ("bare_us", "bare", ".1f"),
+                           ("nominal_us", "nominal certified", ".1f"), ("robust_us", "robust", ".1f"),
+                           ("robust_p99_us", "robust p99", ".0f"), ("vs_nominal", "robust / nominal", ".2f"),
+                           ("vs_bare", "robust / bare", ".2f")], True))
+    return tables
 
 
 def portability_tables(portability: dict) -> list[tuple]:

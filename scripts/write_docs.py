@@ -153,6 +153,8 @@ WRITERS = (
     _train("train-blend", "docs/safety.md", "results/train_blend", "--backup-blend-steps", "4"),
     _train("rl-comparison", "docs/rl_comparison.md", "results/rl_comparison",
            "--methods", "ppo", "ppo_lag", "ppo+ecbf", grid=FIVE_SEEDS),
+    _train("rl-comparison-model-error", "docs/rl_comparison.md", "results/rl_comparison_model_error",
+           "--methods", "ppo+ecbf", "--model-error", "0.2", grid=FIVE_SEEDS),
     _train("rl-comparison-arm", "docs/rl_comparison.md", "results/rl_comparison_arm", "--env", "ElasticTwoLink-v0",
            "--methods", "clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf",
            "--timesteps", "150000", grid=FIVE_SEEDS),

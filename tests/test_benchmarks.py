@@ -73,6 +73,9 @@ def test_certificate_cost(results):
         assert positive_finite(row["ratio_mean"]) and 0 <= row["takeover_rate"] <= 1
     assert all(positive_finite(row["batched_per_env_s"]) for row in section["batch"])
     assert positive_finite(section["compile"]["cold cache"]) and positive_finite(section["compile"]["warm cache"])
+    assert sorted({row["model_error"] for row in section["robust"]}) == [0.02, 0.05, 0.2]
+    for row in section["robust"]:
+        assert positive_finite(row["vs_nominal"]) and positive_finite(row["vs_bare"]) and 0 <= row["takeover_rate"] <= 1
 
 
 @pytest.mark.slow

@@ -138,6 +138,63 @@ def simulate_plan(plant, parameter_sets, dt, state, action, anchor, backup_perio
     return lowest_sample, lowest_between
 
 
+def coast_verdicts(cert, states):
+    """coast_clear of the robust kernel on single states (no set around them), with the rest state at 0."""
+    from wrappers.robust_certificate import _robust_kernel
+    t, p, n = cert._terminal, len(cert.bounds.half_widths), cert.plant.n_states
+    return [bool(_robust_kernel().coast_clear(
+        np.asarray(x, dtype=float), np.zeros((p, n)), cert.bounds.half_widths, 0.0, np.empty(0), cert._winv_diag,
+        cert._stretch_winv, cert._pair_winv, np.zeros(n), t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, cert._beta0,
+        t.prefix, t.w_lo, t.w_hi, cert.margins)) for x in states]
+
+
+def test_a_clear_coast_is_safe_for_every_plant_and_the_centre_of_mass_frame_clears_more():
+    """Coasting judged clear from a state keeps the limit on every plant of the box: each free chain simulated
+    exactly (its own matrix exponential, 20 s at dt / 4) from states drawn near the limit, several moving away
+    together. The kinetic energy counted is the centre-of-mass frame's: with the whole kinetic energy instead (the
+    bound before), a chain moving away rigidly at speed is not cleared; with it, it is."""
+    env = gym.make("CartSpring-v0").unwrapped
+    fraction = 0.1
+    cert = RobustBackupCertificate(env.plant, env.sampled_model, env.backup, [env.plant.barrier],
+                                   env.action_space.low, env.action_space.high, model_error=fraction)
+    rng = np.random.default_rng(5)
+    positions = 3.15 - rng.uniform(0.05, 1.5, (400, 1)) - np.sort(rng.uniform(0.0, 0.6, (400, 3)), axis=1)[:, ::-1]
+    velocities = rng.uniform(-1.5, 0.3, (400, 1)) + rng.normal(0.0, 0.3, (400, 3))
+    # and hard ones: cart 3 just below the limit and moving toward it, the others away faster
+    toward = np.concatenate([np.column_stack([3.15 - rng.uniform(0.3, 0.6, 100), 3.15 - rng.uniform(0.15, 0.3, 100),
+                                              3.15 - rng.uniform(0.02, 0.1, 100)]),
+                             np.column_stack([rng.uniform(-3.0, -1.5, 100), rng.uniform(-1.0, 0.0, 100),
+                                              rng.uniform(0.2, 0.8, 100)])], axis=1)
+    states = np.concatenate([np.concatenate([positions, velocities], axis=1), toward])
+    clear = np.array(coast_verdicts(cert, states))
+    assert 40 <= sum(clear) <= 460, sum(clear)  # both verdicts occur
+    plants = truths(fraction, n_random=4, seed=2)
+    dt = env.dt / 2
+    free = np.array([exact_step(env.plant, truth, dt)[:6, :6] for truth in plants]).transpose(0, 2, 1)
+
+    def lowest_barrier(chosen):
+        x = np.tile(states[chosen], (len(plants), 1, 1))
+        lowest = np.inf
+        for _ in range(int(20.0 / dt)):
+            x = np.matmul(x, free)
+            lowest = min(lowest, float(np.min(3.15 - x[:, :, 2])))
+        return lowest
+
+    assert lowest_barrier(clear) >= cert.margins[0]
+    # Negative control: the centre of mass's rule alone (its momentum away, itself below the limit; the springs'
+    # share ignored) passes states that breach on some plant
+    momentum_away = states[:, 3:] @ cert._terminal.m_lo < 0
+    centre_below = states[:, :3].mean(axis=1) <= 3.15 - cert.margins[0]
+    assert lowest_barrier(momentum_away & centre_below & ~clear) < 0.0
+    # a rigid chain 0.3 m below the limit moving away at 1 m/s: no deformation energy at all
+    rigid = [2.85, 2.85, 2.85, -1.0, -1.0, -1.0]
+    assert coast_verdicts(cert, [rigid]) == [True]
+    kinetic = 0.5 * float(np.sum(cert._terminal.m_hi))  # the whole kinetic energy's bound at 1 m/s
+    compliance = sum(max(abs(p - w_lo), abs(p - w_hi)) ** 2 / k for p, w_lo, w_hi, k in zip(
+        -np.cumsum(np.array([0, 0, 1.0]))[:-1], -cert._terminal.w_lo, -cert._terminal.w_hi, cert._terminal.k_lo))
+    assert 0.3 - np.sqrt(2 * kinetic * compliance) < 0  # which would not have cleared it
+
+
 def edge_states(model_error, start, steps):
     """States of the filtered chain under a push, every 40 steps (the filter's own closed loop, on the model)."""
     with warnings.catch_warnings():
@@ -221,16 +278,21 @@ def test_a_truth_outside_the_declared_box_is_flagged_once():
     assert flagged >= 40
 
 
-@pytest.mark.parametrize("bad, message", [
-    (-0.1, r"model_error must be a fraction in \[0, 1\)"),
-    (float("nan"), "model_error must be a fraction"),
-    (1.0, "model_error must be a fraction"),
-    ("x", "model_error must be a fraction"),
-    ({"mass_1": 1.5}, r"model_error\['mass_1'\] must be a fraction"),
+@pytest.mark.parametrize("argument, bad, message", [
+    ("model_error", -0.1, r"model_error must be a fraction in \[0, 1\)"),
+    ("model_error", float("nan"), "model_error must be a fraction"),
+    ("model_error", 1.0, "model_error must be a fraction"),
+    ("model_error", "x", "model_error must be a fraction"),
+    ("model_error", {"mass_1": 1.5}, r"model_error\['mass_1'\] must be a fraction"),
+    ("state_error", -0.1, "state_error must be a bound >= 0"),
+    ("state_error", float("nan"), "state_error must be a bound"),
+    ("state_error", "x", "state_error must be a bound"),
+    ("state_error", [[0.1, 0.1]], "state_error must be a bound"),
+    ("state_error", [0.1, True], "state_error must be a bound"),
 ])
-def test_bad_declared_errors_are_refused_with_the_argument_named(bad, message):
+def test_bad_declared_errors_are_refused_with_the_argument_named(argument, bad, message):
     with pytest.raises(ValueError, match=message):
-        CertificateOptions(model_error=bad)
+        CertificateOptions(**{argument: bad})
 
 
 def test_unknown_names_other_plants_and_blends_are_refused_and_nothing_changes():

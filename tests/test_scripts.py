@@ -89,13 +89,18 @@ def test_certified_share_script(tmp_path):
         assert row["certified_share"] > (0.5 if row["model_error"] == 0 else 0.1)
 
 
-def test_model_error_battery_script(tmp_path):
+def test_model_error_battery_script(tmp_path, capsys):
     run_script("model_error_battery.py", "--declared", "0.02", "--truths", "random", "--policies", "push", "CLF-QP",
-               "--steps", "25", "--out", str(tmp_path))
+               "--sensors", "exact", "biased", "--steps", "25", "--out", str(tmp_path))
     rows = json.loads((tmp_path / "model_error_battery.json").read_text())
-    assert [(r["truth"], r["policy"]) for r in rows] == [("random", "push"), ("random", "CLF-QP")]
-    for row in rows:  # truths within the box: never below, never flagged
+    assert [(r["truth"], r["sensor"], r["policy"]) for r in rows] == [
+        ("random", "exact", "push"), ("random", "exact", "CLF-QP"), ("worst", "biased", "push"),
+        ("worst", "biased", "CLF-QP")]
+    for row in rows:  # truths within the box, sensors within the bound: never below, never flagged
         assert row["below"] == 0 and row["mismatch"] == 0 and 0 <= row["backup_share"] <= 1
+    with pytest.raises(SystemExit):
+        script_module("model_error_battery").main(["--state-error", "-1", "0", "--out", str(tmp_path)])
+    assert "--state-error must be two bounds >= 0" in capsys.readouterr().err
 
 
 def test_battery_and_backup_cbf_rows_reject_bad_options(capsys):

@@ -350,7 +350,8 @@ def test_the_report_describes_every_option_of_each_filter():
     assert described["barriers"][0] == {"barrier": "environment's own", "poles": [-40.0, -44.0, -48.0, -80.0],
                                         "margin": 0.005}
     assert described["certificate"] == {"backup": "auto", "horizon": None, "margin": 1e-4, "blend_steps": 0,
-                                        "between_samples": False, "sampled_model": None, "model_error": None}
+                                        "between_samples": False, "sampled_model": None, "model_error": None,
+                                        "state_error": None}
     assert describe_filter(arm.controller_filter)["metric"] == "output"  # no callable: no plant needed
     with pytest.raises(ValueError, match="describe_filter needs plant="):
         describe_filter(arm.learning_filter)

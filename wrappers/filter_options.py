@@ -88,6 +88,32 @@ def declared_fractions(parameters: Mapping[str, float], model_error, argument: s
     return {name: value for name in parameters}
 
 
+def declared_state_error(state_error, n_states: int | None, argument: str = "state_error") -> np.ndarray | None:
+    """The bound of the reading error on each state entry [state units]: ``state_error`` is one bound for every
+    entry or one per entry (``n_states`` of them; None: the count is not known yet, any length is kept), each
+    finite and >= 0. None stays None (the state is read exactly).
+
+    Raises
+    ------
+    ValueError
+        Naming ``argument``: a bound that is negative, not finite or not a number, or a sequence of the wrong length.
+    """
+    if state_error is None:
+        return None
+    values = np.asarray(state_error, dtype=object)
+    flat = np.atleast_1d(values).ravel()
+    if values.ndim > 1 or not all(not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating))
+                                  and math.isfinite(v) and v >= 0 for v in flat):
+        raise ValueError(f"{argument} must be a bound >= 0 on the reading error of every state entry, or a "
+                         f"sequence of one per entry [state units]; got {state_error!r}")
+    bounds = flat.astype(float)
+    if values.ndim == 0:
+        return bounds if n_states is None else np.full(n_states, bounds[0])
+    if n_states is not None and len(bounds) != n_states:
+        raise ValueError(f"{argument} must have one bound per state entry ({n_states}); got {len(bounds)}")
+    return bounds
+
+
 @dataclass(frozen=True)
 class CertificateOptions:
     """The certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`).
@@ -111,6 +137,10 @@ class CertificateOptions:
         The declared model error: the true physical parameters lie within ``plant.parameters[name] * (1 +- F)``
         (one fraction F for all, or one per name; fractions in [0, 1)). None: the nominal certificate, exact on the
         model only. Given, the certificate is :class:`wrappers.RobustBackupCertificate`.
+    state_error : float, sequence of float, or None
+        The declared reading error: the state the filter reads is within this of the true one, entrywise [state
+        units] (one bound for all entries, or one per entry). None: the state is read exactly. Given, the
+        certificate is :class:`wrappers.RobustBackupCertificate` (with ``model_error`` 0 if that is None).
     """
 
     backup: object = "auto"
@@ -120,8 +150,13 @@ class CertificateOptions:
     between_samples: bool = False
     sampled_model: SampledModel | None = None
     model_error: float | tuple | None = None
+    state_error: float | tuple | None = None
 
     def __post_init__(self):
+        if self.state_error is not None:  # checked, and kept as a float or a tuple: hashable and comparable
+            bounds = declared_state_error(self.state_error, None)
+            object.__setattr__(self, "state_error", float(bounds[0]) if np.ndim(self.state_error) == 0 else
+                               tuple(bounds.tolist()))
         if isinstance(self.model_error, Mapping):  # kept as sorted pairs: the options stay hashable and comparable
             object.__setattr__(self, "model_error", tuple(sorted(self.model_error.items())))
         if self.model_error is not None:
@@ -245,4 +280,5 @@ SHORTHAND: dict[str, tuple[str, str]] = {
     "certificate_between_samples": ("certificate", "between_samples"),
     "sampled_model": ("certificate", "sampled_model"),
     "model_error": ("certificate", "model_error"),
+    "state_error": ("certificate", "state_error"),
 }

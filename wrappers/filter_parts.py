@@ -255,14 +255,16 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
                          f"{u_max}] (with ClipAction under the filter, put the filter directly on the environment "
                          "and ClipAction above it; or give backup=None for the bare ECBF)")
     barriers = [c.barrier for c in certificates]
-    if settings.model_error is not None:
+    if settings.model_error is not None or settings.state_error is not None:
         from wrappers.robust_certificate import RobustBackupCertificate  # scipy's and the robust kernel's imports
 
+        declared = "model_error" if settings.model_error is not None else "state_error"
         if settings.blend_steps:
-            raise ValueError("blend_steps must be 0 with model_error (the robust certificate applies the backup "
+            raise ValueError(f"blend_steps must be 0 with {declared} (the robust certificate applies the backup "
                              f"action itself); got {settings.blend_steps}")
         return RobustBackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max, horizon=settings.horizon,
-                                       margin=settings.margin, model_error=settings.model_error)
+                                       margin=settings.margin, model_error=settings.model_error or 0.0,
+                                       state_error=settings.state_error)
     return BackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max, horizon=settings.horizon,
                              margin=settings.margin, blend_steps=settings.blend_steps,
                              check_between_samples=settings.between_samples)

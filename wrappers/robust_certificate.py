@@ -39,16 +39,22 @@ mass never moves toward the limit once its momentum does not point there, and th
 by that energy through the springs' compliance. The set is invariant for every plant, on and between samples (free
 motion is exact), so no tube has to last forever.
 
+**A reading error** (``state_error``: the state read is within e of the true one, entrywise) starts the set from
+every state within e of the reading: one more exact first-order direction per read entry (column k of Ad after the
+first period, then carried by J_j like the S_i), its products with the parameters' errors bounded in q. The backup
+law reads every later state with a new error, which moves its input by at most sat'(y) |K| e: a term of T_j. The
+monitor's set is the one-step set from every state within e of the last reading, widened by e for the new one.
+
 **By induction** a plan certified at step k is safe for the true plant whatever it is within the box: the stored
 plan continues (the backup law at the measured state, then coasting), which is one of the trajectories bounded. A
 measured state outside the one-step set predicted for it (:func:`wrappers.robust_kernel.one_step_box`) is not any
 plant of the box: the mismatch monitor flags it.
 
 Assumptions: the plant is linear in its state, with its parameters entering A and B smoothly; the environment steps
-it by exact zero-order hold; the state is measured exactly (no ``state_error`` yet); the backup is the chain's LQR
-(:class:`safe_envs.backup.CartSpringBackup`), whose rest states are equilibria of every plant; every barrier is
-affine in the carts' positions. Floating-point rounding is covered by an allowance (1e-13 per entry and step), not
-by outward rounding.
+it by exact zero-order hold; each reading is within ``state_error`` of the state (0: exact); the backup is the
+chain's LQR (:class:`safe_envs.backup.CartSpringBackup`), whose rest states are equilibria of every plant; every
+barrier is affine in the carts' positions. Floating-point rounding is covered by an allowance (1e-13 per entry and
+step), not by outward rounding.
 """
 
 from __future__ import annotations
@@ -64,7 +70,7 @@ import sympy
 
 import wrappers.robust_kernel
 from wrappers.certificate import BackupCertificate, BackupDecision
-from wrappers.filter_options import declared_fractions
+from wrappers.filter_options import declared_fractions, declared_state_error
 from wrappers.kernel_cache import compiled_module
 from wrappers.robust_kernel import CERTIFIED
 
@@ -74,6 +80,10 @@ __all__ = ["RobustBackupCertificate", "LinearErrorBounds"]
 ROUNDING = 1e-13
 #: Anchors tried for a plan, as offsets [m] of the rest position away from the limit: the first certified is kept.
 ANCHOR_OFFSETS = (0.0, 1.0, 6.0, 20.0)
+#: The longest plan [s] before its coast, unless ``horizon`` is given. The tube of a plan grows with its length, so a
+#: long plan is rarely certified; the battery's longest certified plan took 2.9 s at F = 0.05, and a rollout that
+#: has not reached a safe coast by then goes on for up to the backup's 12 s to fail (its cost; docs/safety.md).
+ROBUST_HORIZON = 3.0
 
 
 @functools.lru_cache(maxsize=None)
@@ -199,44 +209,55 @@ class RobustBackupCertificate(BackupCertificate):
     model_error : float or mapping of str to float
         The box: the true parameters are within ``plant.parameters[name] * (1 +- F)``, F one fraction for all or
         one per name (the others exact). See :func:`declared_fractions`.
+    state_error : float, sequence of float, or None
+        The reading error's bound [state units]: each state the certificate is given is within this of the true
+        one, entrywise (one bound for all entries or one per entry; None: exact). See :func:`declared_state_error`.
 
     What differs from the nominal certificate (see the module's docstring for the argument):
 
     - a plan is the proposal for one period, the backup's law (LQR to the rest state of its anchor, saturated) for a
-      certified number of periods, then coasting (zero force); its anchor is the first of the nominal anchor moved
-      away from the limit by :data:`ANCHOR_OFFSETS` whose robust rollout is certified;
+      certified number of periods, then coasting (zero force); its anchor is the first certified of the standing
+      plan's anchor, then the nominal anchor moved away from the limit by :data:`ANCHOR_OFFSETS`;
+    - a plan reaches its coast within ``horizon`` (default :data:`ROBUST_HORIZON`, 3 s, not the backup's horizon);
     - every period between samples is checked (``check_between_samples`` is implied), and ``blend_steps`` is 0;
-    - the mismatch monitor's set is the box of every next state of the box's plants, not the model's prediction
-      alone: a state inside it is never flagged.
+    - the mismatch monitor's set is the box of every next state of the box's plants from every state the last
+      reading allows, widened by the next reading's error; not the model's prediction alone: a reading inside it is
+      never flagged.
     """
 
     def __init__(self, plant, sampled_model, backup, barriers, u_min, u_max, horizon=None, margin=1e-4,
-                 model_error=0.0):
+                 model_error=0.0, state_error=None):
+        what = "state_error" if state_error is not None and not model_error else "model_error"  # for messages
         if getattr(sampled_model, "kind", None) != "zoh-linear":
-            raise ValueError("model_error is certified for environments that step a linear plant exactly "
+            raise ValueError(f"{what} is certified for environments that step a linear plant exactly "
                              "(SampledModel('zoh-linear', dt)); this one steps by "
                              f"{getattr(sampled_model, 'kind', sampled_model)!r}")
         terminal = getattr(backup, "free_motion_terminal", None)
         if terminal is None:
-            raise ValueError(f"model_error needs a backup that knows where coasting is safe for every plant of the "
+            raise ValueError(f"{what} needs a backup that knows where coasting is safe for every plant of the "
                              f"box (free_motion_terminal, as CartSpringBackup has); {type(backup).__name__} does not "
-                             "(give model_error=None for the nominal certificate)")
+                             f"(give {what}=None for the nominal certificate)")
+        horizon = ROBUST_HORIZON if horizon is None else horizon
         super().__init__(plant, sampled_model, backup, barriers, u_min, u_max, horizon=horizon, margin=margin)
         if np.any(self._centre != 0):
-            raise ValueError(f"model_error needs action bounds symmetric about 0 (the coasting end applies zero "
+            raise ValueError(f"{what} needs action bounds symmetric about 0 (the coasting end applies zero "
                              f"force); got [{u_min}, {u_max}]")
         self._rest = np.asarray(backup.rest_direction, dtype=float)
         self._anchor_weights = self._rest @ np.asarray(backup.riccati, dtype=float)  # the metric P's projection
         rest = sympy.Matrix(self._rest.tolist())
         if plant.parametric is not None and not (plant.parametric.drift.jacobian(plant.state_symbols) * rest).applyfunc(
                 sympy.expand).is_zero_matrix:
-            raise ValueError("model_error needs the backup's rest states to be equilibria of every plant of the box "
+            raise ValueError(f"{what} needs the backup's rest states to be equilibria of every plant of the box "
                              "(A(theta) r = 0 for the rest direction r); they are not for this plant")
         self.fractions = declared_fractions(plant.parameters, model_error)
+        self.state_error = declared_state_error(state_error, plant.n_states)
+        self._eps = np.zeros(plant.n_states) if self.state_error is None else self.state_error
+        self._gen = np.flatnonzero(self._eps > 0).astype(np.int64)
         dt = sampled_model.dt
         self.bounds = LinearErrorBounds.of(plant, self.fractions, dt)
         self._terminal = terminal(self.barriers, self._parameter_box())
         self._setup_kernel_arrays(dt)
+        self._h = np.concatenate([self.bounds.half_widths, self._eps[self._gen]])
         self.coast_after = np.zeros(0, dtype=np.int64)
         self.prediction_radius = np.zeros((0, plant.n_states))
 
@@ -278,6 +299,13 @@ class RobustBackupCertificate(BackupCertificate):
         for spring in range(n_carts - 1):
             stretches[spring, spring + 1], stretches[spring, spring] = 1.0, -1.0
         self._stretch_winv = np.sqrt(np.einsum("bi,ij,bj->b", stretches, w_inverse, stretches))
+        pairs = []
+        for i in range(n_carts):
+            for j in range(i + 1, n_carts):
+                pairs.append(np.zeros(n))
+                pairs[-1][n_carts + i], pairs[-1][n_carts + j] = 1.0, -1.0
+        pairs = np.array(pairs).reshape(-1, n)
+        self._pair_winv = np.sqrt(np.einsum("bi,ij,bj->b", pairs, w_inverse, pairs))
         # Between samples: |g' z''| <= |g|' Abar (Abar |z(t)| + Bbar |u|), |z(t)| <= E1 |z_j| + E2 |u|max over a period
         a_bar, b_bar = b.a_bound, b.b_bound
         e1 = scipy.linalg.expm(a_bar * dt)
@@ -309,22 +337,27 @@ class RobustBackupCertificate(BackupCertificate):
     def _rollout(self, z0, u0, xstar, beta):
         b, t = self.bounds, self._terminal
         return _robust_kernel().robust_rollout(
-            z0, u0, b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, b.half_widths, self._gain, self._half,
-            self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv, self._slope_grid,
-            self._slope_norms, self._coupling, self._gb, beta, self._g_winv, self.margins, self._dip1, self._dip2,
-            xstar, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi, self.max_steps)
+            z0, u0, b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, self._h, self._gen, self._eps, self._gain,
+            self._half, self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv,
+            self._pair_winv, self._slope_grid, self._slope_norms, self._coupling, self._gb, beta, self._g_winv,
+            self.margins, self._dip1, self._dip2, xstar, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0,
+            t.prefix, t.w_lo, t.w_hi, self.max_steps)
 
     def _rest_state(self, anchor) -> np.ndarray:
         return self._rest * float(anchor[0])
 
-    def robust_plan(self, state, action) -> tuple[int, int, np.ndarray]:
+    def robust_plan(self, state, action, held=None) -> tuple[int, int, np.ndarray]:
         """(outcome, backup periods before coasting, anchor) of the plan that applies ``action`` at ``state``, for
-        the first anchor candidate certified (else the nominal anchor's outcome)."""
+        the first anchor candidate certified (else the nominal anchor's outcome). ``held``, the anchor of the plan
+        standing, is tried first: the state has just been certified for it, so it is the likeliest to pass."""
         x = np.asarray(state, dtype=float)
         u = np.asarray(action, dtype=float).reshape(self.plant.n_inputs)
         nominal_next = self.bounds.ad @ x + self.bounds.bd @ u
         first = None
-        for anchor in self._anchor_candidates(nominal_next):
+        candidates = self._anchor_candidates(nominal_next)
+        if held is not None:
+            candidates = [np.asarray(held, dtype=float)] + [a for a in candidates if not np.array_equal(a, held)]
+        for anchor in candidates:
             xstar = self._rest_state(anchor)
             beta = self._beta0 + self._gb @ xstar
             outcome, steps = self._rollout(x - xstar, u, xstar, beta)
@@ -405,7 +438,8 @@ class RobustBackupCertificate(BackupCertificate):
         had_plan = bool(self.has_plans[i])
         if mismatch:
             self.has_plans[i] = False  # the plan predicted a set the plant left: void
-        outcome, steps, anchor = (0, 0, None) if mismatch else self.robust_plan(x, proposal)
+        outcome, steps, anchor = (0, 0, None) if mismatch else self.robust_plan(
+            x, proposal, self.anchors[i] if had_plan else None)
         if outcome == CERTIFIED:
             self.anchors[i], self.has_plans[i], self.coast_after[i] = anchor, True, steps
             u, result = proposal, (proposal, False, True, False, steps, 1.0)
@@ -428,13 +462,15 @@ class RobustBackupCertificate(BackupCertificate):
             xstar = self._rest_state(self.anchors[i])
             centre, radius = _robust_kernel().one_step_box(
                 x - xstar, np.asarray(u, dtype=float), self.bounds.ad, self.bounds.bd, self.bounds.sens_a,
-                self.bounds.sens_b, self.bounds.rem_a, self.bounds.rem_b, self.bounds.half_widths, self._winv_diag)
+                self.bounds.sens_b, self.bounds.rem_a, self.bounds.rem_b, self._h, self._gen, self._eps,
+                self._winv_diag)
             self.predictions[i], self.prediction_radius[i] = centre + xstar, radius
         return result
 
     def _allowed_deviation(self) -> np.ndarray:
-        """The box of next states of every plant of the declared box, and rounding."""
-        return self.prediction_radius + self.MISMATCH_TOLERANCE * (1.0 + np.abs(self.predictions))
+        """The box of next states of every plant of the declared box from every state the reading allows, the next
+        reading's error, and rounding."""
+        return self.prediction_radius + self._eps + self.MISMATCH_TOLERANCE * (1.0 + np.abs(self.predictions))
 
     def _mismatch_message(self, states: np.ndarray, row: int) -> str:
         return (f"the measured state {states[row]} is outside the set {self.predictions[row]} +- "

@@ -82,33 +82,42 @@ def error_box(S, h, q, winv_diag, qbox, out):
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def barriers_clear(zbar, S, h, q, qbox, gb, beta, g_winv, margins):
-    """Whether every affine barrier g' z + beta is >= its margin over the whole set."""
+def sample_clear(zbar, start_abs, S, h, q, qbox, gb, beta, g_winv, margins, dip1, dip2, values):
+    """Whether every affine barrier g' z + beta is >= its margin over the whole set at this sample, and >= 0 between
+    the last sample and this one; ``values`` holds the barriers' lower bounds at the last sample, and this sample's
+    on return. Between samples: a function with |B''| <= c over a period lies above its chord less c dt^2 / 8, and
+    c <= dip1 . |z| + dip2 over the period with |z| <= ``start_abs`` entrywise at its start (dip1 and dip2 carry
+    dt^2 / 8)."""
     for b in range(gb.shape[0]):
         centre, radius = functional_range(gb[b], zbar, S, h, q, g_winv[b], qbox)
-        if not (centre + beta[b] - radius >= margins[b]):
-            return False
-    return True
-
-
-@njit(cache=True, nogil=True, error_model='numpy')
-def between_clear(zbar, start_abs, S, h, q, qbox, gb, beta, g_winv, dip1, dip2, start_values):
-    """Whether every barrier stays >= 0 between the last sample (its lower bounds ``start_values``) and this one: a
-    function with |B''| <= c over a period lies above its chord less c dt^2 / 8, and c <= dip1 . |z| + dip2 over the
-    period with |z| <= ``start_abs`` entrywise at its start (dip1 and dip2 carry dt^2 / 8)."""
-    for b in range(gb.shape[0]):
-        centre, radius = functional_range(gb[b], zbar, S, h, q, g_winv[b], qbox)
+        lower = centre + beta[b] - radius
         dip = dip2[b]
         for k in range(zbar.shape[0]):
             dip += dip1[b, k] * start_abs[k]
-        if not (min(centre + beta[b] - radius, start_values[b]) - dip >= 0.0):
+        if not (min(lower, values[b]) - dip >= 0.0 and lower >= margins[b]):
             return False
+        values[b] = lower
     return True
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0,
-                prefix, w_lo, w_hi, margins):
+def coordinate_range(a, b, zbar, S, h, q, c_winv, qbox):
+    """(centre, radius) of z_a - z_b over the set (of z_a alone for b < 0); ``c_winv`` is that functional's dual
+    W-norm. :func:`functional_range` for the functionals coasting needs, without their vectors."""
+    centre = zbar[a] - (zbar[b] if b >= 0 else 0.0)
+    radius = 0.0
+    for i in range(S.shape[0]):
+        radius += h[i] * abs(S[i, a] - (S[i, b] if b >= 0 else 0.0))
+    if qbox.shape[0] > 0:
+        radius += min(qbox[a] + (qbox[b] if b >= 0 else 0.0), c_winv * q)
+    else:
+        radius += c_winv * q
+    return centre, radius
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, pair_winv, xstar, m_lo, m_hi, k_lo, k_hi, gamma,
+                beta0, prefix, w_lo, w_hi, margins):
     """Whether coasting (u = 0 from here on) keeps every barrier >= its margin forever, for every plant of the box.
 
     The state's first N entries are the carts' positions, the next N their velocities. Under free motion each true
@@ -117,40 +126,52 @@ def coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, xstar, m_lo, m_hi,
     w_l the share of the mass in carts 1..l): the centre of mass never moves toward the limit when gamma * momentum
     >= 0, and |sum H_l d_l| <= sqrt(sum H_l^2 / k_l) sqrt(2 E_def). Every term is bounded over the set and box."""
     n_carts = m_lo.shape[0]
-    n = zbar.shape[0]
-    c = np.zeros(n)
     v_lo, v_hi = np.empty(n_carts), np.empty(n_carts)
-    x_lo, x_hi = np.empty(n_carts), np.empty(n_carts)
     for i in range(n_carts):
-        c[:] = 0.0
-        c[n_carts + i] = 1.0
-        centre, radius = functional_range(c, zbar, S, h, q, winv_diag[n_carts + i], qbox)
+        centre, radius = coordinate_range(n_carts + i, -1, zbar, S, h, q, winv_diag[n_carts + i], qbox)
         v_lo[i], v_hi[i] = centre - radius, centre + radius
-        c[n_carts + i] = 0.0
-        c[i] = 1.0
-        centre, radius = functional_range(c, zbar, S, h, q, winv_diag[i], qbox)
-        x_lo[i], x_hi[i] = xstar[i] + centre - radius, xstar[i] + centre + radius
-    energy = 0.0
-    for i in range(n_carts):
-        energy += 0.5 * m_hi[i] * max(v_lo[i] * v_lo[i], v_hi[i] * v_hi[i])
-    for spring in range(n_carts - 1):
-        c[:] = 0.0
-        c[spring + 1], c[spring] = 1.0, -1.0
-        centre, radius = functional_range(c, zbar, S, h, q, stretch_winv[spring], qbox)
-        d = max(abs(centre - radius), abs(centre + radius))
-        energy += 0.5 * k_hi[spring] * d * d
-    if not math.isfinite(energy):
-        return False
     for b in range(gamma.shape[0]):
         g = gamma[b]
         if g != 0.0:
-            # gamma * momentum >= 0 for every mass in the box and velocity in the set
+            # gamma * momentum >= 0 for every mass in the box and velocity in the set (checked first: it is what
+            # fails while the backup still moves the chain toward the limit)
             worst = 0.0
             for i in range(n_carts):
                 v = v_hi[i] if g < 0.0 else v_lo[i]
                 worst += max(m_lo[i] * v, m_hi[i] * v) if g < 0.0 else min(m_lo[i] * v, m_hi[i] * v)
             if (g < 0.0 and not worst <= 0.0) or (g > 0.0 and not worst >= 0.0):
                 return False
+    x_lo, x_hi = np.empty(n_carts), np.empty(n_carts)
+    for i in range(n_carts):
+        centre, radius = coordinate_range(i, -1, zbar, S, h, q, winv_diag[i], qbox)
+        x_lo[i], x_hi[i] = xstar[i] + centre - radius, xstar[i] + centre + radius
+    # The kinetic part of E_def, sum_i m_i (v_i - v_cm)^2 / 2 = sum_(i<j) m_i m_j (v_i - v_j)^2 / (2 M): each
+    # coefficient m_i m_j / M grows with m_i and m_j and falls with the other masses, so it is largest at their
+    # corner. The whole kinetic energy bounds it too; the smaller bound is kept.
+    kinetic = 0.0
+    for i in range(n_carts):
+        kinetic += 0.5 * m_hi[i] * max(v_lo[i] * v_lo[i], v_hi[i] * v_hi[i])
+    relative = 0.0
+    pair = 0
+    for i in range(n_carts):
+        for j in range(i + 1, n_carts):
+            centre, radius = coordinate_range(n_carts + i, n_carts + j, zbar, S, h, q, pair_winv[pair], qbox)
+            dv = max(abs(centre - radius), abs(centre + radius))
+            total = m_hi[i] + m_hi[j]
+            for other in range(n_carts):
+                if other != i and other != j:
+                    total += m_lo[other]
+            relative += 0.5 * m_hi[i] * m_hi[j] / total * dv * dv
+            pair += 1
+    energy = min(kinetic, relative)
+    for spring in range(n_carts - 1):
+        centre, radius = coordinate_range(spring + 1, spring, zbar, S, h, q, stretch_winv[spring], qbox)
+        d = max(abs(centre - radius), abs(centre + radius))
+        energy += 0.5 * k_hi[spring] * d * d
+    if not math.isfinite(energy):
+        return False
+    for b in range(gamma.shape[0]):
+        g = gamma[b]
         # gamma x_cm at its worst over the masses' vertices (a weighted mean is extreme at a vertex)
         worst_cm = math.inf
         for vertex in range(1 << n_carts):
@@ -170,19 +191,23 @@ def coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, xstar, m_lo, m_hi,
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, zbar, S, qbox):
-    """The set after one period under the known input u0 from the known state z0: zbar, S and the entrywise
-    remainder bound qbox (written in place)."""
-    n, m, p = z0.shape[0], u0.shape[0], h.shape[0]
+def first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, zbar, S, qbox):
+    """The set after one period under the known input u0 from the state read as z0, the true one within ``eps``
+    of it (entrywise): zbar, S (the parameters' sensitivities, then one row per read entry ``gen`` with a non-zero
+    error, its column of Ad) and the entrywise remainder bound qbox, written in place."""
+    n, m, p = z0.shape[0], u0.shape[0], sens_a.shape[0]
     for k in range(n):
         t = 0.0
         r = 0.0
         for c in range(n):
             t += ad[k, c] * z0[c]
-            r += rem_a[k, c] * abs(z0[c])
+            r += rem_a[k, c] * (abs(z0[c]) + eps[c])
         for c in range(m):
             t += bd[k, c] * u0[c]
             r += rem_b[k, c] * abs(u0[c])
+        for i in range(p):  # a parameter's error times the reading's: second order
+            for g in range(gen.shape[0]):
+                r += h[i] * eps[gen[g]] * abs(sens_a[i, k, gen[g]])
         zbar[k], qbox[k] = t, r
     for i in range(p):
         for k in range(n):
@@ -192,60 +217,68 @@ def first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, zbar, S, qbox):
             for c in range(m):
                 t += sens_b[i, k, c] * u0[c]
             S[i, k] = t
+    for g in range(gen.shape[0]):
+        for k in range(n):
+            S[p + g, k] = ad[k, gen[g]]
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def one_step_box(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, winv_diag):
-    """(centre, radius): the entrywise box of every next state of the box's plants from z0 under u0 (the mismatch
-    monitor's set)."""
+def one_step_box(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, winv_diag):
+    """(centre, radius): the entrywise box of every next state of the box's plants from every state within ``eps``
+    of z0, under u0 (the mismatch monitor's set, before the next reading's own error)."""
     n = z0.shape[0]
     zbar, S, qbox = np.empty(n), np.empty((h.shape[0], n)), np.empty(n)
-    first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, zbar, S, qbox)
+    first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, zbar, S, qbox)
     radius = np.empty(n)
-    error_box(S, h, 0.0, winv_diag, qbox, radius)
+    error_box(S, h, math.inf, winv_diag, qbox, radius)  # the remainder is known entrywise here: qbox itself
     return zbar, radius
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gain, half, fraction, curvature, w_abs,
-                   winv_diag, stretch_winv, slope_grid, slope_norms, coupling, gb, beta, g_winv, margins, dip1, dip2,
-                   xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps):
+def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, gain, half, fraction, curvature, w_abs,
+                   winv_diag, stretch_winv, pair_winv, slope_grid, slope_norms, coupling, gb, beta, g_winv, margins,
+                   dip1, dip2, xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps):
     """(outcome, steps) of the plan that applies u0 at z0 for one period, then the backup u = sat(-K z) for
     ``steps`` periods, then coasts (u = 0): CERTIFIED once the coast is clear at a sample with every barrier >= its
     margin at every sample and >= 0 between them, for every plant of the box; BREACHED at the first sample or
-    period where a bound fails (nan counts); HORIZON_EXCEEDED after ``max_steps`` backup periods."""
-    n, m, p, nb = z0.shape[0], u0.shape[0], h.shape[0], gb.shape[0]
-    zbar, S, qbox = np.empty(n), np.empty((p, n)), np.empty(n)
-    first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, zbar, S, qbox)
+    period where a bound fails (nan counts); HORIZON_EXCEEDED after ``max_steps`` backup periods.
+
+    z0 is the state as read; the true one is within ``eps`` of it (entrywise), and the backup law reads every state
+    with such an error too: ``h`` holds the parameters' half-widths, then the reading's at the entries ``gen``."""
+    n, m, p, nb = z0.shape[0], u0.shape[0], sens_a.shape[0], gb.shape[0]
+    rows = h.shape[0]  # the parameters' sensitivities, then the initial reading error's
+    zbar, S, qbox = np.empty(n), np.empty((rows, n)), np.empty(n)
+    first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, zbar, S, qbox)
     q = w_norm(qbox, w_abs)
     no_box = np.empty(0)
     start_values = np.empty(nb)
     for b in range(nb):
         t = beta[b]
         for k in range(n):
-            t += gb[b, k] * z0[k]
+            t += gb[b, k] * z0[k] - abs(gb[b, k]) * eps[k]
         start_values[b] = t
     e_box, start_abs = np.zeros(n), np.empty(n)
     for k in range(n):
-        start_abs[k] = abs(z0[k])
-    if not between_clear(zbar, start_abs, S, h, q, qbox, gb, beta, g_winv, dip1, dip2, start_values):
+        start_abs[k] = abs(z0[k]) + eps[k]
+    reading = np.empty(m)  # |K| eps: how far a reading error moves the backup's input argument
+    for r in range(m):
+        t = 0.0
+        for k in range(n):
+            t += abs(gain[r, k]) * eps[k]
+        reading[r] = t
+    if not sample_clear(zbar, start_abs, S, h, q, qbox, gb, beta, g_winv, margins, dip1, dip2, start_values):
         return BREACHED, 0
-    if not barriers_clear(zbar, S, h, q, qbox, gb, beta, g_winv, margins):
-        return BREACHED, 0
-    if coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0,
-                   prefix, w_lo, w_hi, margins):
+    if coast_clear(zbar, S, h, q, qbox, winv_diag, stretch_winv, pair_winv, xstar, m_lo, m_hi, k_lo, k_hi, gamma,
+                   beta0, prefix, w_lo, w_hi, margins):
         return CERTIFIED, 0
     y, u, slope = np.empty(m), np.empty(m), np.empty(m)
     dy, du, rho, source = np.empty(m), np.empty(m), np.empty(m), np.empty(n)
-    new_zbar, new_S, ks = np.empty(n), np.empty((p, n)), np.empty(m)
+    new_zbar, new_S, ks = np.empty(n), np.empty((rows, n)), np.empty(m)
     box = qbox  # the entrywise bound of q is known after the first step only
     for j in range(max_steps):
         error_box(S, h, q, winv_diag, box, e_box)
         for k in range(n):
             start_abs[k] = abs(zbar[k]) + e_box[k]
-        for b in range(nb):
-            centre, radius = functional_range(gb[b], zbar, S, h, q, g_winv[b], box)
-            start_values[b] = centre + beta[b] - radius
         # the nominal backup input and how far the true one can be from it
         for r in range(m):
             t = 0.0
@@ -254,7 +287,7 @@ def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gain, half, 
                 t -= gain[r, k] * zbar[k]
                 s += abs(gain[r, k]) * e_box[k]
             y[r] = t
-            dy[r] = s
+            dy[r] = s + reading[r]
         soft_saturate(y, half, fraction, u, slope)
         for r in range(m):
             du[r] = min(dy[r], 2.0 * half[r])
@@ -268,11 +301,12 @@ def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gain, half, 
             for c in range(n):
                 t += rem_a[k, c] * (abs(zbar[c]) + e_box[c])
             for c in range(m):
-                t += abs(bd[k, c]) * rho[c] + rem_b[k, c] * (abs(u[c]) + du[c])
+                # the reading error's input, sat'(y) K e (first order, new at each period), and the rest
+                t += abs(bd[k, c]) * (rho[c] + slope[c] * reading[c]) + rem_b[k, c] * (abs(u[c]) + du[c])
                 for i in range(p):
                     t += h[i] * abs(sens_b[i, k, c]) * du[c]
             for i in range(p):
-                for other in range(p):
+                for other in range(rows):
                     s = 0.0
                     for c in range(n):
                         s += sens_a[i, k, c] * S[other, c]
@@ -295,7 +329,7 @@ def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gain, half, 
             for c in range(m):
                 t += bd[k, c] * u[c]
             new_zbar[k] = t
-        for i in range(p):
+        for i in range(rows):
             for r in range(m):
                 t = 0.0
                 for c in range(n):
@@ -304,19 +338,21 @@ def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gain, half, 
             for k in range(n):
                 t = 0.0
                 for c in range(n):
-                    t += ad[k, c] * S[i, c] + sens_a[i, k, c] * zbar[c]
+                    t += ad[k, c] * S[i, c]
                 for c in range(m):
-                    t += -bd[k, c] * ks[c] + sens_b[i, k, c] * u[c]
+                    t -= bd[k, c] * ks[c]
+                if i < p:  # a parameter's own forcing (the initial reading error has none)
+                    for c in range(n):
+                        t += sens_a[i, k, c] * zbar[c]
+                    for c in range(m):
+                        t += sens_b[i, k, c] * u[c]
                 new_S[i, k] = t
         zbar[:] = new_zbar
         S[:, :] = new_S
         box = no_box
-        if not between_clear(zbar, start_abs, S, h, q, box, gb, beta, g_winv, dip1, dip2,
-                             start_values):
+        if not sample_clear(zbar, start_abs, S, h, q, box, gb, beta, g_winv, margins, dip1, dip2, start_values):
             return BREACHED, j + 1
-        if not barriers_clear(zbar, S, h, q, box, gb, beta, g_winv, margins):
-            return BREACHED, j + 1
-        if coast_clear(zbar, S, h, q, box, winv_diag, stretch_winv, xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0,
-                       prefix, w_lo, w_hi, margins):
+        if coast_clear(zbar, S, h, q, box, winv_diag, stretch_winv, pair_winv, xstar, m_lo, m_hi, k_lo, k_hi,
+                       gamma, beta0, prefix, w_lo, w_hi, margins):
             return CERTIFIED, j + 1
     return HORIZON_EXCEEDED, max_steps
