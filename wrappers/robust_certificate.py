@@ -258,6 +258,7 @@ class RobustBackupCertificate(BackupCertificate):
         self._terminal = terminal(self.barriers, self._parameter_box())
         self._setup_kernel_arrays(dt)
         self._h = np.concatenate([self.bounds.half_widths, self._eps[self._gen]])
+        self._offsets = np.array(ANCHOR_OFFSETS, dtype=float)
         self.coast_after = np.zeros(0, dtype=np.int64)
         self.prediction_radius = np.zeros((0, plant.n_states))
 
@@ -348,24 +349,22 @@ class RobustBackupCertificate(BackupCertificate):
 
     def robust_plan(self, state, action, held=None) -> tuple[int, int, np.ndarray]:
         """(outcome, backup periods before coasting, anchor) of the plan that applies ``action`` at ``state``, for
-        the first anchor candidate certified (else the nominal anchor's outcome). ``held``, the anchor of the plan
-        standing, is tried first: the state has just been certified for it, so it is the likeliest to pass."""
+        the first anchor candidate certified (else the first tried's outcome). ``held``, the anchor of the plan
+        standing, is tried first: the state has just been certified for it, so it is the likeliest to pass. The
+        candidates are :meth:`_anchor_candidates`' of the nominal next state, tried in one compiled call
+        (:func:`wrappers.robust_kernel.robust_plan`)."""
         x = np.asarray(state, dtype=float)
         u = np.asarray(action, dtype=float).reshape(self.plant.n_inputs)
-        nominal_next = self.bounds.ad @ x + self.bounds.bd @ u
-        first = None
-        candidates = self._anchor_candidates(nominal_next)
-        if held is not None:
-            candidates = [np.asarray(held, dtype=float)] + [a for a in candidates if not np.array_equal(a, held)]
-        for anchor in candidates:
-            xstar = self._rest_state(anchor)
-            beta = self._beta0 + self._gb @ xstar
-            outcome, steps = self._rollout(x - xstar, u, xstar, beta)
-            if first is None:
-                first = (int(outcome), int(steps), anchor)
-            if outcome == CERTIFIED:
-                return int(outcome), int(steps), anchor
-        return first
+        b, t = self.bounds, self._terminal
+        nearest = float(self._anchor_candidates(b.ad @ x + b.bd @ u)[0][0])
+        outcome, steps, anchor = _robust_kernel().robust_plan(
+            x, u, 0.0 if held is None else float(held[0]), held is not None, nearest, self._offsets, self._rest,
+            float(t.away), b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, self._h,
+            self._gen, self._eps, self._gain, self._half, self._fraction, self._curvature, self._w_abs,
+            self._winv_diag, self._stretch_winv, self._pair_winv, self._slope_grid, self._slope_norms,
+            self._coupling, self._gb, self._g_winv, self.margins, self._dip1, self._dip2, t.m_lo, t.m_hi, t.k_lo,
+            t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi, self.max_steps)
+        return int(outcome), int(steps), np.array([anchor])
 
     def _plan_action(self, x, anchor, remaining) -> np.ndarray:
         if remaining > 0:

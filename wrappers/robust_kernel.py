@@ -356,3 +356,45 @@ def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, ga
                        gamma, beta0, prefix, w_lo, w_hi, margins):
             return CERTIFIED, j + 1
     return HORIZON_EXCEEDED, max_steps
+
+
+@njit(cache=True, nogil=True, error_model='numpy')
+def robust_plan(x, u0, held, has_held, nearest, offsets, rest, away, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen,
+                eps, gain, half, fraction, curvature, w_abs, winv_diag, stretch_winv, pair_winv, slope_grid,
+                slope_norms, coupling, gb, g_winv, margins, dip1, dip2, m_lo, m_hi, k_lo, k_hi, gamma, beta0, prefix,
+                w_lo, w_hi, max_steps):
+    """(outcome, steps, anchor) of the first certified of the plans that apply u0 at the state read as x: for the
+    standing plan's anchor ``held`` (when ``has_held``), then for the rest positions ``nearest`` + ``away`` times
+    each of ``offsets`` (:meth:`wrappers.robust_certificate.RobustBackupCertificate._anchor_candidates`). The first
+    tried's when none is certified. One rest position: x*(a) = a ``rest``."""
+    n = x.shape[0]
+    xstar, z0, beta = np.empty(n), np.empty(n), np.empty(gb.shape[0])
+    first_outcome, first_steps, first_anchor = 0, 0, 0.0
+    tried = 0
+    for c in range(-1, offsets.shape[0]):
+        if c < 0:
+            if not has_held:
+                continue
+            anchor = held
+        else:
+            anchor = nearest + away * offsets[c]
+            if has_held and anchor == held:
+                continue
+        for k in range(n):
+            xstar[k] = rest[k] * anchor
+            z0[k] = x[k] - xstar[k]
+        for b in range(gb.shape[0]):
+            t = 0.0
+            for k in range(n):
+                t += gb[b, k] * xstar[k]
+            beta[b] = beta0[b] + t
+        outcome, steps = robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, gain, half,
+                                        fraction, curvature, w_abs, winv_diag, stretch_winv, pair_winv, slope_grid,
+                                        slope_norms, coupling, gb, beta, g_winv, margins, dip1, dip2, xstar, m_lo,
+                                        m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps)
+        if tried == 0:
+            first_outcome, first_steps, first_anchor = outcome, steps, anchor
+        tried += 1
+        if outcome == CERTIFIED:
+            return outcome, steps, anchor
+    return first_outcome, first_steps, first_anchor
