@@ -108,12 +108,15 @@ def test_a_biased_sensor_breaches_the_nominal_certificate_and_not_the_one_that_d
 
 def test_model_and_reading_error_together_off_the_model():
     """The chain 2 % off in its worst directions, read through the biased sensor: declaring both holds the limit
-    without a flag; declaring the model error alone is flagged (the reading is not in its set) and breaches."""
+    without a flag; declaring neither (the blind nominal certificate) breaches; declaring the model error alone, the
+    monitor flags the readings (they are not in its set) and the backup keeps the limit."""
     truth = chain_off(0.02)
     lowest, highest_x3, counts = run_with_sensor(biased, EPS, 1500, truth=truth, model_error=0.02)
     assert counts["below"] == 0 and counts["mismatch"] == 0 and highest_x3 > 3.1, (lowest, highest_x3, counts)
     lowest, _, counts = run_with_sensor(biased, None, 1500, truth=truth)
     assert counts["below"] > 0, (lowest, counts)
+    lowest, _, counts = run_with_sensor(biased, None, 1500, truth=truth, model_error=0.02)
+    assert counts["mismatch"] > 1000 and counts["below"] == 0, (lowest, counts)
 
 
 @pytest.mark.parametrize("policy", [pytest.param("push", marks=pytest.mark.slow), "square"])

@@ -81,8 +81,9 @@ ROUNDING = 1e-13
 #: Anchors tried for a plan, as offsets [m] of the rest position away from the limit: the first certified is kept.
 ANCHOR_OFFSETS = (0.0, 1.0, 6.0, 20.0)
 #: The longest plan [s] before its coast, unless ``horizon`` is given. The tube of a plan grows with its length, so a
-#: long plan is rarely certified; the battery's longest certified plan took 2.9 s at F = 0.05, and a rollout that
-#: has not reached a safe coast by then goes on for up to the backup's 12 s to fail (its cost; docs/safety.md).
+#: long plan is rarely certified; the longest certified in 2000-step runs of the battery's push, square wave and
+#: CLF-QP (worst truth, F = 0.05 and 0.2) took 2.9 s, and a rollout that has not reached a safe coast by then goes
+#: on for up to the backup's 12 s to fail (its cost; docs/safety.md).
 ROBUST_HORIZON = 3.0
 
 
@@ -259,6 +260,13 @@ class RobustBackupCertificate(BackupCertificate):
         self._setup_kernel_arrays(dt)
         self._h = np.concatenate([self.bounds.half_widths, self._eps[self._gen]])
         self._offsets = np.array(ANCHOR_OFFSETS, dtype=float)
+        b, t = self.bounds, self._terminal
+        # The kernel's arguments that are fixed from here on, in its order (wrappers.robust_kernel.robust_rollout)
+        self._constants = (
+            b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, self._h, self._gen, self._eps, self._gain, self._half,
+            self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv, self._pair_winv,
+            self._slope_grid, self._slope_norms, self._coupling, self._gb, self._g_winv, self.margins, self._dip1,
+            self._dip2, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi)
         self.coast_after = np.zeros(0, dtype=np.int64)
         self.prediction_radius = np.zeros((0, plant.n_states))
 
@@ -321,28 +329,26 @@ class RobustBackupCertificate(BackupCertificate):
 
     # -- plans --------------------------------------------------------------------------------------------------
 
-    def _anchor_candidates(self, x_next: np.ndarray) -> list[np.ndarray]:
-        """The rest positions a plan may hold: the nearest to ``x_next`` in the backup's metric (kept where its rest
-        state clears every barrier's margin), then moved away from the limit by :data:`ANCHOR_OFFSETS`. Near the
-        state, so that the robust bounds, which grow with the distance to the rest state, stay tight."""
-        weights = self._anchor_weights
-        p = float(weights @ x_next / (weights @ self._rest))
-        t = self._terminal
-        for gamma, beta, margin in zip(t.gamma, self._beta0, self.margins):
+    def _nearest_anchor(self, x_next: np.ndarray) -> float:
+        """The rest position nearest to ``x_next`` in the backup's metric, kept where its rest state clears every
+        barrier's margin."""
+        p = float(self._anchor_weights @ x_next / (self._anchor_weights @ self._rest))
+        for gamma, beta, margin in zip(self._terminal.gamma, self._beta0, self.margins):
             if gamma < 0:
                 p = min(p, (beta - margin) / -gamma)
             elif gamma > 0:
                 p = max(p, (margin - beta) / gamma)
-        return [np.array([p + t.away * offset]) for offset in ANCHOR_OFFSETS]
+        return p
+
+    def _anchor_candidates(self, x_next: np.ndarray) -> list[np.ndarray]:
+        """The rest positions a plan may hold: :meth:`_nearest_anchor`, then moved away from the limit by
+        :data:`ANCHOR_OFFSETS`. Near the state, so that the robust bounds, which grow with the distance to the rest
+        state, stay tight."""
+        p = self._nearest_anchor(x_next)
+        return [np.array([p + self._terminal.away * offset]) for offset in ANCHOR_OFFSETS]
 
     def _rollout(self, z0, u0, xstar, beta):
-        b, t = self.bounds, self._terminal
-        return _robust_kernel().robust_rollout(
-            z0, u0, b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, self._h, self._gen, self._eps, self._gain,
-            self._half, self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv,
-            self._pair_winv, self._slope_grid, self._slope_norms, self._coupling, self._gb, beta, self._g_winv,
-            self.margins, self._dip1, self._dip2, xstar, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0,
-            t.prefix, t.w_lo, t.w_hi, self.max_steps)
+        return _robust_kernel().robust_rollout(z0, u0, xstar, beta, *self._constants, self.max_steps)
 
     def _rest_state(self, anchor) -> np.ndarray:
         return self._rest * float(anchor[0])
@@ -351,19 +357,14 @@ class RobustBackupCertificate(BackupCertificate):
         """(outcome, backup periods before coasting, anchor) of the plan that applies ``action`` at ``state``, for
         the first anchor candidate certified (else the first tried's outcome). ``held``, the anchor of the plan
         standing, is tried first: the state has just been certified for it, so it is the likeliest to pass. The
-        candidates are :meth:`_anchor_candidates`' of the nominal next state, tried in one compiled call
+        candidates are :meth:`_anchor_candidates` of the nominal next state, tried in one compiled call
         (:func:`wrappers.robust_kernel.robust_plan`)."""
         x = np.asarray(state, dtype=float)
         u = np.asarray(action, dtype=float).reshape(self.plant.n_inputs)
-        b, t = self.bounds, self._terminal
-        nearest = float(self._anchor_candidates(b.ad @ x + b.bd @ u)[0][0])
+        nearest = self._nearest_anchor(self.bounds.ad @ x + self.bounds.bd @ u)
         outcome, steps, anchor = _robust_kernel().robust_plan(
             x, u, 0.0 if held is None else float(held[0]), held is not None, nearest, self._offsets, self._rest,
-            float(t.away), b.ad, b.bd, b.sens_a, b.sens_b, b.rem_a, b.rem_b, self._h,
-            self._gen, self._eps, self._gain, self._half, self._fraction, self._curvature, self._w_abs,
-            self._winv_diag, self._stretch_winv, self._pair_winv, self._slope_grid, self._slope_norms,
-            self._coupling, self._gb, self._g_winv, self.margins, self._dip1, self._dip2, t.m_lo, t.m_hi, t.k_lo,
-            t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi, self.max_steps)
+            float(self._terminal.away), *self._constants, self.max_steps)
         return int(outcome), int(steps), np.array([anchor])
 
     def _plan_action(self, x, anchor, remaining) -> np.ndarray:

@@ -230,21 +230,26 @@ def one_step_box(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, winv
     zbar, S, qbox = np.empty(n), np.empty((h.shape[0], n)), np.empty(n)
     first_step(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, zbar, S, qbox)
     radius = np.empty(n)
-    error_box(S, h, math.inf, winv_diag, qbox, radius)  # the remainder is known entrywise here: qbox itself
+    error_box(S, h, 0.0, winv_diag, np.empty(0), radius)  # the first-order part; the remainder is qbox itself
+    for k in range(n):
+        radius[k] += qbox[k]
     return zbar, radius
 
 
 @njit(cache=True, nogil=True, error_model='numpy')
-def robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, gain, half, fraction, curvature, w_abs,
-                   winv_diag, stretch_winv, pair_winv, slope_grid, slope_norms, coupling, gb, beta, g_winv, margins,
-                   dip1, dip2, xstar, m_lo, m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps):
+def robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, gain, half, fraction,
+                   curvature, w_abs, winv_diag, stretch_winv, pair_winv, slope_grid, slope_norms, coupling, gb, g_winv,
+                   margins, dip1, dip2, m_lo, m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps):
     """(outcome, steps) of the plan that applies u0 at z0 for one period, then the backup u = sat(-K z) for
     ``steps`` periods, then coasts (u = 0): CERTIFIED once the coast is clear at a sample with every barrier >= its
     margin at every sample and >= 0 between them, for every plant of the box; BREACHED at the first sample or
     period where a bound fails (nan counts); HORIZON_EXCEEDED after ``max_steps`` backup periods.
 
-    z0 is the state as read; the true one is within ``eps`` of it (entrywise), and the backup law reads every state
-    with such an error too: ``h`` holds the parameters' half-widths, then the reading's at the entries ``gen``."""
+    z0 is the state as read, less the rest state ``xstar``, and ``beta`` the barriers' offsets in those coordinates;
+    the true state is within ``eps`` of the reading (entrywise), and the backup law reads every state with such an
+    error too: ``h`` holds the parameters' half-widths, then the reading's at the entries ``gen``. The arguments
+    from ``ad`` to ``w_hi`` are the certificate's, fixed at its construction (``RobustBackupCertificate.
+    _constants``), as are :func:`robust_plan`'s."""
     n, m, p, nb = z0.shape[0], u0.shape[0], sens_a.shape[0], gb.shape[0]
     rows = h.shape[0]  # the parameters' sensitivities, then the initial reading error's
     zbar, S, qbox = np.empty(n), np.empty((rows, n)), np.empty(n)
@@ -388,9 +393,9 @@ def robust_plan(x, u0, held, has_held, nearest, offsets, rest, away, ad, bd, sen
             for k in range(n):
                 t += gb[b, k] * xstar[k]
             beta[b] = beta0[b] + t
-        outcome, steps = robust_rollout(z0, u0, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps, gain, half,
-                                        fraction, curvature, w_abs, winv_diag, stretch_winv, pair_winv, slope_grid,
-                                        slope_norms, coupling, gb, beta, g_winv, margins, dip1, dip2, xstar, m_lo,
+        outcome, steps = robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h, gen, eps,
+                                        gain, half, fraction, curvature, w_abs, winv_diag, stretch_winv, pair_winv,
+                                        slope_grid, slope_norms, coupling, gb, g_winv, margins, dip1, dip2, m_lo,
                                         m_hi, k_lo, k_hi, gamma, beta0, prefix, w_lo, w_hi, max_steps)
         if tried == 0:
             first_outcome, first_steps, first_anchor = outcome, steps, anchor
