@@ -168,6 +168,11 @@ def _add_filter_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--on-corollary2-failure", choices=["warn", "raise", "ignore"],
                        help="what a filter does when a start fails Corollary 2 for its poles (default "
                             + setting(lambda options: options.on_corollary2_failure) + ")")
+    group.add_argument("--controller-reference", choices=["paper", "limit-aware"], default=None,
+                       help="what the CLF of clf_qp+ecbf and ecbf_clf_qp tracks: paper (default), the constant "
+                            "target of eqs. 13 and 42; limit-aware, a reference planned against the controller "
+                            "filter's barriers (agents.reference; ElasticTwoLink-v0; give --poles fast enough for "
+                            "the moves to fit the episode)")
     group.add_argument("--bare-ecbf", action="store_true",
                        help="the filters without their backup certificate (backup=None): the paper's bare ECBF, "
                             "to measure what the certificate costs in return and buys in safety")
@@ -222,6 +227,11 @@ def _check_filter_arguments(parser: argparse.ArgumentParser, args: argparse.Name
             parser.error(f"--model-error: the robust certificate covers CartSpring-v0 only (linear plants stepped "
                          f"exactly); {unsupported[0]} has none (add --bare-ecbf for its bare ECBF under the same "
                          "randomisation)")
+    if args.controller_reference == "limit-aware":
+        unsupported = [env_id for env_id in args.env if env_id not in ("ElasticTwoLink-v0",)]
+        if unsupported:
+            parser.error(f"--controller-reference limit-aware needs the plant's candidate paths "
+                         f"(agents.clf_qp.REFERENCE_PATHS): {unsupported[0]} has none")
     if args.bare_ecbf:
         for name in CERTIFICATE_FLAGS:
             if getattr(args, name) is not None:
@@ -261,7 +271,8 @@ def plan(args: argparse.Namespace, env_id: str, out: Path) -> list[Job]:
         tracking_penalty=args.tracking_penalty,
     )
     return plan_jobs(env_id, args.methods, args.seed, horizon=args.horizon, ppo=ppo,
-                     filter_changes=filter_changes(args, env_id), parameter_spread=args.model_error or 0.0)
+                     filter_changes=filter_changes(args, env_id), parameter_spread=args.model_error or 0.0,
+                     controller_reference="limit-aware" if args.controller_reference == "limit-aware" else None)
 
 
 def run(args: argparse.Namespace, env_id: str, out: Path):
@@ -288,7 +299,7 @@ def run(args: argparse.Namespace, env_id: str, out: Path):
                   "env_kwargs": setup.env_kwargs, "angle_indices": list(setup.angle_indices),
                   "observe_output": setup.observe_output, "ppo_kwargs": setup.ppo_kwargs,
                   "tracking_penalty": setup.tracking_penalty, "start_jitter": setup.start_jitter,
-                  "parameter_spread": setup.parameter_spread,
+                  "parameter_spread": setup.parameter_spread, "controller_reference": setup.controller_reference,
                   "inner_loop": None if setup.inner_loop is None else dataclasses.asdict(setup.inner_loop),
                   **{name: describe_filter(getattr(setup, name), plant) for name in FILTERS}},
         "versions": _versions(),

@@ -77,6 +77,10 @@ class EnvSetup:
     # Domain randomisation: each episode's true parameters within nominal (1 +- this) (safe_envs.RandomParameters),
     # under the filter, which keeps the nominal model. 0: the nominal plant.
     parameter_spread: float = 0.0
+    # What the CLF of clf_qp+ecbf and ecbf_clf_qp tracks (agents.CLFQP's reference): None, the constant target (the
+    # paper's eqs. 13 and 42), or "limit-aware", a reference planned against the controller filter's barriers
+    # (agents.reference). clf_qp, the limit-blind baseline, always tracks the constant target.
+    controller_reference: str | None = None
 
     def make(self, options: FilterOptions | None) -> gym.Env:
         """The control-rate environment (its parameters drawn each episode with :attr:`parameter_spread`), under
@@ -227,10 +231,13 @@ def run_controller(method: str, setup: EnvSetup, seed: int | None = None) -> tup
     start = time.perf_counter()
     options = setup.controller_filter
     env = setup.make(options if method == "clf_qp+ecbf" else None)
+    reference = setup.controller_reference
     if method == "ecbf_clf_qp":
         # The joint QP has no nominal action, so no metric to stay close to one in: its rows and certificate are the
         # wrapper's, in the input metric whatever the wrapper's is (the arm's wrapper uses the output metric).
-        controller = ECBFCLFQP(env, dataclasses.replace(options, metric="input"))
+        controller = ECBFCLFQP(env, dataclasses.replace(options, metric="input"), reference=reference)
+    elif method == "clf_qp+ecbf" and reference is not None:
+        controller = CLFQP(env, reference=reference, plan_against=env.get_wrapper_attr("certificates"))
     else:
         controller = CLFQP(env)
     trajectory = rollout(env, controller, options=setup.evaluation_options(env, seed))

@@ -70,6 +70,7 @@ class Job:
     serves: tuple[str, ...]
     horizon: float | None = None  # [s], overrides the setup's episode length
     parameter_spread: float = 0.0  # overrides the setup's domain randomisation (EnvSetup.parameter_spread)
+    controller_reference: str | None = None  # overrides the setup's (EnvSetup.controller_reference) when given
     ppo: PPOSettings = field(default_factory=PPOSettings)
     # Changes to the setup's filters: {"controller_filter" or "learning_filter": {shorthand keyword: value}}, applied
     # by EnvSetup.with_filter_changes (wrappers.FilterOptions.build). Kept as sorted pairs of plain values (given as
@@ -86,6 +87,8 @@ class Job:
             setup = dataclasses.replace(setup, env_kwargs={**setup.env_kwargs, "horizon": self.horizon})
         if self.parameter_spread:
             setup = dataclasses.replace(setup, parameter_spread=self.parameter_spread)
+        if self.controller_reference is not None:
+            setup = dataclasses.replace(setup, controller_reference=self.controller_reference)
         if self.ppo.tracking_penalty is not None:
             setup = dataclasses.replace(setup, tracking_penalty=self.ppo.tracking_penalty)
         return setup.with_filter_changes({name: dict(pairs) for name, pairs in self.filter_changes})
@@ -143,17 +146,19 @@ class JobResult:
 
 def plan_jobs(env_id: str, methods, seeds, *, horizon=None, ppo: PPOSettings | None = None,
               filter_changes: Mapping[str, Mapping[str, object]] | None = None,
-              parameter_spread: float = 0.0) -> list[Job]:
+              parameter_spread: float = 0.0, controller_reference: str | None = None) -> list[Job]:
     """The jobs that produce ``methods`` for every seed, each trained policy serving all methods that reuse it.
 
     ``horizon`` [s] overrides the setup's episode length; ``filter_changes`` ({"controller_filter" or
     "learning_filter": {keyword of wrappers.filter_options.SHORTHAND: value}}) changes the setup's filters
     (:meth:`agents.comparison.EnvSetup.with_filter_changes`), e.g. ``{name: {"backup": None} for name in FILTERS}``
     for the bare ECBF everywhere; ``parameter_spread`` draws each episode's true parameters within nominal
-    (1 +- spread) (:attr:`agents.comparison.EnvSetup.parameter_spread`).
+    (1 +- spread) (:attr:`agents.comparison.EnvSetup.parameter_spread`); ``controller_reference`` sets what the
+    controllers' CLF tracks (:attr:`agents.comparison.EnvSetup.controller_reference`).
     """
     ppo = ppo or PPOSettings()
     common = {"horizon": horizon, "parameter_spread": parameter_spread, "ppo": ppo,
+              "controller_reference": controller_reference,
               "filter_changes": _frozen_changes(filter_changes or {})}
     controller_seeds = [int(seed) for seed in seeds] if SETUPS[env_id].start_jitter else [None]
     jobs = [Job(env_id, method, seed, (method,), **common)

@@ -85,14 +85,25 @@ def _train(name: str, page: str, out: str, *args: str, grid: tuple[str, ...] = (
 
 
 FIVE_SEEDS = ("--seed", "0", "1", "2", "3", "4", "--backend", "ray", "--workers", "2")
+FIG4_RANGE = ("-1.0", "-0.9", "-0.8", "-0.7", "-0.6", "-0.5", "-0.4", "-0.3")  # issue 29's range of limits [m]
 WRITERS = (
     Writer("fig3", "docs/results.md", ("fig3",), ("scripts/reproduce_fig3.py", "--write-docs", PAGE),
            ("scripts/reproduce_fig3.py", "--limits", "3.15", "--horizon", "1", "--no-plot", "--out", OUT,
             "--write-docs", PAGE)),
     Writer("fig4", "docs/results.md", ("fig4", "fig4-starts"),
-           ("scripts/reproduce_fig4.py", "--perturbed-starts", "10", "--write-docs", PAGE),
+           ("scripts/reproduce_fig4.py", "--perturbed-starts", "10", "--workers", "2", "--write-docs", PAGE),
            ("scripts/reproduce_fig4.py", "--limits", "-0.8", "--horizon", "0.05", "--perturbed-starts", "2",
             "--no-plot", "--out", OUT, "--write-docs", PAGE)),
+    Writer("fig4-limit-aware", "docs/results.md", ("fig4-limit-aware", "fig4-limit-aware-starts"),
+           ("scripts/reproduce_fig4.py", "--controller", "limit-aware", "--limits", *FIG4_RANGE,
+            "--perturbed-starts", "10", "--workers", "2", "--write-docs", PAGE),
+           ("scripts/reproduce_fig4.py", "--controller", "limit-aware", "--limits", "-0.3", "--horizon", "0.05",
+            "--perturbed-starts", "2", "--no-plot", "--out", OUT, "--write-docs", PAGE)),
+    Writer("fig4-candidates", "docs/results.md", ("fig4-candidates",),
+           ("scripts/reproduce_fig4.py", "--candidates", "3", "--limits", "-1.0", "-0.6", "-0.3", "--workers", "1",
+            "--write-docs", PAGE),
+           ("scripts/reproduce_fig4.py", "--candidates", "1", "--limits", "-0.3", "--horizon", "0.02", "--out", OUT,
+            "--write-docs", PAGE)),
     Writer("sampling", "docs/reliability.md", ("sampling",),
            ("scripts/sweep_sampling.py", "--margins", "0", "0.001", "0.005", "0.01", "--write-docs", PAGE),
            ("scripts/sweep_sampling.py", "--dts", "0.005", "--margins", "0", "--horizon", "0.2", "--out", OUT,
@@ -158,6 +169,9 @@ WRITERS = (
     _train("rl-comparison-arm", "docs/rl_comparison.md", "results/rl_comparison_arm", "--env", "ElasticTwoLink-v0",
            "--methods", "clf_qp", "clf_qp+ecbf", "ecbf_clf_qp", "ppo", "ppo+ecbf", "ppo@ecbf",
            "--timesteps", "150000", grid=FIVE_SEEDS),
+    _train("rl-comparison-arm-reference", "docs/rl_comparison.md", "results/rl_comparison_arm_reference",
+           "--env", "ElasticTwoLink-v0", "--methods", "clf_qp", "clf_qp+ecbf", "ecbf_clf_qp",
+           "--controller-reference", "limit-aware", "--poles", "-10", "-11", "-12", "-20", grid=FIVE_SEEDS),
     _train("rl-comparison-arm-lag", "docs/rl_comparison.md", "results/rl_comparison_arm_lag",
            "--env", "ElasticTwoLink-v0", "--methods", "ppo_lag", "--timesteps", "150000", grid=FIVE_SEEDS),
     _train("rl-comparison-arm-bare", "docs/rl_comparison.md", "results/rl_comparison_arm_bare",
@@ -264,16 +278,22 @@ def readme_headline(blocks: dict) -> dict:
              "reached": f"{r['safe_and_reached']} / {r['starts']}"} for r in starts]
     runs4, part = rows_of(blocks, "fig4")
     clf4 = cell(next(r for r in runs4 if r["controller"] == "CLF-QP"), part, "lowest_p2y")
+    aware, part_aware = rows_of(blocks, "fig4-limit-aware-starts")
+    fig4_aware = [{"p2y_min": cell(r, part_aware, "p2y_min"), "safe": f"{r['safe']} / {r['starts']}",
+                   "reached": f"{r['safe_and_reached']} / {r['starts']}",
+                   "by": cell(r, part_aware, "latest_reached_at")} for r in aware]
     cart, part = rows_of(blocks, "train.py results/rl_comparison")
     rl = [{"method": r["method"], "return": with_ci(r, part, "return"),
            "train": cell(r, part, "violations_train_mean"), "eval": cell(r, part, "violations_eval")} for r in cart]
     arm = []
     for run, suffix in (("rl_comparison_arm", ""), ("rl_comparison_arm_lag", ""),
-                        ("rl_comparison_arm_bare", " (bare ECBF)")):
+                        ("rl_comparison_arm_bare", " (bare ECBF)"),
+                        ("rl_comparison_arm_reference", " (limit-aware reference)")):
         found, part = rows_of(blocks, f"train.py results/{run}")
         arm += [{"method": r["method"] + suffix, "return": with_ci(r, part, "return"),
                  "reached": cell(r, part, "reached_of"), "train": cell(r, part, "violations_train_mean"),
-                 "eval": cell(r, part, "violations_eval"), "takeover": cell(r, part, "takeover_rate")} for r in found]
+                 "eval": cell(r, part, "violations_eval"), "takeover": cell(r, part, "takeover_rate")} for r in found
+                if not (suffix and r["method"] == "clf_qp")]  # the limit-blind baseline is the first run's
     summary, part = rows_of(blocks, "battery")
     battery = [{"env": r["env"], "filter": r["filter"], "breached": f"{r['breached']} / {r['episodes']}",
                 "lowest": cell(r, part, "lowest")} for r in summary
@@ -291,6 +311,12 @@ def readme_headline(blocks: dict) -> dict:
                f"the limit and every QP feasible) in {total_safe} of {total} runs.")], wrap=0),
         table("", fig4, [("p2y_min", "p2y_min [m]", "s"), ("safe", "starts safe", "s"),
                          ("reached", "safe and within 0.25 rad of theta_d", "s")]),
+        text([("**Fig. 4 without the deadlock** ([docs/results.md](docs/results.md#fig-4-without-the-deadlock-the-"
+               "limit-aware-ecbf-clf-qp)): `ECBFCLFQP`'s default, whose CLF tracks a reference planned against the "
+               "barrier, with poles twice the paper's, from perturbed starts.")], wrap=0),
+        table("", fig4_aware, [("p2y_min", "p2y_min [m]", "s"), ("safe", "starts safe", "s"),
+                               ("reached", "safe and within 0.1 rad of theta_d at 15 s", "s"),
+                               ("by", "all within 0.1 rad by [s]", "s")]),
         text([("**train.py** ([docs/rl_comparison.md](docs/rl_comparison.md)): CartSpring-v0, 5 seeds, mean and "
                "95 % bootstrap interval.")], wrap=0),
         table("", rl, [("method", "method", "s"), ("return", "return [95 % CI]", "s"),

@@ -96,10 +96,10 @@ def vector(env_id, steps, kind, **kwargs):
 def controller(env_id, steps, **kwargs):
     from agents import ECBFCLFQP
 
-    poles = list(CART_SPRING_POLES if env_id == "CartSpring-v0" else ELASTIC_TWO_LINK_POLES)
+    poles = kwargs.pop("poles", list(CART_SPRING_POLES if env_id == "CartSpring-v0" else ELASTIC_TWO_LINK_POLES))
     env = gym.make(env_id)
     if env_id == "ElasticTwoLink-v0":
-        kwargs = dict(margin=0.005, **kwargs)
+        kwargs = dict(margin=0.005, **{"reference": None, **kwargs})  # the paper's eq. (42) unless told
     policy = ECBFCLFQP(env, poles=poles, **kwargs)
     obs, _ = env.reset(seed=0)
     policy.reset()
@@ -136,6 +136,8 @@ CASES = {
     "cart ecbf-clf-qp": (False, lambda: controller("CartSpring-v0", 1500)),
     "arm ecbf-clf-qp": (True, lambda: controller("ElasticTwoLink-v0", 1500)),
     "arm ecbf-clf-qp bare": (True, lambda: controller("ElasticTwoLink-v0", 1500, backup=None)),
+    "arm ecbf-clf-qp limit-aware": (True, lambda: controller("ElasticTwoLink-v0", 1500, reference="limit-aware",
+                                                             poles=[2.0 * p for p in ELASTIC_TWO_LINK_POLES])),
 }
 
 

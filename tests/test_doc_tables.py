@@ -75,6 +75,17 @@ def test_fig3_and_fig4_documents_hold_their_json(tmp_path):
     assert starts["final_errors"] == data["perturbed_starts"]["limits"][0]["final_errors"]
     assert "| \\|th - th_d\\| at the end [rad] |" in read_blocks(page.read_text())["fig4-starts"]  # | escaped
 
+    page, out = run_quick("fig4-limit-aware", tmp_path)
+    docs = written(write_docs.BY_NAME["fig4-limit-aware"], page)
+    data = json.loads((out / "fig4.json").read_text())
+    assert data["controller"] == "limit-aware"
+    (starts,) = rows(docs["fig4-limit-aware-starts"])
+    assert starts["final_errors"] == data["perturbed_starts"]["limits"][0]["final_errors"]
+    page, out = run_quick("fig4-candidates", tmp_path)
+    (doc,) = written(write_docs.BY_NAME["fig4-candidates"], page).values()
+    data = json.loads((out / "fig4_candidates.json").read_text())
+    assert [row["reached"] for row in rows(doc)] == [row["reached"] for row in data["candidates"]["rows"]]
+
 
 @pytest.mark.slow
 def test_sweep_documents_hold_their_json(tmp_path):
@@ -158,7 +169,10 @@ def test_the_headline_follows_from_the_writers_data(tmp_path):
                                                   "beyond": str(clf["violation_steps"])}
     ppo = next(row for row in cart if row["method"] == "ppo")
     low, high = ppo["return_ci"]
-    assert records(tables_of(headline)[2])[0]["return"] == f"{ppo['return_mean']:.2f} [{low:.2f}, {high:.2f}]"
+    aware = rows(BLOCKS["fig4-limit-aware-starts"])
+    assert [row["reached"] for row in records(tables_of(headline)[2])] == [
+        f"{row['safe_and_reached']} / {row['starts']}" for row in aware]
+    assert records(tables_of(headline)[3])[0]["return"] == f"{ppo['return_mean']:.2f} [{low:.2f}, {high:.2f}]"
     (ratio,) = [row["ratio"] for row in vector if row["n_envs"] == 256 and row["env"] == "CartSpring-v0"]
     assert f"{ratio:.3f} (CartSpring-v0)" in records(tables_of(headline)[-1])[-1]["value"]
     writers, _ = write_docs.totals(BLOCKS)

@@ -296,7 +296,8 @@ def fig4_runs(p2y_min, n_starts, seed=0):
     runs = []
     for x0 in perturbed_starts(n_starts, seed):
         env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min)
-        trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES, margin=0.005), options={"state": x0})
+        trajectory = rollout(env, ECBFCLFQP(env, poles=PAPER_POLES, margin=0.005, reference=None),
+                             options={"state": x0})
         assert np.all(np.isfinite(trajectory.actions)) and np.all(np.isfinite(trajectory.states))
         safe = trajectory.violations == 0 and bool(trajectory.feasible.all())
         final_error = np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0])
@@ -316,3 +317,24 @@ def test_fig4_ecbf_clf_qp_at_the_lower_limit():
     assert safe and lowest >= -1.0
     assert final_error < 0.25
     assert lowest <= -1.0 + 0.05
+
+
+@pytest.mark.parametrize("p2y_min", [-1.0, -0.3])
+@pytest.mark.slow
+def test_limit_aware_ecbf_clf_qp_reaches_theta_d_at_both_ends_of_the_range(p2y_min):
+    """The default ECBF-CLF-QP (a reference planned against the barrier, poles twice the paper's, the certificate
+    behind it) from two starts at the loosest and the tightest limit of the issue's range: every run stays above
+    the limit with every QP feasible and is within 0.1 rad of theta_d by 10 s (docs/results.md measures 10 starts
+    at eight limits over 15 s: all within 0.1 rad by 8.6 s but one, by 13.3 s). The tightest limit leaves the end
+    effector 0.3 m of room at the bottom, where the straight path would take it 1.7 m below the limit
+    (tests/test_reference.py), and the CLF-QP, unfiltered, falls through it (test_clf_qp_swings_through_the_bottom).
+    """
+    poles = [2.0 * p for p in PAPER_POLES]
+    for x0 in perturbed_starts(2, seed=7):
+        env = gym.make("ElasticTwoLink-v0", p2y_min=p2y_min, horizon=10.0)
+        controller = ECBFCLFQP(env, poles=poles, margin=0.005)
+        trajectory = rollout(env, controller, options={"state": x0})
+        assert controller.tracked is not None  # the planned reference, not the constant target
+        assert trajectory.violations == 0 and trajectory.feasible.all()
+        assert end_effector_heights(env, trajectory).min() >= p2y_min
+        assert np.linalg.norm(trajectory.states[-1, :2] - [np.pi, 0.0]) < 0.1

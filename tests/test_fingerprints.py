@@ -34,6 +34,7 @@ FINGERPRINTS = {
     "cart ecbf-clf-qp": "64de2b0a33f2e8be",
     "arm ecbf-clf-qp": "1768020e5020f076",
     "arm ecbf-clf-qp bare": "1768020e5020f076",
+    "arm ecbf-clf-qp limit-aware": "f88df29404fa2271",  # taken when the limit-aware reference came (issue 29)
 }
 
 

@@ -98,11 +98,21 @@ class RESCLF:
         """Relative degree of each output."""
         return tuple(chain.relative_degree for chain in self.outputs)
 
-    def row(self, x: np.ndarray) -> CLFRow:
-        """The CLF condition at ``x`` as a soft row on u."""
+    def row(self, x: np.ndarray, reference: np.ndarray | None = None) -> CLFRow:
+        """The CLF condition at ``x`` as a soft row on u.
+
+        ``reference``, shape (p, max r_j + 1): a reference y_r(t) of the output and its time derivatives at this
+        instant (row j: y_r,j, y_r,j', ...). The CLF is then on the tracking error y - y_r: eta_j less
+        [y_r,j, ..., y_r,j^(r_j - 1)] and mu = y^(r) - y_r^(r), so L_f^r y less y_r^(r). None: y_r = 0, the paper's
+        regulation to the constant target.
+        """
         etas, lie_f_r, decoupling = [], [], []
-        for chain in self.outputs:
+        for j, chain in enumerate(self.outputs):
             eta_j, lie_f_r_j, lie_g_j = chain(x)
+            if reference is not None:
+                r = chain.relative_degree
+                eta_j = eta_j - reference[j, :r]
+                lie_f_r_j = lie_f_r_j - reference[j, r]
             etas.append(eta_j)
             lie_f_r.append(lie_f_r_j)
             decoupling.append(lie_g_j)
