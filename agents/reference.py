@@ -38,10 +38,14 @@ class ReferencePlanningError(ValueError):
     """No candidate path keeps the barriers ECBF-admissible within the durations tried."""
 
 
+_SMOOTH_STEP_DERIVATIVES = tuple(_SMOOTH_STEP.deriv(k) for k in range(10))  # built once: a reference is called
+# every control period
+
+
 def smooth_step(tau, order: int = 0) -> np.ndarray:
     """The ``order``-th derivative of :data:`_SMOOTH_STEP` at ``tau`` (clipped to [0, 1]: 0 before, 1 after)."""
     tau = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
-    return _SMOOTH_STEP.deriv(order)(tau) if order else _SMOOTH_STEP(tau)
+    return _SMOOTH_STEP_DERIVATIVES[order](tau) if order < 10 else np.zeros_like(tau)
 
 
 class RestToRestReference:
@@ -90,10 +94,11 @@ class RestToRestReference:
         move = max(int(np.searchsorted(self.starts, t, side="right")) - 1, 0)
         length, start = self.durations[move], self.waypoints[move]
         step = self.waypoints[move + 1] - start
-        tau = (t - self.starts[move]) / length
-        derivatives[:, 0] = start + smooth_step(tau) * step
+        tau = min(max((t - self.starts[move]) / length, 0.0), 1.0)
+        derivatives[:, 0] = start + float(_SMOOTH_STEP_DERIVATIVES[0](tau)) * step
         for k in range(1, self.order + 1):
-            derivatives[:, k] = smooth_step(tau, k) / length**k * step
+            rate = float(_SMOOTH_STEP_DERIVATIVES[k](tau)) if k < 10 else 0.0
+            derivatives[:, k] = rate / length**k * step
         return derivatives
 
 
