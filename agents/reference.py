@@ -230,7 +230,7 @@ def limit_aware_reference(plant, start_state, certificates, paths, durations: Se
     target = np.array(target)
     if max_speed is not None and not (np.isfinite(max_speed) and max_speed > 0):
         raise ValueError(f"max_speed must be positive and finite; got {max_speed!r}")
-    peak_rate = float(np.abs(_SMOOTH_STEP.deriv()(0.5)))  # max s' over the move, at its middle
+    peak_rate = float(_SMOOTH_STEP_DERIVATIVES[1](0.5))  # max s' over the move, at its middle
     for path in paths(start, target):
         chosen = []
         for a, b in zip(path[:-1], path[1:]):

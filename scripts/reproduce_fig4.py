@@ -87,11 +87,16 @@ def summarise(name: str, p2y_min: float, env, trajectory) -> dict:
     }
 
 
-def controller(env, name: str, poles=None, margin=0.0, slack_weight=None, **changes) -> ECBFCLFQP:
-    """The ECBF-CLF-QP ``name`` of :data:`CONTROLLERS` (its poles unless given), keywords ``changes`` over it."""
-    settings = {**CONTROLLERS[name], "poles": CONTROLLER_POLES[name] if poles is None else poles, "margin": margin,
-                **({} if slack_weight is None else {"slack_weight": slack_weight}), **changes}
-    return ECBFCLFQP(env, **settings)
+def controller_settings(name: str, poles=None, margin=0.0, slack_weight=None) -> dict:
+    """The keywords of :class:`agents.ECBFCLFQP` for the controller ``name`` of :data:`CONTROLLERS` (its poles
+    unless given)."""
+    return {**CONTROLLERS[name], "poles": CONTROLLER_POLES[name] if poles is None else poles, "margin": margin,
+            **({} if slack_weight is None else {"slack_weight": slack_weight})}
+
+
+def controller(env, name: str, poles=None, margin=0.0, slack_weight=None) -> ECBFCLFQP:
+    """The ECBF-CLF-QP ``name`` of :data:`CONTROLLERS` on ``env``."""
+    return ECBFCLFQP(env, **controller_settings(name, poles, margin, slack_weight))
 
 
 def run(limits, name, poles=None, margin=0.0, slack_weight=None, **env_kwargs):
@@ -332,8 +337,7 @@ def main(argv=None) -> list[dict]:
     report = {"controller": args.controller, "poles": poles, "margin": args.margin,
               "slack_weight": args.slack_weight, "runs": rows}
     if args.perturbed_starts:
-        settings = {**CONTROLLERS[args.controller], "poles": poles, "margin": args.margin,
-                    **({} if args.slack_weight is None else {"slack_weight": args.slack_weight})}
+        settings = controller_settings(args.controller, poles, args.margin, args.slack_weight)
         starts = perturbed_starts(args.limits, settings, args.perturbed_starts, args.perturbation,
                                   reached=REACHED[args.controller], workers=args.workers, **env_kwargs)
         print(f"\nECBF-CLF-QP ({args.controller}) from {args.perturbed_starts} starts per limit (moved by "

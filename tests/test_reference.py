@@ -99,10 +99,13 @@ def test_ecbf_admissible_against_sampled_derivatives():
         return min(lowest)
 
     q1, q2 = env.plant.state_symbols[:2]
+    compared = []
     for duration in (1.5, 2.5, 3.5, 6.0):
         sampled = lowest_outputs(duration)
-        if abs(sampled) > 1.0:  # away from the boundary, where the numerical derivatives decide it
+        if abs(sampled) > 0.1:  # away from the boundary, where the numerical derivatives decide it
             assert ecbf_admissible(certificate.barrier, (q1, q2), FAST_POLES, 0.005, a, b, duration) == (sampled > 0)
+            compared.append(sampled > 0)
+    assert True in compared and False in compared  # the comparison met both answers
     assert not ecbf_admissible(certificate.barrier, (q1, q2), FAST_POLES, 0.005, a, b, 1.0)  # too fast
     assert ecbf_admissible(certificate.barrier, (q1, q2), FAST_POLES, 0.005, a, b, 6.0)
 
