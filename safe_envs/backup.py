@@ -86,6 +86,8 @@ class BackupController:
         The share of the action box on which the saturation is the identity (see :func:`soft_saturation`).
     horizon : float
         The default rollout horizon [s] of a certificate using this backup.
+    nearest_first : bool
+        Whether a certificate orders constant candidate anchors by V / c from the plan's start.
     """
 
     plant: ControlAffinePlant
@@ -94,6 +96,9 @@ class BackupController:
     u_max: np.ndarray
     linear_fraction: float = 0.5
     horizon: float = 1.0
+    #: Whether a certificate tries the candidate anchors (then constants) nearest first in V(x, a) / c(a) from the
+    #: plan's start, rather than in the order :meth:`anchors` gives them.
+    nearest_first: bool = False
 
     def law(self) -> sympy.Matrix:
         """The unsaturated law pi(x, a) on the backup sets, an (m, 1) matrix: the law their invariance is proven

@@ -2,37 +2,63 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
+import sympy
 
-from safe_envs.plant import ControlAffinePlant
+from safe_envs.plant import ControlAffinePlant, zoh_matrices
 from safe_envs.validation import validated_vector
 
 __all__ = ["PlantEnv", "SAMPLED_MODEL_KINDS", "SampledModel"]
 
 #: How an environment can step its plant, for :class:`SampledModel`.
-SAMPLED_MODEL_KINDS = ("zoh-linear", "rk4")
+SAMPLED_MODEL_KINDS = ("zoh-linear", "rk4", "euler", "semi-implicit-euler", "custom")
 
 
 @dataclass(frozen=True)
 class SampledModel:
     """How an environment steps its plant over one control period, for a certificate that must predict it.
 
+    The input is held over the period in every kind. With h = dt / substeps and x = (q, v) split in halves
+    (positions, then their rates) where a kind needs it:
+
+    - ``"zoh-linear"``: the exact zero-order hold through the matrix exponential (linear plants only);
+    - ``"rk4"``: ``substeps`` classical RK4 steps (the environments of :mod:`safe_envs`);
+    - ``"euler"``: ``substeps`` explicit Euler steps, x + h (f(x) + g(x) u);
+    - ``"semi-implicit-euler"``: Gymnasium's classic-control integrator (Pendulum-v1, CartPole-v1's
+      ``"semi-implicit euler"``, MountainCarContinuous-v0): the rates first, v+ = v + h v'(q, v, u), then the
+      positions with the new rates, q+ = q + h q'(q, v+, u); the state's dimension must be even;
+    - ``"custom"``: ``step(x, u, dt)``, the user's own step over the whole period. It is called once on sympy
+      symbols (sympy matrices x of shape (n, 1) and u of shape (m, 1)) and must return the n entries of the next
+      state as sympy expressions (``sympy.sin``, ``sympy.Min``, ... in place of numpy's), so that the certificate
+      compiles it and a backup builder can bound it: an environment's clipping of its speeds, for example.
+
     Attributes
     ----------
-    kind : {"zoh-linear", "rk4"}
-        Exact zero-order hold through the matrix exponential (linear plants), or classical RK4 with the input held.
+    kind : str
+        One of :data:`SAMPLED_MODEL_KINDS`.
     dt : float
         Control period [s].
     substeps : int
-        RK4 steps per control period (1 for ``"zoh-linear"``).
+        Integration steps per control period (1 for ``"zoh-linear"`` and ``"custom"``).
+    step : callable or None
+        ``step(x, u, dt)`` for ``"custom"`` (required there, refused elsewhere).
+    tolerance : float
+        How far, relative to 1 + |x| in every entry, the environment's own arithmetic may leave the model's in one
+        period: rounding, not model error (for that, ``model_error=`` and ``state_error=``). The mismatch monitor
+        flags a state further than this from its prediction; :class:`safe_envs.linearised_backup.LinearisedBackup`
+        proves its sets against it. The default is float64's; Pendulum-v1 multiplies the torque in float32,
+        which needs 1e-7.
     """
 
     kind: str
     dt: float
     substeps: int = 1
+    step: Callable | None = None
+    tolerance: float = 1e-9
 
     def __post_init__(self):
         if self.kind not in SAMPLED_MODEL_KINDS:
@@ -42,8 +68,94 @@ class SampledModel:
             raise ValueError(f"dt must be a positive finite control period [s]; got {self.dt!r}")
         if isinstance(self.substeps, bool) or int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError(f"substeps must be a positive integer; got {self.substeps!r}")
-        if self.kind == "zoh-linear" and self.substeps != 1:
-            raise ValueError(f"substeps must be 1 for kind 'zoh-linear' (an exact step); got {self.substeps!r}")
+        if self.kind in ("zoh-linear", "custom") and self.substeps != 1:
+            raise ValueError(f"substeps must be 1 for kind {self.kind!r} (one step over the period); got "
+                             f"{self.substeps!r}")
+        if self.kind == "custom" and not callable(self.step):
+            raise TypeError("kind 'custom' needs step=, a function step(x, u, dt) of sympy matrices returning the "
+                            f"next state; got {self.step!r}")
+        if isinstance(self.tolerance, bool) or not (isinstance(self.tolerance, (int, float, np.floating, np.integer))
+                                                    and 0 <= self.tolerance < 1e-3):
+            raise ValueError(f"tolerance must be a rounding-sized number in [0, 1e-3) (a larger error is a model "
+                             f"error: declare it with model_error= or state_error=); got {self.tolerance!r}")
+        if self.kind != "custom" and self.step is not None:
+            raise ValueError(f"step= is for kind 'custom' only; kind {self.kind!r} steps by its own rule")
+
+    def substep(self, plant: ControlAffinePlant) -> tuple[list[sympy.Expr], tuple[sympy.Symbol, ...], float]:
+        """One integration step as sympy expressions: (the next state's n entries in ``plant.state_symbols`` and
+        the returned input symbols, those input symbols, the step h [s]); the period is ``substeps`` such steps.
+        The certificate's code generator writes ``"zoh-linear"`` and ``"rk4"`` out itself (as a matrix product,
+        and as loops over the RK4 stages); a backup builder differentiates these formulas.
+
+        Raises
+        ------
+        ValueError
+            If ``"zoh-linear"`` meets a nonlinear plant, ``"semi-implicit-euler"`` an odd state dimension, or if a
+            ``"custom"`` step does not return n sympy expressions of the state and the input.
+        """
+        n, m = plant.n_states, plant.n_inputs
+        inputs = sympy.symbols(f"_u0:{m}", real=True)
+        x, u = plant.state_vector, sympy.Matrix(inputs)
+        h = float(self.dt) / int(self.substeps)
+        rate = plant.drift + plant.input_matrix * u
+        if self.kind == "zoh-linear":
+            a, b = zoh_matrices(*plant.linear_matrices(), h)
+            return list(_as_sympy(a) * x + _as_sympy(b) * u), inputs, h
+        if self.kind == "rk4":
+            def rates_at(y):
+                return rate.xreplace(dict(zip(plant.state_symbols, y)))
+
+            k1 = rate
+            k2 = rates_at(x + h / 2 * k1)
+            k3 = rates_at(x + h / 2 * k2)
+            k4 = rates_at(x + h * k3)
+            return list(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), inputs, h
+        if self.kind == "euler":
+            return [xi + h * ri for xi, ri in zip(x, rate)], inputs, h
+        if self.kind == "semi-implicit-euler":
+            if n % 2:
+                raise ValueError(f"kind 'semi-implicit-euler' splits the state into positions and their rates, so "
+                                 f"its dimension must be even; plant {plant.name!r} has {n} states")
+            half = n // 2
+            rates = [x[half + i] + h * rate[half + i] for i in range(half)]
+            new_rates = dict(zip(plant.state_symbols[half:], rates))
+            positions = [x[i] + h * rate[i].xreplace(new_rates) for i in range(half)]
+            return positions + rates, inputs, h
+        if self.kind == "custom":
+            try:
+                result = self.step(x, u, float(self.dt))
+                entries = [sympy.sympify(e) for e in (result if not isinstance(result, sympy.MatrixBase)
+                                                      else list(result))]
+            except (TypeError, ValueError, AttributeError, sympy.SympifyError) as error:
+                raise ValueError(f"SampledModel's step(x, u, dt) must return the next state as {n} sympy "
+                                 f"expressions of x and u (use sympy's functions, not numpy's): it raised "
+                                 f"{type(error).__name__}: {error}") from error
+            allowed = set(plant.state_symbols) | set(inputs)
+            if len(entries) != n or any(not e.free_symbols <= allowed for e in entries):
+                raise ValueError(f"SampledModel's step(x, u, dt) must return {n} expressions of the state and the "
+                                 f"input only; got {entries!r}")
+            return entries, inputs, h
+        raise AssertionError(f"unreachable: kind {self.kind!r} was checked in __post_init__")
+
+    def predict(self, plant: ControlAffinePlant, x, u) -> np.ndarray:
+        """The state one control period after x [state units] with u held, in numpy: the reference the compiled
+        certificate's step is tested against (slow: it evaluates the formula each call). Not ``__call__``: vector
+        environments' ``get_attr`` calls what is callable."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float).reshape(plant.n_inputs)
+        if self.kind == "zoh-linear":
+            a, b = zoh_matrices(*plant.linear_matrices(), float(self.dt))
+            return a @ x + b @ u
+        if self.kind == "rk4":
+            return plant.rk4_step(x, u, float(self.dt), int(self.substeps))
+        entries, inputs, _ = self.substep(plant)
+        function = sympy.lambdify((plant.state_symbols, inputs), entries, modules="math")
+        for _ in range(int(self.substeps)):
+            x = np.array(function(tuple(x), tuple(u)), dtype=float)
+        return x
+
+
+def _as_sympy(array) -> sympy.Matrix:
+    return sympy.Matrix(np.asarray(array, dtype=float).tolist())
 
 
 class PlantEnv(gym.Env):

@@ -304,7 +304,7 @@ def test_backup_must_be_a_backup_controller_and_must_bound_the_barriers():
     env = gym.make("CartSpring-v0")
     with pytest.raises(TypeError, match="backup must be a safe_envs.backup.BackupController"):
         ECBFSafetyWrapper(env, poles=CART_POLES, backup=lambda x: 0.0)
-    with pytest.raises(ValueError, match="backup must be 'auto', None or a BackupController"):
+    with pytest.raises(ValueError, match=r"backup must be one of \(.auto., .linearised.\), None or a BackupController"):
         ECBFSafetyWrapper(env, poles=CART_POLES, backup="env")
     with pytest.raises(UnsupportedBarrierError, match="barrier 0"):
         ECBFSafetyWrapper(env, barrier=[lambda x: 1.0 - x[0] ** 4], poles=[[-1.0, -1.1]])

@@ -55,7 +55,8 @@ def test_shorthand_applies_over_the_options_given():
     (lambda: FilterOptions(barriers=()), TypeError, "barriers must be a non-empty sequence of BarrierOptions"),
     (lambda: FilterOptions(certificate="auto"), TypeError, "certificate must be a CertificateOptions or None"),
     (lambda: BarrierOptions(barrier="x0 <= 1"), TypeError, "barrier must be a callable"),
-    (lambda: CertificateOptions(backup="manual"), ValueError, "backup must be 'auto', None or a BackupController"),
+    (lambda: CertificateOptions(backup="manual"), ValueError,
+     r"backup must be one of \(.auto., .linearised.\), None or a BackupController"),
 ])
 def test_bad_options_are_refused_by_name(call, error, message):
     with pytest.raises(error, match=message):

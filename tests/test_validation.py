@@ -39,7 +39,7 @@ def test_flags_must_be_bools(env_id, flag):
     (dict(kind="rk4", dt=0.01, substeps=0), "substeps must be a positive integer"),
     (dict(kind="rk4", dt=0.01, substeps=1.5), "substeps must be a positive integer"),
     (dict(kind="zoh-linear", dt=0.01, substeps=2), "substeps must be 1 for kind 'zoh-linear'"),
-    (dict(kind="semi-implicit-euler", dt=0.01), "kind must be one of"),
+    (dict(kind="semi-implicit", dt=0.01), "kind must be one of"),
     (dict(kind="RK4", dt=0.01), "kind must be one of"),
 ])
 def test_sampled_models_that_predict_nothing_are_refused(kwargs, message):

@@ -138,9 +138,10 @@ class BackupCertificate:
     - **A model mismatch** (with ``observed=True``: the states are the measurements the plant reached after the
       actions of the decision before): each is compared with the model's prediction for it, the environment's
       integrator from the state before under the action applied. A state further from it than
-      :attr:`MISMATCH_TOLERANCE` (relative, in every entry) is not the model's: the stored plan is dropped, the
-      backup action is applied from the state, the decision says ``model_mismatch=True, certified=False``, and a
-      :class:`ModelMismatchWarning` is shown once. The tolerance is rounding's: on the exact model it never flags.
+      :attr:`MISMATCH_TOLERANCE` (relative, in every entry; ``sampled_model.tolerance``) is not the model's: the
+      stored plan is dropped, the backup action is applied from the state, the decision says
+      ``model_mismatch=True, certified=False``, and a :class:`ModelMismatchWarning` is shown once. The tolerance
+      is rounding's: on the exact model it never flags.
     """
 
     #: How far (relative to 1 + |x|, in every entry) a measured state may lie from the model's prediction before it
@@ -154,6 +155,7 @@ class BackupCertificate:
             raise TypeError(f"backup must be a safe_envs.backup.BackupController (a law and its invariant sets) or "
                             f"None; got {type(backup).__name__}")
         self.plant, self.sampled_model, self.backup = plant, sampled_model, backup
+        self.MISMATCH_TOLERANCE = float(sampled_model.tolerance)  # the environment's rounding, as it declares it
         self.barriers = [sympy.sympify(b) for b in barriers]
         margins = list(margin) if isinstance(margin, (list, tuple, np.ndarray)) else [margin] * len(self.barriers)
         if len(margins) != len(self.barriers) or not all(np.isfinite(m) and m >= 0 for m in margins):

@@ -138,7 +138,53 @@ def _step_source(plant: ControlAffinePlant, sampled: SampledModel) -> str:
             "            out[i] = out[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])",
             "", allocating,
         ])
-    raise ValueError(f"sampled_model.kind must be 'zoh-linear' or 'rk4'; got {sampled.kind!r}")
+    # The explicit kinds (euler, semi-implicit-euler, custom): their one-step formula, looped over the substeps.
+    entries, inputs, _ = sampled.substep(plant)
+    substep = _function("substep", [("x", plant.state_symbols), ("u", inputs)], entries, scalar=False)
+    return substep + "\n\n" + "\n".join([
+        JIT,
+        "def step_into(x, u, out, work):",
+        "    y = work[0]",
+        f"    for i in range({n}):",
+        "        out[i] = x[i]",
+        f"    for _ in range({int(sampled.substeps)}):",
+        f"        for i in range({n}):",
+        "            y[i] = out[i]",
+        "        substep_into(y, u, out)",
+        "", allocating,
+    ])
+
+
+def _anchors_source(backup: BackupController, x, anchors, candidates) -> str:
+    """``anchors_into(x, out)`` and ``anchors(x)``: the candidates as :meth:`BackupController.anchors` gives them,
+    or, for a backup with ``nearest_first`` and constant anchors, that table ordered by V(x, a) / c(a) (a stable
+    sort: ties keep the given order)."""
+    if not getattr(backup, "nearest_first", False):
+        return _function("anchors", [("x", x)], candidates, scalar=False)
+    try:
+        table = np.array([[float(entry) for entry in anchor] for anchor in anchors])
+    except TypeError as error:
+        raise ValueError(f"{type(backup).__name__}.nearest_first needs constant anchors; got {anchors!r}") from error
+    return "\n".join([
+        f"_ANCHOR_TABLE = np.array({table.tolist()!r})",
+        "",
+        JIT,
+        "def anchors_into(x, out):",
+        "    count, width = _ANCHOR_TABLE.shape",
+        "    distance = np.empty(count)",
+        "    for j in range(count):",
+        "        distance[j] = lyapunov(x, _ANCHOR_TABLE[j]) / level(_ANCHOR_TABLE[j])",
+        "    order = np.argsort(distance, kind='mergesort')",
+        "    for s in range(count):",
+        "        for i in range(width):",
+        "            out[s * width + i] = _ANCHOR_TABLE[order[s], i]",
+        "",
+        JIT,
+        "def anchors(x):",
+        f"    out = np.empty({table.size})",
+        "    anchors_into(x, out)",
+        "    return out",
+    ])
 
 
 def certificate_source(plant: ControlAffinePlant, sampled_model: SampledModel, backup: BackupController,
@@ -166,7 +212,7 @@ def certificate_source(plant: ControlAffinePlant, sampled_model: SampledModel, b
         _function("brake", [("x", x), ("a", a)], list(backup.braking_law()), scalar=False), "",
         _function("lyapunov", [("x", x), ("a", a)], [backup.lyapunov()], scalar=True), "",
         _function("level", [("a", a)], [backup.level(barriers, margins)], scalar=True), "",
-        _function("anchors", [("x", x)], candidates, scalar=False), "",
+        _anchors_source(backup, x, anchors, candidates), "",
         _function("barriers", [("x", x)], barriers, scalar=False), "",
         f"DT = {float(sampled_model.dt)!r}", "",
         _function("rates", [("x", x), ("u", inputs)], rates, scalar=False),

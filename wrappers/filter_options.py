@@ -114,15 +114,22 @@ def declared_state_error(state_error, n_states: int | None, argument: str = "sta
     return bounds
 
 
+#: The backups a filter can be told by name (see :class:`CertificateOptions`).
+BACKUP_CHOICES = ("auto", "linearised")
+
+
 @dataclass(frozen=True)
 class CertificateOptions:
     """The certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`).
 
     Attributes
     ----------
-    backup : "auto" or safe_envs.backup.BackupController
-        The backup law and its invariant sets; ``"auto"``: the environment's own (``env.unwrapped.backup``; an
-        environment without one gets the bare ECBF and a :class:`wrappers.BackupWarning`).
+    backup : "auto", "linearised" or safe_envs.backup.BackupController
+        The backup law and its invariant sets. ``"auto"``: the environment's own (``env.unwrapped.backup``); for an
+        environment without one and a known ``sampled_model``, one built for the plant
+        (:class:`safe_envs.linearised_backup.LinearisedBackup`: LQR at its equilibria with proven sets); without a
+        sampled model, the bare ECBF and a :class:`wrappers.BackupWarning`. ``"linearised"``: the built one even
+        where the environment has its own (to compare them).
     horizon : float or None
         Longest backup rollout [s]; None: the backup's own.
     margin : float or tuple of float
@@ -162,8 +169,9 @@ class CertificateOptions:
         if self.model_error is not None:
             names = [name for name, _ in self.model_error] if isinstance(self.model_error, tuple) else []
             declared_fractions({name: 1.0 for name in names} or {"any": 1.0}, self.model_error)  # values checked
-        if isinstance(self.backup, str) and self.backup != "auto":
-            raise ValueError(f"backup must be 'auto', None or a BackupController; got {self.backup!r}")
+        if isinstance(self.backup, str) and self.backup not in BACKUP_CHOICES:
+            raise ValueError(f"backup must be one of {BACKUP_CHOICES}, None or a BackupController; got "
+                             f"{self.backup!r}")
         if isinstance(self.margin, (list, np.ndarray)):
             object.__setattr__(self, "margin", tuple(float(m) for m in self.margin))
 

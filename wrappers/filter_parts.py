@@ -23,7 +23,7 @@ from safe_envs.plant import ControlAffinePlant
 from wrappers.caller import user_stacklevel
 from wrappers.certificate import BackupCertificate, BackupWarning
 from wrappers.ecbf import ExponentialCBF
-from wrappers.filter_options import CertificateOptions, FilterOptions
+from wrappers.filter_options import BACKUP_CHOICES, CertificateOptions, FilterOptions
 from wrappers.lie_derivatives import lie_derivatives
 from wrappers.pole_choice import choose_poles, pole_shape
 from wrappers.symbolic_barrier import recorded_barriers
@@ -206,20 +206,40 @@ def _check_period(sampled_model: SampledModel, revealed: RevealedModel) -> None:
                          f"certificate predicts one control period ahead); got {sampled_model.dt} s")
 
 
+def _built_backup(revealed: RevealedModel, plant, sampled_model, u_min, u_max):
+    """A :class:`safe_envs.linearised_backup.LinearisedBackup` for the plant, or a clear error naming the ways out."""
+    from safe_envs.linearised_backup import LinearisedBackup  # python-control and scipy: heavy imports
+
+    if not isinstance(sampled_model, SampledModel):
+        raise TypeError(f"a backup is built for the plant's sampled model: give sampled_model= a "
+                        f"safe_envs.SampledModel saying how {revealed.name} steps (or backup=None for the bare "
+                        f"ECBF); got {type(sampled_model).__name__}")
+    _check_period(sampled_model, revealed)
+    if not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
+        raise ValueError(f"a backup is built within finite action bounds; the plant's input box is [{u_min}, "
+                         f"{u_max}] (give backup=None for the bare ECBF)")
+    return LinearisedBackup(plant, sampled_model, u_min, u_max)
+
+
 def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max,
                       settings: CertificateOptions | None = CertificateOptions()) -> BackupCertificate | None:
     """The backup certificate behind the ECBF QP (:class:`wrappers.BackupCertificate`), or None for the bare ECBF.
 
     ``settings`` (:class:`wrappers.CertificateOptions`; None: the paper's bare ECBF): ``backup="auto"`` takes the
-    environment's own (``revealed.backup``); an environment without one gets the bare ECBF and a
-    :class:`wrappers.BackupWarning` saying so. Every barrier of ``certificates`` is checked along the backup
-    trajectories, predicted with ``settings.sampled_model`` (default the environment's own,
-    ``revealed.sampled_model``: how it steps its plant over one control period).
+    environment's own (``revealed.backup``); for an environment without one, a backup is built for the plant
+    (:class:`safe_envs.linearised_backup.LinearisedBackup`) if the sampled model is known, else the filter is the
+    bare ECBF with a :class:`wrappers.BackupWarning` saying so. ``backup="linearised"`` builds one in any case.
+    Every barrier of ``certificates`` is checked along the backup trajectories, predicted with
+    ``settings.sampled_model`` (default the environment's own, ``revealed.sampled_model``: how it steps its plant
+    over one control period).
 
     Raises
     ------
     TypeError
         If a backup is to be used and there is no sampled model to predict with (the message names the ways out).
+    safe_envs.linearised_backup.NoBackupError
+        If a backup is to be built and no equilibrium of the plant has a proven safe set (names ``backup=`` and
+        ``backup=None``).
     ValueError
         If a backup is to be used and the input box ``[u_min, u_max]`` is not finite.
     """
@@ -229,17 +249,22 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
         raise TypeError(f"the certificate's settings must be a wrappers.CertificateOptions or None; got "
                         f"{type(settings).__name__}")
     backup, sampled_model = settings.backup, settings.sampled_model
-    if isinstance(backup, str):
-        if backup != "auto":
-            raise ValueError(f"backup must be 'auto', None or a BackupController; got {backup!r}")
-        backup = revealed.backup
-        if backup is None:
-            warnings.warn(f"{revealed.name} reveals no backup controller: the filter is the bare ECBF, with no "
-                          "guarantee under bounded inputs (give backup= a safe_envs.backup.BackupController, or "
-                          "backup=None to say the bare ECBF is meant)", BackupWarning, stacklevel=user_stacklevel())
-            return None
     if sampled_model is None:
         sampled_model = revealed.sampled_model
+    if isinstance(backup, str):
+        if backup not in BACKUP_CHOICES:
+            raise ValueError(f"backup must be one of {BACKUP_CHOICES}, None or a BackupController; got {backup!r}")
+        if backup == "auto" and revealed.backup is not None:
+            backup = revealed.backup
+        elif sampled_model is None and backup == "auto":
+            warnings.warn(f"{revealed.name} reveals no backup controller and no sampled model: the filter is the "
+                          "bare ECBF, with no guarantee under bounded inputs (give sampled_model= a "
+                          "safe_envs.SampledModel saying how the environment steps, and a backup is built for the "
+                          "plant; or backup= one of your own, or backup=None to say the bare ECBF is meant)",
+                          BackupWarning, stacklevel=user_stacklevel())
+            return None
+        else:
+            backup = _built_backup(revealed, plant, sampled_model, u_min, u_max)
     if sampled_model is None:
         raise TypeError(f"a backup certificate predicts with the environment's integrator: {revealed.name} "
                         "has no 'sampled_model'; give sampled_model= a safe_envs.SampledModel (for example "

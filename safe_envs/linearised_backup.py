@@ -1,0 +1,413 @@
+"""A backup for any control-affine plant: LQR at its equilibria, with invariant sets proven by interval bounds.
+
+:class:`LinearisedBackup` is what ``backup="auto"`` builds for a plant that brings no backup of its own
+(:func:`auto_backup`). For each equilibrium (x*, u*) of the plant it designs a discrete LQR on the linearisation of
+the sampled plant (python-control ``dlqr``), u = u* - K (x - x*), and proves, for the barriers and margins the
+certificate asks about, the largest sublevel set S = {V <= c} of V = (x - x*)' P (x - x*) that is
+
+1. unsaturated: |u*_i - centre_i| + sqrt(c K_i P^-1 K_i') <= linear_fraction * half-width_i for every input, so
+   that the law applied (:func:`safe_envs.backup.soft_saturation`) is the affine one;
+2. invariant under the *sampled nonlinear* closed loop x+ = F(x, u(x)), F the environment's integrator over one
+   period (:class:`safe_envs.SampledModel`), for every x in S;
+3. inside every barrier's safe set with its margin at the samples, and (for the kinds with a continuous-time truth
+   between samples, ``"rk4"`` and ``"zoh-linear"``) >= 0 between them.
+
+The proofs are bounds, not samples. Write e = x - x* and r_j = sqrt(c (P^-1)_jj), the half-widths of the box that
+holds S. Interval arithmetic (:mod:`safe_envs.intervals`) over that box, carried through the integrator's substeps
+by the chain rule, bounds the second derivatives of the period map, |d^2 F_i / de de'| <= H_i entrywise, its value
+at e = 0 (F(x*, u*) - x* in [-delta, delta]: 0 up to rounding at a true equilibrium) and its Jacobian there
+(A in [A_mid - A_rad, A_mid + A_rad]). Taylor's theorem with the Lagrange remainder gives
+F(x* + e) - x* = A_mid e + w with |w_i| <= rho_i = delta_i + (A_rad r)_i + r' H_i r / 2 on the box, so on S
+
+    ||F(x* + e) - x*||_P <= sigma sqrt(c) + sqrt(rho' |P| rho),    sigma = ||P^(1/2) A_mid P^(-1/2)||_2 < 1,
+
+and S is invariant when the right side is at most sqrt(c) (sigma < 1 because P solves the closed loop's discrete
+Riccati equation). A barrier B is at least B(x*) - sqrt(c g' P^-1 g) - g_rad' r - r' |H_B| r / 2 on S, with g its
+gradient at x* and H_B bounded over the box. Between samples, an a-priori enclosure Y of the flow over one period
+(Y contains the box plus [0, dt] (f + g u)(Y)) and B's interval bound over Y. Each level is the largest c passing
+all three, found by bisection. The float computations of P, K, sigma and the eigenvalues are not interval-checked;
+sigma is inflated by 1e-9 against their rounding.
+
+An equilibrium whose level is 0 (no set proven, or the barrier's margin not met at it) is dropped. The anchors are
+the remaining equilibria, nearest first in V / c; the certificate tries each in turn.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import sympy
+
+from safe_envs.backup import BackupController, UnsupportedBarrierError
+from safe_envs.base import SampledModel
+from safe_envs.intervals import UnsupportedExpressionError, interval_function
+from safe_envs.plant import ControlAffinePlant
+
+__all__ = ["Equilibrium", "LinearisedBackup", "NoBackupError", "find_equilibria"]
+
+#: Kinds whose truth between samples is a continuous-time flow (checked between samples); the others' states exist
+#: at the samples only (Gymnasium's classic control, a user's own step).
+_CONTINUOUS_KINDS = ("rk4", "zoh-linear")
+
+
+class NoBackupError(ValueError):
+    """No backup could be built: no equilibrium is stabilisable within the bounds with a proven safe set."""
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """A rest point of the sampled plant: F(state, input) = state [state units, input units]."""
+
+    state: np.ndarray
+    input: np.ndarray
+
+
+class _PeriodMap:
+    """One control period of the sampled plant, its float Jacobians and its interval bounds."""
+
+    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel):
+        entries, inputs, self.h = sampled_model.substep(plant)
+        self.n, self.m, self.substeps = plant.n_states, plant.n_inputs, int(sampled_model.substeps)
+        z = tuple(plant.state_symbols) + tuple(inputs)
+        jacobian = [sympy.diff(e, zj) for e in entries for zj in z]
+        hessian = [sympy.diff(e, zj, zk) for e in entries for zj in z for zk in z]
+        try:
+            self.value = interval_function(entries, z)
+            self.jacobian = interval_function(jacobian, z)
+            self.hessian = interval_function(hessian, z)
+        except UnsupportedExpressionError as error:
+            raise UnsupportedBarrierError(f"the plant's dynamics cannot be bounded: {error}") from error
+        # Scalar code ("math"): numpy's printer is slow on the Heaviside terms that clipping brings.
+        self._value_float = sympy.lambdify(z, entries, modules="math", cse=True)
+        self._jacobian_float = sympy.lambdify(z, jacobian, modules="math", cse=True)
+        rate = plant.drift + plant.input_matrix * sympy.Matrix(inputs)
+        self.rates = interval_function(list(rate), z)
+
+    def step(self, x, u) -> np.ndarray:
+        for _ in range(self.substeps):
+            x = np.array(self._value_float(*x, *u), dtype=float)
+        return x
+
+    def linearisation(self, x, u) -> tuple[np.ndarray, np.ndarray]:
+        """(A_d, B_d): the period map's Jacobians in x and u at (x, u), by the chain rule over the substeps."""
+        n, m = self.n, self.m
+        a, b = np.eye(n), np.zeros((n, m))
+        y = np.asarray(x, dtype=float)
+        for _ in range(self.substeps):
+            d = np.array(self._jacobian_float(*y, *u), dtype=float).reshape(n, n + m)
+            a, b = d[:, :n] @ a, d[:, :n] @ b + d[:, n:]
+            y = np.array(self._value_float(*y, *u), dtype=float)
+        return a, b
+
+    def bounds(self, centre, u_centre, gain, radius):
+        """Over the box |x - centre| <= radius with u = u_centre - gain (x - centre): (delta, (A_lo, A_hi), H) as in
+        the module's docstring, H of shape (n, n, n) bounding |d^2 F_i / dx_j dx_k|."""
+        n, m = self.n, self.m
+        spread = _up(np.abs(gain) @ radius)
+        y_lo, y_hi = _down(centre - radius), _up(centre + radius)
+        u_lo, u_hi = _down(u_centre - spread), _up(u_centre + spread)
+        dz = np.vstack([np.eye(n), -gain])  # d(y, u)/dx at the start
+        jac_lo, jac_hi = dz.copy(), dz.copy()  # d(y_k, u)/dx over the box, as an interval matrix
+        hess = np.zeros((n, n, n))  # entrywise bound on d^2 y_k / dx dx
+        point, point_lo, point_hi = np.asarray(centre, float), np.asarray(centre, float), np.asarray(centre, float)
+        p_jac_lo, p_jac_hi = dz.copy(), dz.copy()
+        u_point = np.asarray(u_centre, float)
+        for _ in range(self.substeps):
+            z_lo, z_hi = np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi])
+            d_lo, d_hi = (v.reshape(n, n + m) for v in self.jacobian(z_lo, z_hi))
+            h_lo, h_hi = (v.reshape(n, n + m, n + m) for v in self.hessian(z_lo, z_hi))
+            d_abs, h_abs = np.maximum(np.abs(d_lo), np.abs(d_hi)), np.maximum(np.abs(h_lo), np.abs(h_hi))
+            jac_abs = np.maximum(np.abs(jac_lo), np.abs(jac_hi))
+            hess = (np.einsum("ipq,pj,qk->ijk", h_abs, jac_abs, jac_abs)
+                    + np.einsum("ip,pjk->ijk", d_abs[:, :n], hess)) * (1 + 1e-12)
+            new_lo, new_hi = _interval_matmul(d_lo, d_hi, jac_lo, jac_hi)
+            jac_lo, jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
+            y_lo, y_hi = self.value(z_lo, z_hi)
+            # The same at the centre alone (degenerate boxes): F's value and Jacobian there, enclosed.
+            zp_lo, zp_hi = np.concatenate([point_lo, u_point]), np.concatenate([point_hi, u_point])
+            pd_lo, pd_hi = (v.reshape(n, n + m) for v in self.jacobian(zp_lo, zp_hi))
+            new_lo, new_hi = _interval_matmul(pd_lo, pd_hi, p_jac_lo, p_jac_hi)
+            p_jac_lo, p_jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
+            point_lo, point_hi = self.value(zp_lo, zp_hi)
+        delta = _up(np.maximum(np.abs(point_lo - point), np.abs(point_hi - point)))
+        return delta, (p_jac_lo[:n], p_jac_hi[:n]), hess
+
+
+def _down(v):
+    return np.nextafter(v, -np.inf)
+
+
+def _up(v):
+    return np.nextafter(v, np.inf)
+
+
+def _interval_matmul(a_lo, a_hi, b_lo, b_hi):
+    """An enclosure of {A B : A in [a_lo, a_hi], B in [b_lo, b_hi]}, with the sums' rounding bounded."""
+    products = np.stack([a_lo[:, :, None] * b_lo[None], a_lo[:, :, None] * b_hi[None],
+                         a_hi[:, :, None] * b_lo[None], a_hi[:, :, None] * b_hi[None]])
+    lo, hi = products.min(axis=0), products.max(axis=0)
+    slack = 4 * np.finfo(float).eps * a_lo.shape[1] * np.abs(products).max(axis=0).sum(axis=1)
+    return lo.sum(axis=1) - slack, hi.sum(axis=1) + slack
+
+
+def find_equilibria(plant: ControlAffinePlant, sampled_model: SampledModel, seeds=None, search_box: float = math.pi,
+                    n_seeds: int = 64, seed: int = 0, tolerance: float = 1e-10, _period=None) -> list[Equilibrium]:
+    """The plant's unforced rest points, F(x, 0) = x, found by least squares (scipy) from ``seeds`` (default
+    the origin and ``n_seeds`` points drawn uniformly in [-search_box, search_box]^n), without repeats."""
+    from scipy.optimize import least_squares
+
+    period = _PeriodMap(plant, sampled_model) if _period is None else _period
+    u = np.zeros(plant.n_inputs)
+    if seeds is None:
+        rng = np.random.default_rng(seed)
+        seeds = np.vstack([np.zeros(plant.n_states), rng.uniform(-search_box, search_box,
+                                                                 (n_seeds, plant.n_states))])
+    found: list[np.ndarray] = []
+    for start in np.atleast_2d(np.asarray(seeds, dtype=float)):
+        result = least_squares(lambda x: (period.step(x, u) - x) / period.h, start, xtol=1e-15, ftol=1e-15,
+                               gtol=1e-15)
+        x = result.x
+        if np.max(np.abs(period.step(x, u) - x)) / period.h <= tolerance and all(
+                np.max(np.abs(x - other)) > 1e-6 for other in found):
+            found.append(x)
+    return [Equilibrium(x, u.copy()) for x in found]
+
+
+class LinearisedBackup(BackupController):
+    """LQR at the plant's equilibria, each with its proven invariant set (see the module's docstring).
+
+    Parameters
+    ----------
+    plant : ControlAffinePlant
+        The model (any control-affine plant).
+    sampled_model : SampledModel
+        How the environment steps it over one control period: the law is designed for, and its sets proven under,
+        that integrator.
+    u_min, u_max : array_like, shape (m,)
+        The finite action bounds.
+    equilibria : sequence of Equilibrium or of (state, input) pairs, optional
+        The rest points to hold; default :func:`find_equilibria` (the unforced ones).
+    state_weight, input_weight : float or array_like
+        LQR weights: Q = diag(state_weight), R = diag(input_weight) (scalars: times the identity).
+    horizon : float
+        Default rollout horizon [s] of a certificate.
+    linear_fraction : float
+        See :func:`safe_envs.backup.soft_saturation`.
+    max_anchors : int
+        At most this many equilibria are kept (nearest the origin first).
+
+    Raises
+    ------
+    ValueError
+        For non-finite bounds or weights.
+    """
+
+    nearest_first = True
+
+    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, u_min, u_max, equilibria=None,
+                 state_weight=1.0, input_weight=1.0, horizon: float = 10.0, linear_fraction: float = 0.5,
+                 max_anchors: int = 6):
+        import control  # python-control for the Riccati equation; a heavy import
+
+        self.plant, self.sampled_model = plant, sampled_model
+        n, m = plant.n_states, plant.n_inputs
+        self.u_min = np.broadcast_to(np.asarray(u_min, dtype=float), (m,)).copy()
+        self.u_max = np.broadcast_to(np.asarray(u_max, dtype=float), (m,)).copy()
+        if not (np.isfinite(self.u_min).all() and np.isfinite(self.u_max).all() and np.all(self.u_min < self.u_max)):
+            raise ValueError(f"u_min and u_max must be finite with u_min < u_max; got {self.u_min} and {self.u_max}")
+        self.horizon, self.linear_fraction = float(horizon), float(linear_fraction)
+        self._bounds_check()
+        q = np.diag(np.broadcast_to(np.asarray(state_weight, dtype=float), (n,)))
+        r = np.diag(np.broadcast_to(np.asarray(input_weight, dtype=float), (m,)))
+        weights = np.concatenate([np.diag(q), np.diag(r)])
+        if not (np.all(np.isfinite(weights)) and np.all(weights > 0)):
+            raise ValueError(f"state_weight and input_weight must be positive and finite; got {state_weight!r} and "
+                             f"{input_weight!r}")
+        self._map = _PeriodMap(plant, sampled_model)
+        if equilibria is None:
+            equilibria = find_equilibria(plant, sampled_model, _period=self._map)
+        points = [e if isinstance(e, Equilibrium) else Equilibrium(np.asarray(e[0], float), np.asarray(e[1], float))
+                  for e in equilibria]
+        points.sort(key=lambda e: float(np.linalg.norm(e.state)))
+        self.designs = []  # (equilibrium, K, P) of each stabilisable equilibrium
+        for point in points[:max_anchors]:
+            a, b = self._map.linearisation(point.state, point.input)
+            try:
+                gain, riccati, _ = control.dlqr(a, b, q, r)
+            except (ValueError, np.linalg.LinAlgError, control.ControlArgument):
+                continue
+            self.designs.append((point, np.asarray(gain, float), np.asarray(riccati, float)))
+        if not self.designs:
+            raise NoBackupError(f"no equilibrium of plant {plant.name!r} is stabilisable through its linearisation "
+                                f"(tried {len(points)}): give backup= a safe_envs.backup.BackupController of your "
+                                "own, or backup=None for the bare ECBF")
+        self.anchor_symbols = tuple(sympy.symbols(f"anchor0:{n + m + m * n + n * n + 1}", real=True))
+        self._levels: dict = {}
+
+    # The anchor a = (x*, u*, K row by row, P row by row, c): one compiled law for every equilibrium.
+    def _parts(self):
+        n, m = self.plant.n_states, self.plant.n_inputs
+        a = self.anchor_symbols
+        x_star = sympy.Matrix(a[:n])
+        u_star = sympy.Matrix(a[n:n + m])
+        gain = sympy.Matrix(m, n, a[n + m:n + m + m * n])
+        riccati = sympy.Matrix(n, n, a[n + m + m * n:-1])
+        return x_star, u_star, gain, riccati, a[-1]
+
+    def law(self) -> sympy.Matrix:
+        x_star, u_star, gain, _, _ = self._parts()
+        return u_star - gain * (self.plant.state_vector - x_star)
+
+    def lyapunov(self) -> sympy.Expr:
+        x_star, _, _, riccati, _ = self._parts()
+        error = self.plant.state_vector - x_star
+        return (error.T * riccati * error)[0, 0]
+
+    def equilibrium(self) -> sympy.Matrix:
+        return self._parts()[0]
+
+    def level(self, barriers: Sequence, margin: Sequence[float]) -> sympy.Expr:
+        """c, carried in the anchor: :meth:`anchors` proves it for these barriers and margins."""
+        return self._parts()[-1]
+
+    def levels(self, barriers: Sequence, margin: Sequence[float]) -> list[float]:
+        """The proven level c of each designed equilibrium for these barriers and margins (0: none proven)."""
+        key = (tuple(map(str, barriers)), tuple(map(float, margin)))
+        if key not in self._levels:
+            checks = [self._barrier_bounds(sympy.sympify(b)) for b in barriers]
+            self._levels[key] = [self._proven_level(point, gain, riccati, checks, list(map(float, margin)))
+                                 for point, gain, riccati in self.designs]
+        return self._levels[key]
+
+    def anchors(self, barriers: Sequence, margin: Sequence[float]) -> list[sympy.Matrix]:
+        """The equilibria with a proven set, as constants; the certificate tries them nearest first in V / c from
+        the state (:attr:`nearest_first`).
+
+        Raises
+        ------
+        NoBackupError
+            If no equilibrium has a proven set inside the barriers.
+        """
+        levels = self.levels(barriers, margin)
+        kept = [(design, c) for design, c in zip(self.designs, levels) if c > 0]
+        if not kept:
+            raise NoBackupError(
+                f"no equilibrium of plant {self.plant.name!r} has a proven invariant set inside the barriers with "
+                f"their margins (levels {levels}): give backup= a safe_envs.backup.BackupController of your own, "
+                "or backup=None for the bare ECBF")
+        vectors = [np.concatenate([p.state, p.input, k.ravel(), s.ravel(), [c]]) for (p, k, s), c in kept]
+        return [sympy.Matrix(v.tolist()) for v in vectors]  # the certificate orders them (nearest_first)
+
+    # ---- the proofs -------------------------------------------------------------------------------------------
+
+    def _barrier_bounds(self, barrier):
+        x = self.plant.state_symbols
+        gradient = [sympy.diff(barrier, xi) for xi in x]
+        hessian = [sympy.diff(barrier, xi, xj) for xi in x for xj in x]
+        try:
+            return (interval_function([barrier], x), interval_function(gradient, x),
+                    interval_function(hessian, x))
+        except UnsupportedExpressionError as error:
+            raise UnsupportedBarrierError(f"LinearisedBackup cannot bound barrier {barrier}: {error}; give backup= "
+                                          "a backup of your own for it, or backup=None for the bare ECBF") from error
+
+    def _proven_level(self, point, gain, riccati, barriers, margins) -> float:
+        """The largest c (to 1 %) for which the three conditions of the module's docstring hold; 0 if none."""
+        inverse = np.linalg.inv(riccati)
+        c_max = self._unsaturated_level(point, gain, inverse)
+        if c_max <= 0:
+            return 0.0
+        # The levels that pass need not reach down to 0 (the declared rounding is a disturbance that a tiny set
+        # cannot absorb): the largest passing level on a halving grid, then bisection up to its double.
+        holds = functools.partial(self._holds, point=point, gain=gain, riccati=riccati, inverse=inverse,
+                                  barriers=barriers, margins=margins)
+        for k in range(60):
+            if holds(c_max * 0.5**k):
+                break
+        else:
+            return 0.0
+        if k == 0:
+            return c_max
+        low, high = c_max * 0.5**k, c_max * 0.5 ** (k - 1)
+        while high / low > 1.01:
+            mid = math.sqrt(low * high)
+            low, high = (mid, high) if holds(mid) else (low, mid)
+        return low
+
+    def _unsaturated_level(self, point, gain, inverse) -> float:
+        """The largest c for which the law stays in the linear part of the saturation on S (condition 1)."""
+        centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
+        room = self.linear_fraction * half - np.abs(point.input - centre)
+        if np.any(room <= 0):
+            return 0.0
+        spread = np.einsum("ij,jk,ik->i", gain, inverse, gain)
+        return float(np.min(room**2 / np.maximum(spread, 1e-300))) * (1 - 1e-12)
+
+    def _holds(self, c, *, point, gain, riccati, inverse, barriers, margins) -> bool:
+        """Whether the set {V <= c} meets the three conditions of the module's docstring."""
+        n = self.plant.n_states
+        if not c <= self._unsaturated_level(point, gain, inverse):
+            return False
+        radius = _up(np.sqrt(c * np.diag(inverse)))
+        delta, (a_lo, a_hi), hess = self._map.bounds(point.state, point.input, gain, radius)
+        if not (np.all(np.isfinite(hess)) and np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi))):
+            return False
+        # The environment's own rounding (SampledModel.tolerance), a disturbance of every period.
+        delta = delta + _up(self.sampled_model.tolerance * (1.0 + np.abs(point.state) + radius))
+        a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
+        rho = delta + a_rad @ radius + 0.5 * np.einsum("ijk,j,k->i", hess, radius, radius)
+        root = _matrix_sqrt(riccati)
+        sigma = float(np.linalg.norm(root @ a_mid @ np.linalg.inv(root), 2)) + 1e-9
+        if not sigma * math.sqrt(c) + math.sqrt(float(rho @ np.abs(riccati) @ rho)) <= math.sqrt(c):
+            return False
+        x_lo, x_hi = point.state - radius, point.state + radius
+        between = self.sampled_model.kind in _CONTINUOUS_KINDS
+        flow = self._flow_enclosure(point, gain, radius) if between else None
+        if between and flow is None:
+            return False
+        for (value, gradient, hessian), m in zip(barriers, margins):
+            b_lo = value(point.state, point.state)[0][0]
+            g_lo, g_hi = gradient(point.state, point.state)
+            g_mid, g_rad = (g_lo + g_hi) / 2, (g_hi - g_lo) / 2
+            h_lo, h_hi = hessian(x_lo, x_hi)
+            h_abs = np.maximum(np.abs(h_lo), np.abs(h_hi)).reshape(n, n)
+            lowest = (b_lo - math.sqrt(c * float(g_mid @ inverse @ g_mid)) * (1 + 1e-9) - g_rad @ radius
+                      - 0.5 * radius @ h_abs @ radius)
+            if not lowest >= m:
+                return False
+            if between:
+                y_lo, y_hi = flow
+                direct = value(y_lo, y_hi)[0][0]
+                gy_lo, gy_hi = gradient(y_lo, y_hi)
+                reach = np.maximum(np.abs(y_lo - point.state), np.abs(y_hi - point.state))
+                mean_value = b_lo - np.maximum(np.abs(gy_lo), np.abs(gy_hi)) @ reach
+                if not max(direct, mean_value) >= 0:
+                    return False
+        return True
+
+    def _flow_enclosure(self, point, gain, radius):
+        """A box Y holding the flow from the box x* +- radius over one period under the held inputs it implies
+        (Y contains the box plus [0, dt] (f + g u)(Y)), or None if the iteration does not close."""
+        dt = float(self.sampled_model.dt)
+        spread = _up(np.abs(gain) @ radius)
+        u_lo, u_hi = point.input - spread, point.input + spread
+        base_lo, base_hi = point.state - radius, point.state + radius
+        y_lo, y_hi = base_lo.copy(), base_hi.copy()
+        for _ in range(20):
+            r_lo, r_hi = self._map.rates(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
+            new_lo = _down(base_lo + np.minimum(0.0, dt * r_lo))
+            new_hi = _up(base_hi + np.maximum(0.0, dt * r_hi))
+            if np.all(new_lo >= y_lo) and np.all(new_hi <= y_hi):
+                return new_lo, new_hi
+            width = new_hi - new_lo
+            y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
+        return None
+
+
+def _matrix_sqrt(matrix: np.ndarray) -> np.ndarray:
+    values, vectors = np.linalg.eigh((matrix + matrix.T) / 2)
+    return vectors @ np.diag(np.sqrt(values)) @ vectors.T

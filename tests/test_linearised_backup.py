@@ -1,0 +1,188 @@
+"""backup="auto" on a plant without a backup: interval bounds (safe_envs.intervals), the sampled-model kinds of
+foreign environments, LinearisedBackup's proven sets (checked by sampling the closed loop), and Pendulum-v1 certified
+under pumping beside the bare ECBF, which breaches."""
+
+import importlib.util
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import sympy
+from mpmath import iv
+
+from safe_envs import ControlAffinePlant
+from safe_envs.base import SampledModel
+from safe_envs.intervals import UnsupportedExpressionError, interval_function
+from safe_envs.linearised_backup import LinearisedBackup, NoBackupError
+from wrappers import ECBFSafetyWrapper
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def swing():
+    spec = importlib.util.spec_from_file_location("example_pendulum_swing_limit",
+                                                  ROOT / "examples" / "pendulum_swing_limit.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# ---- interval arithmetic -------------------------------------------------------------------------------------
+
+def test_interval_enclosures_hold_on_random_boxes():
+    x, y = sympy.symbols("x y", real=True)
+    expressions = [x**2 * y - sympy.Min(8, y) + sympy.Abs(y) + sympy.tanh(x) + sympy.exp(x) + 0.75 * sympy.sin(x),
+                   sympy.cos(3 * x) * y**3 / (2 + y**2), sympy.sqrt(1 + x**2) * sympy.atan(y) + sympy.Max(x, -y)]
+    enclose = interval_function(expressions, (x, y))
+    values = sympy.lambdify((x, y), expressions, "numpy")
+    rng = np.random.default_rng(1)
+    centres, widths = rng.uniform(-5, 5, (2, 500)), rng.uniform(0, 2, (2, 500)) ** 3
+    lo, hi = enclose(centres - widths, centres + widths)  # 500 boxes at once
+    for k in range(500):
+        points = rng.uniform(centres[:, k] - widths[:, k], centres[:, k] + widths[:, k], (200, 2))
+        sampled = np.array(values(points[:, 0], points[:, 1]))
+        assert np.all(sampled >= lo[:, k:k + 1]) and np.all(sampled <= hi[:, k:k + 1])
+
+
+@pytest.mark.parametrize("function, reference", [(sympy.sin, iv.sin), (sympy.cos, iv.cos), (sympy.exp, iv.exp)])
+def test_interval_functions_contain_mpmaths_rigorous_ones_and_are_as_tight(function, reference):
+    """A second implementation: mpmath's interval arithmetic (outward rounding) on the same boxes."""
+    x = sympy.Symbol("x", real=True)
+    enclose = interval_function([function(x)], (x,))
+    for lo, hi in [(0.1, 0.2), (1.0, 2.0), (-4.0, -1.0), (1.5, 1.6), (-0.1, 7.0), (3.0, 3.3)]:
+        ours = enclose(np.array([lo]), np.array([hi]))
+        theirs = reference(iv.mpf([lo, hi]))
+        assert ours[0][0] <= float(theirs.a) and ours[1][0] >= float(theirs.b)
+        assert float(theirs.a) - ours[0][0] < 1e-12 and ours[1][0] - float(theirs.b) < 1e-12
+
+
+def test_interval_evaluator_refuses_what_it_cannot_bound():
+    x = sympy.Symbol("x", real=True)
+    with pytest.raises(UnsupportedExpressionError, match="cannot bound gamma"):
+        interval_function([sympy.gamma(x)], (x,))(np.array([1.0]), np.array([2.0]))
+    with pytest.raises(UnsupportedExpressionError, match=r"symbols \['y'\]"):
+        interval_function([x + sympy.Symbol("y")], (x,))
+    lo, hi = interval_function([1 / x], (x,))(np.array([-1.0]), np.array([1.0]))  # spans 0: unbounded
+    assert lo[0] == -np.inf and hi[0] == np.inf
+
+
+# ---- sampled models of foreign environments ------------------------------------------------------------------
+
+def test_sampled_models_predict_pendulum_v1(swing):
+    """Gymnasium's semi-implicit Euler as the environment steps, to its float32 torque product; the custom step
+    with the speed clipped also at the clip, where the plain kind is wrong (its negative control)."""
+    plant = swing.pendulum_plant()
+    env = gym.make("Pendulum-v1").unwrapped
+    semi = SampledModel("semi-implicit-euler", 0.05)
+    for state, torque in [((0.4, -1.0), 1.7), ((3.0, 2.0), -2.0), ((-2.0, 0.3), 0.25), ((0.1, 7.9), 2.0)]:
+        env.state = np.array(state)
+        env.step(np.array([torque], dtype=np.float32))
+        assert np.allclose(swing.SAMPLED_MODEL.predict(plant, state, [torque]), env.state, rtol=0, atol=1e-7)
+        clipped = abs(env.state[1]) >= 8.0
+        assert np.allclose(semi.predict(plant, state, [torque]), env.state, rtol=0, atol=1e-7) != clipped
+    euler = SampledModel("euler", 0.05, substeps=2).predict(plant, (0.4, -1.0), [1.0])
+    by_hand = np.array([0.4, -1.0])
+    for _ in range(2):
+        by_hand = by_hand + 0.025 * np.array([by_hand[1], 15 * math.sin(by_hand[0]) + 3.0])
+    assert np.allclose(euler, by_hand, rtol=0, atol=1e-15)
+
+
+def test_sampled_model_refuses_what_it_cannot_predict(swing):
+    with pytest.raises(ValueError, match="kind must be one of"):
+        SampledModel("leapfrog", 0.05)
+    with pytest.raises(TypeError, match="kind 'custom' needs step="):
+        SampledModel("custom", 0.05)
+    with pytest.raises(ValueError, match="step= is for kind 'custom' only"):
+        SampledModel("rk4", 0.05, step=swing.pendulum_step)
+    with pytest.raises(ValueError, match="tolerance must be a rounding-sized number"):
+        SampledModel("rk4", 0.05, tolerance=0.01)
+    numpy_step = SampledModel("custom", 0.05, step=lambda x, u, dt: [x[0] + dt * np.sin(x[1]), x[1]])
+    with pytest.raises(ValueError, match="use sympy's functions, not numpy's"):
+        numpy_step.substep(swing.pendulum_plant())
+    odd = ControlAffinePlant("odd", sympy.symbols("a b c", real=True), sympy.zeros(3, 1), sympy.Matrix([0, 0, 1]),
+                             sympy.Symbol("a", real=True))
+    with pytest.raises(ValueError, match="dimension must be even"):
+        SampledModel("semi-implicit-euler", 0.05).substep(odd)
+
+
+def test_the_certificates_compiled_step_is_the_sampled_models(swing):
+    safe = swing.safe_pendulum()
+    kernel, plant = safe.backup_certificate._kernel, swing.pendulum_plant()
+    for state, torque in [((3.0, 2.0), -2.0), ((0.1, 7.9), 2.0), ((-2.0, -7.5), -1.5)]:
+        np.testing.assert_allclose(kernel.step(np.array(state), np.array([torque])),
+                                   swing.SAMPLED_MODEL.predict(plant, state, [torque]), rtol=0, atol=1e-14)
+
+
+# ---- the proven sets -----------------------------------------------------------------------------------------
+
+def pendulum_v1_step(states, torques):
+    """Pendulum-v1's step, vectorised by hand from gymnasium's source (the check's own integrator)."""
+    speed = np.clip(states[:, 1] + 0.05 * (15.0 * np.sin(states[:, 0]) + 3.0 * torques), -8.0, 8.0)
+    return np.column_stack([states[:, 0] + 0.05 * speed, speed])
+
+
+def test_every_proven_set_is_invariant_and_safe_where_sampled(swing):
+    """The proof against an independent check: points of each proven set S = {V <= c} (inside and on its edge),
+    stepped by Pendulum-v1's integrator under the law, stay in S, with the law unsaturated and the barrier above its
+    margin. Where sampling refutes a larger set (10 or 100 times c), the proof refuses it too."""
+    plant = swing.pendulum_plant()
+    backup = LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0])
+    levels = backup.levels([plant.barrier], [1e-4])
+    assert sorted(round(float(d[0].state[0]) / math.pi) for d in backup.designs) == [-2, -1, 0, 1]
+    assert all(c > 0 for c in levels)
+    rng = np.random.default_rng(0)
+    checks = [backup._barrier_bounds(plant.barrier)]
+    refuted = 0
+    for (point, gain, riccati), c in zip(backup.designs, levels):
+        root = np.linalg.cholesky(np.linalg.inv(riccati))
+        directions = rng.normal(size=(20000, 2))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        for scale in (1.0, 10.0, 100.0):
+            radii = math.sqrt(scale * c) * np.concatenate([np.ones(10000), np.sqrt(rng.uniform(size=10000))])
+            states = point.state + (root @ (directions * radii[:, None]).T).T
+            inputs = point.input - (states - point.state) @ gain.T
+            error = pendulum_v1_step(states, inputs[:, 0]) - point.state
+            holds = (np.all(np.einsum("ij,jk,ik->i", error, riccati, error) <= scale * c * (1 + 1e-9))
+                     and np.all(swing.LIMIT - states[:, 0] >= 1e-4) and np.all(np.abs(inputs) <= 1.0 + 1e-12))
+            if scale == 1.0:
+                assert holds
+            elif not holds:
+                refuted += 1
+                assert not backup._holds(scale * c, point=point, gain=gain, riccati=riccati,
+                                         inverse=np.linalg.inv(riccati), barriers=checks, margins=[1e-4])
+                break
+    assert refuted == len(levels)  # every design met a set sampling refutes: the comparison was made
+
+
+def test_no_buildable_backup_raises_naming_the_ways_out(swing):
+    """A plant with no rest point (a constant drift the bounded input cannot cancel at u = 0), and the pendulum
+    with a limit that excludes every equilibrium."""
+    x, v = sympy.symbols("x v", real=True)
+    drifting = ControlAffinePlant("drift", (x, v), sympy.Matrix([v, 1]), sympy.Matrix([0, 1]), 5 - x)
+    with pytest.raises(NoBackupError, match="backup=.*backup=None"):
+        LinearisedBackup(drifting, SampledModel("rk4", 0.05), [-2.0], [2.0])
+    with pytest.raises(NoBackupError, match="backup=.*backup=None"):
+        ECBFSafetyWrapper(swing.StartAt(gym.make("Pendulum-v1")), plant=swing.pendulum_plant(limit=-7.0),
+                          poles=swing.POLES, sampled_model=swing.SAMPLED_MODEL)
+
+
+# ---- Pendulum-v1 certified -----------------------------------------------------------------------------------
+
+def test_pendulum_v1_keeps_its_swing_limit_under_pumping_where_the_bare_ecbf_breaches(swing):
+    """The adversaries at the torque bound from certified starts: the certified filter (backup="auto", built) keeps
+    every step inside the limit and the pendulum still swings to within 0.1 rad of it (liveness); the bare ECBF on
+    the same starts breaches under pumping and the resonant square wave."""
+    certified, bare = swing.safe_pendulum("auto", 200), swing.safe_pendulum(None, 200)
+    assert isinstance(certified.backup_certificate.backup, LinearisedBackup) and bare.backup_certificate is None
+    for start in [(math.pi, 0.0), (math.pi + 0.4, 1.0), (math.pi - 1.0, 0.0)]:
+        for name in ("pump", "resonant", "held"):
+            policy = swing.policies(3)[name]
+            result = swing.episode(certified, policy, start, 200)
+            assert result["excess"] < 0 and result["certified"] == 1.0
+            if name == "pump":
+                assert result["swing"] > swing.SWING - 0.1
+                assert swing.episode(bare, policy, start, 200)["excess"] > 0.1
+        assert swing.episode(bare, swing.policies(3)["resonant"], start, 200)["excess"] > 0
