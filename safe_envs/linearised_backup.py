@@ -30,6 +30,14 @@ sigma is inflated by 1e-9 against their rounding.
 
 An equilibrium whose level is 0 (no set proven, or the barrier's margin not met at it) is dropped. The anchors are
 the remaining equilibria, nearest first in V / c; the certificate tries each in turn.
+
+Families. Where the period map commutes with a shift along a direction r, F(x + s r, u) = F(x, u) + s r for every s
+(checked symbolically: a chain of carts moved as one, whose springs do not see it), every x* + s r is an
+equilibrium with the same K, P and proven c (conditions 1 and 2 do not depend on s). For affine barriers
+g' x + beta the shifts whose sets keep the margins form an interval, g' (x* + s r) + beta - sqrt(c g' P^-1 g) >=
+margin; the anchor is the member nearest the state in the metric P, s = r' P (x - x*) / r' P r, clipped to it
+(as :class:`safe_envs.backup.CartSpringBackup` chooses its rest position), so a plan holds the chain where it is
+rather than at a fixed point.
 """
 
 from __future__ import annotations
@@ -42,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 import sympy
 
-from safe_envs.backup import BackupController, UnsupportedBarrierError
+from safe_envs.backup import BackupController, UnsupportedBarrierError, _affine_parts
 from safe_envs.base import SampledModel
 from safe_envs.intervals import UnsupportedExpressionError, interval_function
 from safe_envs.plant import ControlAffinePlant
@@ -157,7 +165,8 @@ def _interval_matmul(a_lo, a_hi, b_lo, b_hi):
 def find_equilibria(plant: ControlAffinePlant, sampled_model: SampledModel, seeds=None, search_box: float = math.pi,
                     n_seeds: int = 64, seed: int = 0, tolerance: float = 1e-10, _period=None) -> list[Equilibrium]:
     """The plant's unforced rest points, F(x, 0) = x, found by least squares (scipy) from ``seeds`` (default
-    the origin and ``n_seeds`` points drawn uniformly in [-search_box, search_box]^n), without repeats."""
+    the origin and ``n_seeds`` points drawn uniformly in [-search_box, search_box]^n), without repeats (within
+    1e-3 in every entry)."""
     from scipy.optimize import least_squares
 
     period = _PeriodMap(plant, sampled_model) if _period is None else _period
@@ -171,8 +180,9 @@ def find_equilibria(plant: ControlAffinePlant, sampled_model: SampledModel, seed
         result = least_squares(lambda x: (period.step(x, u) - x) / period.h, start, xtol=1e-15, ftol=1e-15,
                                gtol=1e-15)
         x = result.x
+        # Repeats within 1e-3 are one (a continuum of rest points, a chain's position, gives one per seed).
         if np.max(np.abs(period.step(x, u) - x)) / period.h <= tolerance and all(
-                np.max(np.abs(x - other)) > 1e-6 for other in found):
+                np.max(np.abs(x - other)) > 1e-3 for other in found):
             found.append(x)
     return [Equilibrium(x, u.copy()) for x in found]
 
@@ -210,7 +220,7 @@ class LinearisedBackup(BackupController):
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, u_min, u_max, equilibria=None,
                  state_weight=1.0, input_weight=1.0, horizon: float = 10.0, linear_fraction: float = 0.5,
-                 max_anchors: int = 6):
+                 max_anchors: int = 8):
         import control  # python-control for the Riccati equation; a heavy import
 
         self.plant, self.sampled_model = plant, sampled_model
@@ -241,12 +251,41 @@ class LinearisedBackup(BackupController):
             except (ValueError, np.linalg.LinAlgError, control.ControlArgument):
                 continue
             self.designs.append((point, np.asarray(gain, float), np.asarray(riccati, float)))
+        self.directions = self._families()
         if not self.designs:
             raise NoBackupError(f"no equilibrium of plant {plant.name!r} is stabilisable through its linearisation "
                                 f"(tried {len(points)}): give backup= a safe_envs.backup.BackupController of your "
                                 "own, or backup=None for the bare ECBF")
         self.anchor_symbols = tuple(sympy.symbols(f"anchor0:{n + m + m * n + n * n + 1}", real=True))
         self._levels: dict = {}
+        self._ranges: dict = {}
+        # Constant anchors are ordered by the certificate; a family's anchor follows the state, and comes first.
+        self.nearest_first = not any(d is not None for d in self.directions)
+
+    def _families(self) -> list:
+        """For each design, the direction r along which it is one of a family of equilibria x* + s r with the same
+        law (the period map commutes with the shift: F(x + s r, u) = F(x, u) + s r, checked symbolically), or
+        None; designs on another's family line are dropped."""
+        entries, inputs, _ = self.sampled_model.substep(self.plant)
+        x = self.plant.state_symbols
+        shift = sympy.Symbol("_shift", real=True)
+        directions, kept = [], []
+        for point, gain, riccati in self.designs:
+            if any(d is not None and _on_line(point.state - p.state, d) for (p, _, _), d in zip(kept, directions)):
+                continue
+            a, _ = self._map.linearisation(point.state, point.input)
+            _, singular, rows = np.linalg.svd(a - np.eye(len(x)))
+            direction = None
+            if np.sum(singular < 1e-9) == 1:
+                r = rows[-1] / rows[-1][np.argmax(np.abs(rows[-1]))]
+                exact = [sympy.nsimplify(v, tolerance=1e-9, rational=True) for v in r]
+                moved = {xi: xi + shift * ri for xi, ri in zip(x, exact)}
+                if all(_vanishes(e.xreplace(moved) - e - shift * ri) for e, ri in zip(entries, exact)):
+                    direction = np.array([float(v) for v in exact])
+            kept.append((point, gain, riccati))
+            directions.append(direction)
+        self.designs = kept
+        return directions
 
     # The anchor a = (x*, u*, K row by row, P row by row, c): one compiled law for every equilibrium.
     def _parts(self):
@@ -278,10 +317,53 @@ class LinearisedBackup(BackupController):
         """The proven level c of each designed equilibrium for these barriers and margins (0: none proven)."""
         key = (tuple(map(str, barriers)), tuple(map(float, margin)))
         if key not in self._levels:
+            margins = list(map(float, margin))
             checks = [self._barrier_bounds(sympy.sympify(b)) for b in barriers]
-            self._levels[key] = [self._proven_level(point, gain, riccati, checks, list(map(float, margin)))
-                                 for point, gain, riccati in self.designs]
+            affine = [_affine_parts(b, self.plant.state_symbols) for b in barriers]
+            levels, ranges = [], []
+            for (point, gain, riccati), direction in zip(self.designs, self.directions):
+                if direction is None or any(part is None for part in affine):
+                    levels.append(self._proven_level(point, gain, riccati, checks, margins))
+                    ranges.append(None)
+                else:
+                    c, shifts = self._family_level(point, gain, riccati, direction, affine, margins)
+                    levels.append(c)
+                    ranges.append(shifts)
+            self._levels[key], self._ranges[key] = levels, ranges
         return self._levels[key]
+
+    def _family_level(self, point, gain, riccati, direction, affine, margins):
+        """(c, (s_lo, s_hi)) for a family x* + s r under affine barriers g' x + beta: c proven without the barriers
+        (conditions 1 and 2 do not depend on s), then the shifts for which every barrier keeps its margin on
+        S(s, c), g' (x* + s r) + beta - sqrt(c g' P^-1 g) >= margin (and >= 0 over the flow's enclosure between
+        samples); c halves until some shift fits."""
+        inverse = np.linalg.inv(riccati)
+        c = self._proven_level(point, gain, riccati, [], [])
+        between = self.sampled_model.kind in _CONTINUOUS_KINDS
+        while c > 0:
+            low, high = -math.inf, math.inf
+            radius = _up(np.sqrt(c * np.diag(inverse)))
+            flow = self._flow_enclosure(point, gain, radius) if between else None
+            if between and flow is None:
+                c /= 2
+                continue
+            for (g, beta), m in zip(affine, margins):
+                slope = float(g @ direction)
+                clearance = float(g @ point.state) + beta - math.sqrt(c * float(g @ inverse @ g)) * (1 + 1e-9) - m
+                if between:  # the affine barrier's least value over the enclosure's box, at s = 0
+                    lowest = beta + float(np.sum(np.minimum(g * flow[0], g * flow[1])))
+                    clearance = min(clearance, lowest - 1e-12 * (1 + abs(lowest)))
+                # slope s + clearance >= 0
+                if slope > 0:
+                    low = max(low, -clearance / slope)
+                elif slope < 0:
+                    high = min(high, -clearance / slope)
+                elif clearance < 0:
+                    low, high = math.inf, -math.inf
+            if low <= high:
+                return c, (low, high)
+            c /= 2
+        return 0.0, None
 
     def anchors(self, barriers: Sequence, margin: Sequence[float]) -> list[sympy.Matrix]:
         """The equilibria with a proven set, as constants; the certificate tries them nearest first in V / c from
@@ -299,8 +381,25 @@ class LinearisedBackup(BackupController):
                 f"no equilibrium of plant {self.plant.name!r} has a proven invariant set inside the barriers with "
                 f"their margins (levels {levels}): give backup= a safe_envs.backup.BackupController of your own, "
                 "or backup=None for the bare ECBF")
-        vectors = [np.concatenate([p.state, p.input, k.ravel(), s.ravel(), [c]]) for (p, k, s), c in kept]
-        return [sympy.Matrix(v.tolist()) for v in vectors]  # the certificate orders them (nearest_first)
+        ranges = self._ranges[(tuple(map(str, barriers)), tuple(map(float, margin)))]
+        x = self.plant.state_vector
+        families, points = [], []
+        for ((p, k, s), c), direction, shifts in zip(kept, (d for d, c in zip(self.directions, levels) if c > 0),
+                                                       (r for r, c in zip(ranges, levels) if c > 0)):
+            rest = [sympy.Float(v) for v in np.concatenate([p.input, k.ravel(), s.ravel(), [c]])]
+            if shifts is None:
+                points.append(sympy.Matrix([sympy.Float(v) for v in p.state] + rest))
+                continue
+            # The family's member nearest the state in the metric P, clipped to the shifts that keep the barriers.
+            r = sympy.Matrix(direction)
+            weights = (r.T * sympy.Matrix(s))
+            shift = (weights * (x - sympy.Matrix(p.state)))[0, 0] / float((weights * r)[0, 0])
+            if math.isfinite(shifts[0]):
+                shift = sympy.Max(shifts[0], shift)
+            if math.isfinite(shifts[1]):
+                shift = sympy.Min(shifts[1], shift)
+            families.append(sympy.Matrix(list(sympy.Matrix(p.state) + shift * r) + rest))
+        return families + points  # constants only: the certificate orders them (nearest_first)
 
     # ---- the proofs -------------------------------------------------------------------------------------------
 
@@ -406,6 +505,26 @@ class LinearisedBackup(BackupController):
             width = new_hi - new_lo
             y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
         return None
+
+
+def _vanishes(expression) -> bool:
+    """Whether an expression is identically 0: exactly, or a polynomial whose coefficients are float rounding
+    (below 1e-12; the zero-order-hold matrices are floats)."""
+    residual = sympy.expand(expression)
+    if residual == 0:
+        return True
+    symbols = sorted(residual.free_symbols, key=str)
+    try:
+        coefficients = sympy.Poly(residual, *symbols).coeffs() if symbols else [residual]
+        return max(abs(float(c)) for c in coefficients) < 1e-12
+    except (sympy.PolynomialError, TypeError):
+        return sympy.simplify(residual) == 0
+
+
+def _on_line(offset: np.ndarray, direction: np.ndarray) -> bool:
+    """Whether ``offset`` is a multiple of ``direction`` (to 1e-6)."""
+    along = float(offset @ direction) / float(direction @ direction)
+    return bool(np.max(np.abs(offset - along * direction)) <= 1e-6 * (1 + np.max(np.abs(offset))))
 
 
 def _matrix_sqrt(matrix: np.ndarray) -> np.ndarray:

@@ -186,3 +186,61 @@ def test_pendulum_v1_keeps_its_swing_limit_under_pumping_where_the_bare_ecbf_bre
                 assert result["swing"] > swing.SWING - 0.1
                 assert swing.episode(bare, policy, start, 200)["excess"] > 0.1
         assert swing.episode(bare, swing.policies(3)["resonant"], start, 200)["excess"] > 0
+
+
+# ---- two nonlinear plants of a user's own (examples/nonlinear_plants.py) -------------------------------------
+
+@pytest.fixture(scope="module")
+def plants():
+    spec = importlib.util.spec_from_file_location("example_nonlinear_plants", ROOT / "examples" / "nonlinear_plants.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow  # closed loops of two plants, about 10 s each
+@pytest.mark.parametrize("env_id, adversaries", [
+    ("VanDerPol-v0", ("energy pumping", "random held 100 ms")),
+    ("SpringChain-v0", ("energy pumping", "square wave 0.225 Hz")),
+])
+def test_own_nonlinear_plants_are_certified_by_a_built_backup_where_the_bare_ecbf_breaches(plants, env_id,
+                                                                                            adversaries):
+    """An unstable plant (Van der Pol) and a relative-degree-4 one (a hardening spring chain), each revealing no
+    backup: ECBFSafetyWrapper(env) builds one, and the adversaries at the bound breach nothing from the first start;
+    the bare ECBF breaches under each (the whole battery from every start: docs/custom_plant.md). Random safe states
+    are certified at least 20 % of the time."""
+    certified, bare = plants.safe_env(env_id), plants.safe_env(env_id, None)
+    assert isinstance(certified.backup_certificate.backup, LinearisedBackup)
+    certified.reset(seed=0)
+    policies = plants.battery(certified)
+    start = plants.PLANTS[env_id]["starts"][0]
+    for name in adversaries:
+        assert plants.barrier_low(certified, policies[name], start, 250)["lowest"] >= 0
+        assert plants.barrier_low(bare, policies[name], start, 250)["lowest"] < -0.05
+    low, high = (np.asarray(b, float) for b in plants.PLANTS[env_id]["box"])
+    states = np.random.default_rng(0).uniform(low, high, (60, low.size))
+    safe = [x for x in states if certified.unwrapped.plant.evaluate_barrier(x) > 1e-4]
+    assert np.mean([certified.certified(x) for x in safe]) >= 0.2
+
+
+def test_a_family_of_rest_points_gives_an_anchor_that_follows_the_state(plants, swing):
+    """The spring chain rests anywhere with both carts together: one family along r = (1, 1, 0, 0), found by the
+    shift check, whose anchor is the member nearest the state, clipped where the set would cross the limit (the
+    clip computed here by hand from c, P and the margin). The pendulum's rest points are isolated: no family."""
+    safe = plants.safe_env("SpringChain-v0")
+    certificate = safe.backup_certificate
+    backup = certificate.backup
+    assert len(backup.directions) == 1 and np.array_equal(backup.directions[0], [1.0, 1.0, 0.0, 0.0])
+    assert not backup.nearest_first
+    (c,) = backup.levels(certificate.barriers, certificate.margins)
+    point, _, riccati = backup.designs[0]
+    n = 4
+    far = certificate._kernel.anchors(np.array([-5.0, -5.2, 0.3, 0.0]))
+    p = np.array([1.0, 1.0, 0.0, 0.0])
+    expected = p @ riccati @ (np.array([-5.0, -5.2, 0.3, 0.0]) - point.state) / (p @ riccati @ p)
+    np.testing.assert_allclose(far[:n], point.state + expected * p, atol=1e-12)
+    near_limit = certificate._kernel.anchors(np.array([3.0, 3.0, 0.0, 0.0]))[:n]
+    clearance = 1.0 - near_limit[1] - math.sqrt(c * np.linalg.inv(riccati)[1, 1])
+    assert abs(clearance - 1e-4) < 1e-8  # the set touches the margin: the clip is where it must be
+    pendulum = LinearisedBackup(swing.pendulum_plant(), swing.SAMPLED_MODEL, [-2.0], [2.0])
+    assert all(d is None for d in pendulum.directions) and pendulum.nearest_first
