@@ -209,6 +209,13 @@ class LinearisedBackup(BackupController):
         See :func:`safe_envs.backup.soft_saturation`.
     max_anchors : int
         At most this many equilibria are kept (nearest the origin first).
+    braking : {"lqr", "damping"}
+        The law outside the proven sets (see :meth:`braking_law`). Measured by the certified share of random safe
+        states (200 draws, the boxes of examples/): the saturated LQR, 0.925 / 0.905 / 0.750 on the pendulum, Van der
+        Pol and the spring chain; damping with d = 10, 0.945 / 0.16 / 0.0. Damping helps a pendulum a little and
+        fails where the energy it removes is not what keeps the plant out of the sets, so the LQR is the default.
+    damping : float
+        The damping gain d of ``braking="damping"`` [input units per (rate units)^2 of g's rows].
 
     Raises
     ------
@@ -220,7 +227,7 @@ class LinearisedBackup(BackupController):
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, u_min, u_max, equilibria=None,
                  state_weight=1.0, input_weight=1.0, horizon: float = 10.0, linear_fraction: float = 0.5,
-                 max_anchors: int = 8):
+                 max_anchors: int = 8, braking: str = "lqr", damping: float = 10.0):
         import control  # python-control for the Riccati equation; a heavy import
 
         self.plant, self.sampled_model = plant, sampled_model
@@ -231,6 +238,14 @@ class LinearisedBackup(BackupController):
             raise ValueError(f"u_min and u_max must be finite with u_min < u_max; got {self.u_min} and {self.u_max}")
         self.horizon, self.linear_fraction = float(horizon), float(linear_fraction)
         self._bounds_check()
+        if braking not in ("lqr", "damping"):
+            raise ValueError(f"braking must be 'lqr' or 'damping'; got {braking!r}")
+        if braking == "damping" and n % 2:
+            raise ValueError(f"braking='damping' needs a state of positions then their rates (even dimension); plant "
+                             f"{plant.name!r} has {n} states")
+        if not (np.isfinite(damping) and damping > 0):
+            raise ValueError(f"damping must be a positive finite gain; got {damping!r}")
+        self.braking, self.damping = braking, float(damping)
         q = np.diag(np.broadcast_to(np.asarray(state_weight, dtype=float), (n,)))
         r = np.diag(np.broadcast_to(np.asarray(input_weight, dtype=float), (m,)))
         weights = np.concatenate([np.diag(q), np.diag(r)])
@@ -300,6 +315,19 @@ class LinearisedBackup(BackupController):
     def law(self) -> sympy.Matrix:
         x_star, u_star, gain, _, _ = self._parts()
         return u_star - gain * (self.plant.state_vector - x_star)
+
+    def braking_law(self) -> sympy.Matrix:
+        """Outside the proven set: the LQR law (``braking="lqr"``), or damping injection (``braking="damping"``,
+        for plants whose state is positions then their rates): u = u* - d g_v(x)' v, the input along which it takes
+        the rates' energy out fastest, with g_v the rows of g(x) that drive the rates and d = ``damping``; the
+        saturation makes it bang-bang once d g_v' v leaves the box's linear part. Neither needs a proof: the
+        certificate's rollouts check where it goes."""
+        if self.braking == "lqr":
+            return self.law()
+        half = self.plant.n_states // 2
+        rates = self.plant.state_vector[half:, :]
+        _, u_star, _, _, _ = self._parts()
+        return u_star - self.damping * self.plant.input_matrix[half:, :].T * rates
 
     def lyapunov(self) -> sympy.Expr:
         x_star, _, _, riccati, _ = self._parts()

@@ -244,3 +244,22 @@ def test_a_family_of_rest_points_gives_an_anchor_that_follows_the_state(plants, 
     assert abs(clearance - 1e-4) < 1e-8  # the set touches the margin: the clip is where it must be
     pendulum = LinearisedBackup(swing.pendulum_plant(), swing.SAMPLED_MODEL, [-2.0], [2.0])
     assert all(d is None for d in pendulum.directions) and pendulum.nearest_first
+
+
+def test_damping_braking_is_checked_by_the_rollouts_and_keeps_the_pendulum_inside(swing):
+    """braking="damping" (u = -d g_v' v outside the sets) on Pendulum-v1 under pumping: no step past the limit; bad
+    settings are refused by name."""
+    plant = swing.pendulum_plant()
+    backup = LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0], braking="damping", damping=10.0)
+    _, omega = plant.state_symbols
+    assert sympy.simplify(backup.braking_law()[0] - (backup._parts()[1][0] - 30.0 * omega)) == 0  # g_v = 3
+    safe = ECBFSafetyWrapper(swing.StartAt(gym.make("Pendulum-v1", max_episode_steps=200)), plant=plant,
+                             poles=swing.POLES, backup=backup, sampled_model=swing.SAMPLED_MODEL)
+    result = swing.episode(safe, swing.policies(0)["pump"], (math.pi + 0.4, 1.0), 200)
+    assert result["excess"] < 0 and result["certified"] == 1.0
+    with pytest.raises(ValueError, match="braking must be 'lqr' or 'damping'"):
+        LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0], braking="energy")
+    with pytest.raises(ValueError, match="damping must be a positive finite gain"):
+        LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0], braking="damping", damping=-1.0)
+    with pytest.raises(ValueError, match="u_min and u_max must be finite"):
+        LinearisedBackup(plant, swing.SAMPLED_MODEL, [-np.inf], [2.0])
