@@ -263,3 +263,12 @@ def test_damping_braking_is_checked_by_the_rollouts_and_keeps_the_pendulum_insid
         LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0], braking="damping", damping=-1.0)
     with pytest.raises(ValueError, match="u_min and u_max must be finite"):
         LinearisedBackup(plant, swing.SAMPLED_MODEL, [-np.inf], [2.0])
+
+
+def test_a_built_backup_with_a_declared_error_is_refused_by_name(plants):
+    """The robust certificate is for linear plants stepped exactly, with a backup that knows where coasting is safe:
+    a built backup on a nonlinear plant is refused with the way out, not certified as if the error were not there."""
+    with pytest.raises(ValueError, match="model_error is certified for environments that step a linear plant"):
+        ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], model_error=0.05)
+    with pytest.raises(ValueError, match="state_error is certified for environments that step a linear plant"):
+        ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], state_error=0.01)
