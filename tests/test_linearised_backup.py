@@ -272,3 +272,16 @@ def test_a_built_backup_with_a_declared_error_is_refused_by_name(plants):
         ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], model_error=0.05)
     with pytest.raises(ValueError, match="state_error is certified for environments that step a linear plant"):
         ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], state_error=0.01)
+
+
+def test_filters_of_one_plant_share_the_built_backup(swing):
+    """Built once per process for a plant, integrator and box (a vector of filtered environments builds it once);
+    another box builds another."""
+    from wrappers.filter_parts import RevealedModel, _built_backup
+
+    first, second = swing.safe_pendulum(), swing.safe_pendulum()
+    assert first.backup_certificate.backup is second.backup_certificate.backup
+    revealed = RevealedModel("PendulumEnv", dt=0.05)
+    same = _built_backup(revealed, swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-2.0]), np.array([2.0]))
+    other = _built_backup(revealed, swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-1.5]), np.array([1.5]))
+    assert same is first.backup_certificate.backup and other is not same

@@ -218,7 +218,17 @@ def _built_backup(revealed: RevealedModel, plant, sampled_model, u_min, u_max):
     if not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
         raise ValueError(f"a backup is built within finite action bounds; the plant's input box is [{u_min}, "
                          f"{u_max}] (give backup=None for the bare ECBF)")
-    return LinearisedBackup(plant, sampled_model, u_min, u_max)
+    # Built once per process for a plant, integrator and box: a vector of filtered environments shares it (the
+    # build takes seconds; the backup's own caches are deterministic, so sharing changes nothing).
+    key = (sympy.srepr(plant.drift), sympy.srepr(plant.input_matrix), tuple(plant.state_symbols), sampled_model,
+           tuple(map(float, u_min)), tuple(map(float, u_max)))
+    if key not in _BUILT_BACKUPS:
+        _BUILT_BACKUPS[key] = LinearisedBackup(plant, sampled_model, u_min, u_max)
+    return _BUILT_BACKUPS[key]
+
+
+#: The backups :func:`_built_backup` has built in this process.
+_BUILT_BACKUPS: dict = {}
 
 
 def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max,
