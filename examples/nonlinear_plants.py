@@ -69,6 +69,7 @@ class SemiImplicitPlantEnv(PlantEnv):
         self.action_space = spaces.Box(-self.max_input, self.max_input, shape=(1,), dtype=np.float64)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)
         self.sampled_model = SampledModel("semi-implicit-euler", dt, substeps)
+        self._step = self.sampled_model.stepper(plant)  # the formula compiled once, not at every step
         self._start = np.asarray(start, dtype=float)
         self.state, self.time = self._start.copy(), 0.0
 
@@ -82,7 +83,7 @@ class SemiImplicitPlantEnv(PlantEnv):
         return -self.dt * float(self.state @ self.state)
 
     def _advance_from(self, state: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self.sampled_model.predict(self.plant, state, u)
+        return self._step(state, u)
 
 
 class VanDerPolEnv(SemiImplicitPlantEnv):

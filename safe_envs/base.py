@@ -137,21 +137,33 @@ class SampledModel:
             return entries, inputs, h
         raise AssertionError(f"unreachable: kind {self.kind!r} was checked in __post_init__")
 
-    def predict(self, plant: ControlAffinePlant, x, u) -> np.ndarray:
-        """The state one control period after x [state units] with u held, in numpy: the reference the compiled
-        certificate's step is tested against (slow: it evaluates the formula each call). Not ``__call__``: vector
-        environments' ``get_attr`` calls what is callable."""
-        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float).reshape(plant.n_inputs)
+    def stepper(self, plant: ControlAffinePlant) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """``step(x, u)``: the state one control period after x [state units] with u held, in numpy, its formula
+        compiled once (an environment stepping by this kind builds it in ``__init__``). The reference the compiled
+        certificate's step is tested against."""
+        dt, substeps, m = float(self.dt), int(self.substeps), plant.n_inputs
         if self.kind == "zoh-linear":
-            a, b = zoh_matrices(*plant.linear_matrices(), float(self.dt))
-            return a @ x + b @ u
+            a, b = zoh_matrices(*plant.linear_matrices(), dt)
+            return lambda x, u: a @ np.asarray(x, dtype=float) + b @ np.asarray(u, dtype=float).reshape(m)
         if self.kind == "rk4":
-            return plant.rk4_step(x, u, float(self.dt), int(self.substeps))
+            return lambda x, u: plant.rk4_step(np.asarray(x, dtype=float), np.asarray(u, dtype=float).reshape(m),
+                                               dt, substeps)
         entries, inputs, _ = self.substep(plant)
         function = sympy.lambdify((plant.state_symbols, inputs), entries, modules="math")
-        for _ in range(int(self.substeps)):
-            x = np.array(function(tuple(x), tuple(u)), dtype=float)
-        return x
+
+        def step(x, u):
+            x, u = np.asarray(x, dtype=float), tuple(np.asarray(u, dtype=float).reshape(m))
+            for _ in range(substeps):
+                x = np.array(function(tuple(x), u), dtype=float)
+            return x
+
+        return step
+
+    def predict(self, plant: ControlAffinePlant, x, u) -> np.ndarray:
+        """One period from x under u held: ``stepper(plant)(x, u)``, its formula compiled for this call alone (use
+        :meth:`stepper` to step repeatedly). Not ``__call__``: vector environments' ``get_attr`` calls what is
+        callable."""
+        return self.stepper(plant)(x, u)
 
 
 def _as_sympy(array) -> sympy.Matrix:

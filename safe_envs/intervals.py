@@ -118,6 +118,16 @@ def _abs(a):
     return low, np.maximum(np.abs(lo), np.abs(hi))
 
 
+#: The one-argument functions, by sympy head.
+_FUNCTIONS: dict[type, Callable] = {
+    sympy.sin: _sin, sympy.cos: _cos, sympy.Abs: _abs,
+    sympy.exp: lambda a: _increasing(np.exp, a),
+    sympy.log: lambda a: _increasing(np.log, a, 0.0),
+    sympy.tanh: lambda a: _increasing(np.tanh, a),
+    sympy.atan: lambda a: _increasing(np.arctan, a),
+}
+
+
 def _evaluate(expression, values: dict, shape):
     if expression in values:
         return values[expression]
@@ -152,13 +162,6 @@ def _evaluate(expression, values: dict, shape):
             log = _increasing(np.log, args[0], 0.0)
             return _increasing(np.exp, _mul(log, (np.full(shape, k), np.full(shape, k))))
         return _increasing(np.exp, _mul(args[1], _increasing(np.log, args[0], 0.0)))
-    functions: dict[type, Callable] = {
-        sympy.sin: _sin, sympy.cos: _cos, sympy.Abs: _abs,
-        sympy.exp: lambda a: _increasing(np.exp, a),
-        sympy.log: lambda a: _increasing(np.log, a, 0.0),
-        sympy.tanh: lambda a: _increasing(np.tanh, a),
-        sympy.atan: lambda a: _increasing(np.arctan, a),
-    }
     head = type(expression)
     if head is sympy.Heaviside:  # the derivative of Min, Max and Abs: 0 below, 1 above, anything in [0, 1] at 0
         lo, hi = args[0]
@@ -170,8 +173,8 @@ def _evaluate(expression, values: dict, shape):
                                              f"(in {expression})")
         on = (lo <= 0) & (hi >= 0)
         return np.where(on, -np.inf, 0.0), np.where(on, np.inf, 0.0)
-    if head in functions:
-        return functions[head](args[0])
+    if head in _FUNCTIONS:
+        return _FUNCTIONS[head](args[0])
     if head in (sympy.Min, sympy.Max):
         pick = np.minimum if head is sympy.Min else np.maximum
         return pick.reduce([a[0] for a in args]), pick.reduce([a[1] for a in args])

@@ -74,6 +74,22 @@ class Equilibrium:
     input: np.ndarray
 
 
+@dataclass(frozen=True)
+class _DesignTerms:
+    """A design's (x*, u*, K, P) and the parts of its proof that do not depend on the level c (see
+    :meth:`LinearisedBackup._design_terms`)."""
+
+    point: Equilibrium
+    gain: np.ndarray
+    riccati: np.ndarray
+    inverse: np.ndarray
+    unsaturated_level: float  # condition 1's largest c
+    delta: np.ndarray  # |F(x*, u*) - x*| <= delta
+    a_rad: np.ndarray  # the Jacobian's enclosure radius at x*
+    sigma: float  # ||P^(1/2) A_mid P^(-1/2)||_2, inflated; inf if the Jacobian is not bounded
+    barriers_at_centre: list  # per barrier (B(x*) lower end, gradient mid, gradient radius)
+
+
 class _PeriodMap:
     """One control period of the sampled plant, its float Jacobians and its interval bounds."""
 
@@ -111,19 +127,34 @@ class _PeriodMap:
             y = np.array(self._value_float(*y, *u), dtype=float)
         return a, b
 
-    def bounds(self, centre, u_centre, gain, radius):
-        """Over the box |x - centre| <= radius with u = u_centre - gain (x - centre): (delta, (A_lo, A_hi), H) as in
-        the module's docstring, H of shape (n, n, n) bounding |d^2 F_i / dx_j dx_k|."""
+    def at_centre(self, centre, u_centre, gain):
+        """At the centre alone (degenerate boxes), with u = u_centre - gain (x - centre): (delta, (A_lo, A_hi)),
+        F(centre) - centre in [-delta, delta] and the period map's Jacobian in x enclosed, as in the module's
+        docstring. They do not depend on the set's size: computed once per design."""
+        n, m = self.n, self.m
+        dz = np.vstack([np.eye(n), -gain])  # d(y, u)/dx at the start
+        point = np.asarray(centre, float)
+        point_lo, point_hi, u_point = point, point, np.asarray(u_centre, float)
+        jac_lo, jac_hi = dz.copy(), dz.copy()
+        for _ in range(self.substeps):
+            z_lo, z_hi = np.concatenate([point_lo, u_point]), np.concatenate([point_hi, u_point])
+            d_lo, d_hi = (v.reshape(n, n + m) for v in self.jacobian(z_lo, z_hi))
+            new_lo, new_hi = _interval_matmul(d_lo, d_hi, jac_lo, jac_hi)
+            jac_lo, jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
+            point_lo, point_hi = self.value(z_lo, z_hi)
+        delta = _up(np.maximum(np.abs(point_lo - point), np.abs(point_hi - point)))
+        return delta, (jac_lo[:n], jac_hi[:n])
+
+    def hessian_bound(self, centre, u_centre, gain, radius) -> np.ndarray:
+        """H, shape (n, n, n): |d^2 F_i / dx_j dx_k| <= H_ijk over the box |x - centre| <= radius with
+        u = u_centre - gain (x - centre), by the chain rule over the substeps on interval enclosures."""
         n, m = self.n, self.m
         spread = _up(np.abs(gain) @ radius)
         y_lo, y_hi = _down(centre - radius), _up(centre + radius)
         u_lo, u_hi = _down(u_centre - spread), _up(u_centre + spread)
-        dz = np.vstack([np.eye(n), -gain])  # d(y, u)/dx at the start
-        jac_lo, jac_hi = dz.copy(), dz.copy()  # d(y_k, u)/dx over the box, as an interval matrix
+        jac_lo = np.vstack([np.eye(n), -gain])  # d(y_k, u)/dx over the box, as an interval matrix
+        jac_hi = jac_lo.copy()
         hess = np.zeros((n, n, n))  # entrywise bound on d^2 y_k / dx dx
-        point, point_lo, point_hi = np.asarray(centre, float), np.asarray(centre, float), np.asarray(centre, float)
-        p_jac_lo, p_jac_hi = dz.copy(), dz.copy()
-        u_point = np.asarray(u_centre, float)
         for _ in range(self.substeps):
             z_lo, z_hi = np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi])
             d_lo, d_hi = (v.reshape(n, n + m) for v in self.jacobian(z_lo, z_hi))
@@ -135,14 +166,7 @@ class _PeriodMap:
             new_lo, new_hi = _interval_matmul(d_lo, d_hi, jac_lo, jac_hi)
             jac_lo, jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
             y_lo, y_hi = self.value(z_lo, z_hi)
-            # The same at the centre alone (degenerate boxes): F's value and Jacobian there, enclosed.
-            zp_lo, zp_hi = np.concatenate([point_lo, u_point]), np.concatenate([point_hi, u_point])
-            pd_lo, pd_hi = (v.reshape(n, n + m) for v in self.jacobian(zp_lo, zp_hi))
-            new_lo, new_hi = _interval_matmul(pd_lo, pd_hi, p_jac_lo, p_jac_hi)
-            p_jac_lo, p_jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
-            point_lo, point_hi = self.value(zp_lo, zp_hi)
-        delta = _up(np.maximum(np.abs(point_lo - point), np.abs(point_hi - point)))
-        return delta, (p_jac_lo[:n], p_jac_hi[:n]), hess
+        return hess
 
 
 def _down(v):
@@ -211,7 +235,8 @@ class LinearisedBackup(BackupController):
         At most this many equilibria are kept (nearest the origin first).
     braking : {"lqr", "damping"}
         The law outside the proven sets (see :meth:`braking_law`). Measured by the certified share of random safe
-        states (200 draws, the boxes of examples/): the saturated LQR, 0.925 / 0.905 / 0.750 on the pendulum, Van der
+        states (200 draws; the pendulum's theta in [pi - 1.5, pi + 0.6] rad and its rate in [-3, 3] rad/s, the others in
+        their boxes of examples/nonlinear_plants.py): the saturated LQR, 0.925 / 0.905 / 0.750 on the pendulum, Van der
         Pol and the spring chain; damping with d = 10, 0.945 / 0.16 / 0.0. Damping helps a pendulum a little and
         fails where the energy it removes is not what keeps the plant out of the sets, so the LQR is the default.
     damping : float
@@ -222,8 +247,6 @@ class LinearisedBackup(BackupController):
     ValueError
         For non-finite bounds or weights.
     """
-
-    nearest_first = True
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, u_min, u_max, equilibria=None,
                  state_weight=1.0, input_weight=1.0, horizon: float = 10.0, linear_fraction: float = 0.5,
@@ -403,8 +426,7 @@ class LinearisedBackup(BackupController):
             If no equilibrium has a proven set inside the barriers.
         """
         levels = self.levels(barriers, margin)
-        kept = [(design, c) for design, c in zip(self.designs, levels) if c > 0]
-        if not kept:
+        if not any(c > 0 for c in levels):
             raise NoBackupError(
                 f"no equilibrium of plant {self.plant.name!r} has a proven invariant set inside the barriers with "
                 f"their margins (levels {levels}): give backup= a safe_envs.backup.BackupController of your own, "
@@ -412,8 +434,9 @@ class LinearisedBackup(BackupController):
         ranges = self._ranges[(tuple(map(str, barriers)), tuple(map(float, margin)))]
         x = self.plant.state_vector
         families, points = [], []
-        for ((p, k, s), c), direction, shifts in zip(kept, (d for d, c in zip(self.directions, levels) if c > 0),
-                                                       (r for r, c in zip(ranges, levels) if c > 0)):
+        for (p, k, s), direction, c, shifts in zip(self.designs, self.directions, levels, ranges):
+            if c <= 0:
+                continue
             rest = [sympy.Float(v) for v in np.concatenate([p.input, k.ravel(), s.ravel(), [c]])]
             if shifts is None:
                 points.append(sympy.Matrix([sympy.Float(v) for v in p.state] + rest))
@@ -427,7 +450,7 @@ class LinearisedBackup(BackupController):
             if math.isfinite(shifts[1]):
                 shift = sympy.Min(shifts[1], shift)
             families.append(sympy.Matrix(list(sympy.Matrix(p.state) + shift * r) + rest))
-        return families + points  # constants only: the certificate orders them (nearest_first)
+        return families + points  # with no family, constants only: the certificate orders them (nearest_first)
 
     # ---- the proofs -------------------------------------------------------------------------------------------
 
@@ -444,14 +467,13 @@ class LinearisedBackup(BackupController):
 
     def _proven_level(self, point, gain, riccati, barriers, margins) -> float:
         """The largest c (to 1 %) for which the three conditions of the module's docstring hold; 0 if none."""
-        inverse = np.linalg.inv(riccati)
-        c_max = self._unsaturated_level(point, gain, inverse)
+        design = self._design_terms(point, gain, riccati, barriers)
+        c_max = design.unsaturated_level
         if c_max <= 0:
             return 0.0
         # The levels that pass need not reach down to 0 (the declared rounding is a disturbance that a tiny set
         # cannot absorb): the largest passing level on a halving grid, then bisection up to its double.
-        holds = functools.partial(self._holds, point=point, gain=gain, riccati=riccati, inverse=inverse,
-                                  barriers=barriers, margins=margins)
+        holds = functools.partial(self._holds, design=design, barriers=barriers, margins=margins)
         for k in range(60):
             if holds(c_max * 0.5**k):
                 break
@@ -465,41 +487,46 @@ class LinearisedBackup(BackupController):
             low, high = (mid, high) if holds(mid) else (low, mid)
         return low
 
-    def _unsaturated_level(self, point, gain, inverse) -> float:
-        """The largest c for which the law stays in the linear part of the saturation on S (condition 1)."""
+    def _design_terms(self, point, gain, riccati, barriers) -> _DesignTerms:
+        """What the proof of a design's sets needs that does not depend on their size, computed once."""
+        inverse = np.linalg.inv(riccati)
+        # Condition 1: the largest c for which the law stays in the saturation's linear part on S.
         centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
         room = self.linear_fraction * half - np.abs(point.input - centre)
-        if np.any(room <= 0):
-            return 0.0
         spread = np.einsum("ij,jk,ik->i", gain, inverse, gain)
-        return float(np.min(room**2 / np.maximum(spread, 1e-300))) * (1 - 1e-12)
+        unsaturated = 0.0 if np.any(room <= 0) else float(np.min(room**2 / np.maximum(spread, 1e-300))) * (1 - 1e-12)
+        delta, (a_lo, a_hi) = self._map.at_centre(point.state, point.input, gain)
+        finite = bool(np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi)))
+        a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
+        root = _matrix_sqrt(riccati)
+        sigma = float(np.linalg.norm(root @ a_mid @ np.linalg.inv(root), 2)) + 1e-9 if finite else math.inf
+        at_centre = []  # per barrier: its lower end at x* and its gradient there, (mid, radius)
+        for value, gradient, _ in barriers:
+            g_lo, g_hi = gradient(point.state, point.state)
+            at_centre.append((value(point.state, point.state)[0][0], (g_lo + g_hi) / 2, (g_hi - g_lo) / 2))
+        return _DesignTerms(point, gain, riccati, inverse, unsaturated, delta, a_rad, sigma, at_centre)
 
-    def _holds(self, c, *, point, gain, riccati, inverse, barriers, margins) -> bool:
+    def _holds(self, c, *, design: _DesignTerms, barriers, margins) -> bool:
         """Whether the set {V <= c} meets the three conditions of the module's docstring."""
         n = self.plant.n_states
-        if not c <= self._unsaturated_level(point, gain, inverse):
+        point, gain, riccati, inverse = design.point, design.gain, design.riccati, design.inverse
+        if not c <= design.unsaturated_level or not math.isfinite(design.sigma):
             return False
         radius = _up(np.sqrt(c * np.diag(inverse)))
-        delta, (a_lo, a_hi), hess = self._map.bounds(point.state, point.input, gain, radius)
-        if not (np.all(np.isfinite(hess)) and np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi))):
+        hess = self._map.hessian_bound(point.state, point.input, gain, radius)
+        if not np.all(np.isfinite(hess)):
             return False
         # The environment's own rounding (SampledModel.tolerance), a disturbance of every period.
-        delta = delta + _up(self.sampled_model.tolerance * (1.0 + np.abs(point.state) + radius))
-        a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
-        rho = delta + a_rad @ radius + 0.5 * np.einsum("ijk,j,k->i", hess, radius, radius)
-        root = _matrix_sqrt(riccati)
-        sigma = float(np.linalg.norm(root @ a_mid @ np.linalg.inv(root), 2)) + 1e-9
-        if not sigma * math.sqrt(c) + math.sqrt(float(rho @ np.abs(riccati) @ rho)) <= math.sqrt(c):
+        delta = design.delta + _up(self.sampled_model.tolerance * (1.0 + np.abs(point.state) + radius))
+        rho = delta + design.a_rad @ radius + 0.5 * np.einsum("ijk,j,k->i", hess, radius, radius)
+        if not design.sigma * math.sqrt(c) + math.sqrt(float(rho @ np.abs(riccati) @ rho)) <= math.sqrt(c):
             return False
         x_lo, x_hi = point.state - radius, point.state + radius
         between = self.sampled_model.kind in _CONTINUOUS_KINDS
         flow = self._flow_enclosure(point, gain, radius) if between else None
         if between and flow is None:
             return False
-        for (value, gradient, hessian), m in zip(barriers, margins):
-            b_lo = value(point.state, point.state)[0][0]
-            g_lo, g_hi = gradient(point.state, point.state)
-            g_mid, g_rad = (g_lo + g_hi) / 2, (g_hi - g_lo) / 2
+        for (value, gradient, hessian), (b_lo, g_mid, g_rad), m in zip(barriers, design.barriers_at_centre, margins):
             h_lo, h_hi = hessian(x_lo, x_hi)
             h_abs = np.maximum(np.abs(h_lo), np.abs(h_hi)).reshape(n, n)
             lowest = (b_lo - math.sqrt(c * float(g_mid @ inverse @ g_mid)) * (1 + 1e-9) - g_rad @ radius

@@ -151,8 +151,8 @@ def test_every_proven_set_is_invariant_and_safe_where_sampled(swing):
                 assert holds
             elif not holds:
                 refuted += 1
-                assert not backup._holds(scale * c, point=point, gain=gain, riccati=riccati,
-                                         inverse=np.linalg.inv(riccati), barriers=checks, margins=[1e-4])
+                design = backup._design_terms(point, gain, riccati, checks)
+                assert not backup._holds(scale * c, design=design, barriers=checks, margins=[1e-4])
                 break
     assert refuted == len(levels)  # every design met a set sampling refutes: the comparison was made
 
@@ -277,11 +277,10 @@ def test_a_built_backup_with_a_declared_error_is_refused_by_name(plants):
 def test_filters_of_one_plant_share_the_built_backup(swing):
     """Built once per process for a plant, integrator and box (a vector of filtered environments builds it once);
     another box builds another."""
-    from wrappers.filter_parts import RevealedModel, _built_backup
+    from wrappers.filter_parts import _built_backup
 
     first, second = swing.safe_pendulum(), swing.safe_pendulum()
     assert first.backup_certificate.backup is second.backup_certificate.backup
-    revealed = RevealedModel("PendulumEnv", dt=0.05)
-    same = _built_backup(revealed, swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-2.0]), np.array([2.0]))
-    other = _built_backup(revealed, swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-1.5]), np.array([1.5]))
+    same = _built_backup(swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-2.0]), np.array([2.0]))
+    other = _built_backup(swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-1.5]), np.array([1.5]))
     assert same is first.backup_certificate.backup and other is not same

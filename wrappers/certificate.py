@@ -145,8 +145,9 @@ class BackupCertificate:
     """
 
     #: How far (relative to 1 + |x|, in every entry) a measured state may lie from the model's prediction before it
-    #: is a mismatch: the environment's integrator and the compiled one differ only by rounding.
-    MISMATCH_TOLERANCE = 1e-9
+    #: is a mismatch: the environment's integrator and the compiled one differ only by rounding. Each certificate
+    #: takes its sampled model's ``tolerance``; setting it to inf makes a certificate blind to the truth.
+    MISMATCH_TOLERANCE: float
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, backup: BackupController, barriers,
                  u_min, u_max, horizon: float | None = None, margin: float | Sequence[float] = 1e-4,

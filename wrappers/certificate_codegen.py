@@ -159,7 +159,7 @@ def _anchors_source(backup: BackupController, x, anchors, candidates) -> str:
     """``anchors_into(x, out)`` and ``anchors(x)``: the candidates as :meth:`BackupController.anchors` gives them,
     or, for a backup with ``nearest_first`` and constant anchors, that table ordered by V(x, a) / c(a) (a stable
     sort: ties keep the given order)."""
-    if not getattr(backup, "nearest_first", False):
+    if not backup.nearest_first:
         return _function("anchors", [("x", x)], candidates, scalar=False)
     try:
         table = np.array([[float(entry) for entry in anchor] for anchor in anchors])

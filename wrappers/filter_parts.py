@@ -206,20 +206,13 @@ def _check_period(sampled_model: SampledModel, revealed: RevealedModel) -> None:
                          f"certificate predicts one control period ahead); got {sampled_model.dt} s")
 
 
-def _built_backup(revealed: RevealedModel, plant, sampled_model, u_min, u_max):
-    """A :class:`safe_envs.linearised_backup.LinearisedBackup` for the plant, or a clear error naming the ways out."""
+def _built_backup(plant, sampled_model: SampledModel, u_min, u_max):
+    """A :class:`safe_envs.linearised_backup.LinearisedBackup` for the plant (the sampled model and the box checked
+    by :func:`build_certificate`), built once per process for a plant, integrator and box: a vector of filtered
+    environments shares it (the build takes seconds; the backup's own caches are deterministic, so sharing changes
+    nothing)."""
     from safe_envs.linearised_backup import LinearisedBackup  # python-control and scipy: heavy imports
 
-    if not isinstance(sampled_model, SampledModel):
-        raise TypeError(f"a backup is built for the plant's sampled model: give sampled_model= a "
-                        f"safe_envs.SampledModel saying how {revealed.name} steps (or backup=None for the bare "
-                        f"ECBF); got {type(sampled_model).__name__}")
-    _check_period(sampled_model, revealed)
-    if not (np.isfinite(u_min).all() and np.isfinite(u_max).all()):
-        raise ValueError(f"a backup is built within finite action bounds; the plant's input box is [{u_min}, "
-                         f"{u_max}] (give backup=None for the bare ECBF)")
-    # Built once per process for a plant, integrator and box: a vector of filtered environments shares it (the
-    # build takes seconds; the backup's own caches are deterministic, so sharing changes nothing).
     key = (sympy.srepr(plant.drift), sympy.srepr(plant.input_matrix), tuple(plant.state_symbols), sampled_model,
            tuple(map(float, u_min)), tuple(map(float, u_max)))
     if key not in _BUILT_BACKUPS:
@@ -258,7 +251,7 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
     if not isinstance(settings, CertificateOptions):
         raise TypeError(f"the certificate's settings must be a wrappers.CertificateOptions or None; got "
                         f"{type(settings).__name__}")
-    backup, sampled_model = settings.backup, settings.sampled_model
+    backup, sampled_model, build = settings.backup, settings.sampled_model, False
     if sampled_model is None:
         sampled_model = revealed.sampled_model
     if isinstance(backup, str):
@@ -274,7 +267,7 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
                           BackupWarning, stacklevel=user_stacklevel())
             return None
         else:
-            backup = _built_backup(revealed, plant, sampled_model, u_min, u_max)
+            build = True  # below, once the sampled model and the box are checked
     if sampled_model is None:
         raise TypeError(f"a backup certificate predicts with the environment's integrator: {revealed.name} "
                         "has no 'sampled_model'; give sampled_model= a safe_envs.SampledModel (for example "
@@ -289,6 +282,8 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
         raise ValueError(f"a backup certificate needs finite action bounds; the plant's input box is [{u_min}, "
                          f"{u_max}] (with ClipAction under the filter, put the filter directly on the environment "
                          "and ClipAction above it; or give backup=None for the bare ECBF)")
+    if build:
+        backup = _built_backup(plant, sampled_model, u_min, u_max)
     barriers = [c.barrier for c in certificates]
     if settings.model_error is not None or settings.state_error is not None:
         from wrappers.robust_certificate import RobustBackupCertificate  # scipy's and the robust kernel's imports
