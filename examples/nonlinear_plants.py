@@ -32,26 +32,46 @@ from gymnasium import spaces
 from agents.adversaries import battery, worst_sequence
 from agents.report import command_line, format_table, table, write_block
 from safe_envs import ControlAffinePlant, PlantEnv, SampledModel
+from safe_envs.plant import ParametricDynamics
 from safe_envs.validation import clipped_symmetric, validated_vector
 from wrappers import ECBFSafetyWrapper
 
 
-def van_der_pol_plant(mu: float = 1.0, limit: float = 1.5) -> ControlAffinePlant:
-    """x = (position, speed); the barrier limit - position."""
+def _parametric_plant(name, symbols, drift, input_matrix, barrier, parameters: dict, **labels) -> ControlAffinePlant:
+    """A plant whose f and g are written in symbols of its physical parameters (``parameters``: name -> value):
+    the model at those values, with its parametric form for a declared model error."""
+    theta = {key: sympy.Symbol(key, positive=True) for key in parameters}
+    f, g = sympy.Matrix(drift(theta)), sympy.Matrix(input_matrix(theta))
+    values = {theta[key]: sympy.nsimplify(value) for key, value in parameters.items()}
+    return ControlAffinePlant(name, symbols, f.subs(values), g.subs(values), barrier, parameters=parameters,
+                              parametric=ParametricDynamics(theta, f, g), **labels)
+
+
+def van_der_pol_plant(mu: float = 1.0, gain: float = 1.0, limit: float = 1.5) -> ControlAffinePlant:
+    """x'' = mu (1 - x^2) x' - x + gain u; x = (position, speed); the barrier limit - position. The parameters
+    ``mu`` and ``gain`` are declared (``plant.parameters``) for a model error."""
     p, v = sympy.symbols("p v", real=True)
-    return ControlAffinePlant("VanDerPol", (p, v), sympy.Matrix([v, mu * (1 - p**2) * v - p]), sympy.Matrix([0, 1]),
-                              limit - p, state_units=("m", "m/s"), input_units=("m/s^2",))
+    return _parametric_plant("VanDerPol", (p, v), lambda t: [v, t["mu"] * (1 - p**2) * v - p],
+                             lambda t: [0, t["gain"]], limit - p, {"mu": mu, "gain": gain},
+                             state_units=("m", "m/s"), input_units=("m/s^2",))
 
 
-def spring_chain_plant(limit: float = 1.0, stiffness: float = 1.0, hardening: float = 1.0) -> ControlAffinePlant:
-    """Two 1 kg carts joined by a hardening spring, force k (d + a d^3) for a stretch d [m], the force u [N] on cart
-    1; x = (p1, p2, v1, v2), the barrier limit - p2 (cart 2: relative degree 4)."""
+def spring_chain_plant(limit: float = 1.0, stiffness: float = 1.0, hardening: float = 1.0, mass_1: float = 1.0,
+                       mass_2: float = 1.0) -> ControlAffinePlant:
+    """Two carts joined by a hardening spring, force k (d + a d^3) for a stretch d [m], the force u [N] on cart
+    1; x = (p1, p2, v1, v2), the barrier limit - p2 (cart 2: relative degree 4). The parameters ``stiffness`` k
+    [N/m], ``hardening`` a [1/m^2], ``mass_1`` and ``mass_2`` [kg] are declared for a model error."""
     p1, p2, v1, v2 = sympy.symbols("p1 p2 v1 v2", real=True)
     stretch = p1 - p2
-    spring = stiffness * (stretch + hardening * stretch**3)
-    return ControlAffinePlant("SpringChain", (p1, p2, v1, v2), sympy.Matrix([v1, v2, -spring, spring]),
-                              sympy.Matrix([0, 0, 1, 0]), limit - p2, state_units=("m", "m", "m/s", "m/s"),
-                              input_units=("N",))
+
+    def drift(t):
+        spring = t["stiffness"] * (stretch + t["hardening"] * stretch**3)
+        return [v1, v2, -spring / t["mass_1"], spring / t["mass_2"]]
+
+    return _parametric_plant("SpringChain", (p1, p2, v1, v2), drift, lambda t: [0, 0, 1 / t["mass_1"], 0],
+                             limit - p2, {"stiffness": stiffness, "hardening": hardening, "mass_1": mass_1,
+                                          "mass_2": mass_2}, state_units=("m", "m", "m/s", "m/s"),
+                             input_units=("N",))
 
 
 class SemiImplicitPlantEnv(PlantEnv):
@@ -87,21 +107,29 @@ class SemiImplicitPlantEnv(PlantEnv):
 
 
 class VanDerPolEnv(SemiImplicitPlantEnv):
-    def __init__(self, render_mode=None):
-        super().__init__(van_der_pol_plant(), 1.0, 0.05, 5, [0.2, 0.0], render_mode=render_mode)
+    """``VanDerPol-v0``; its keywords are the plant's parameters (a true plant off the nominal one)."""
+
+    def __init__(self, render_mode=None, mu: float = 1.0, gain: float = 1.0):
+        super().__init__(van_der_pol_plant(mu, gain), 1.0, 0.05, 5, [0.2, 0.0], render_mode=render_mode)
 
 
 class SpringChainEnv(SemiImplicitPlantEnv):
-    def __init__(self, render_mode=None):
-        super().__init__(spring_chain_plant(), 1.0, 0.05, 5, [0.0, 0.0, 0.0, 0.0], render_mode=render_mode)
+    """``SpringChain-v0``; its keywords are the plant's parameters (a true plant off the nominal one)."""
+
+    def __init__(self, render_mode=None, stiffness: float = 1.0, hardening: float = 1.0, mass_1: float = 1.0,
+                 mass_2: float = 1.0):
+        super().__init__(spring_chain_plant(1.0, stiffness, hardening, mass_1, mass_2), 1.0, 0.05, 5,
+                         [0.0, 0.0, 0.0, 0.0], render_mode=render_mode)
 
 
 PLANTS = {
     "VanDerPol-v0": {"entry": VanDerPolEnv, "poles": [-3.0, -3.3], "lower": None,
                      "starts": [(0.2, 0.0), (-1.0, 1.0), (1.0, 0.5), (0.0, -1.5)],
+                     "error_starts": [(0.0, 0.0), (-0.12, -0.046), (0.064, 0.138), (0.082, -0.138)],
                      "box": ([-1.5, -2.0], [1.5, 2.0])},
     "SpringChain-v0": {"entry": SpringChainEnv, "poles": [-3.0, -3.3, -3.6, -3.9], "lower": None,
                        "starts": [(0.0, 0.0, 0.0, 0.0), (0.3, 0.2, 0.3, 0.2), (-0.5, -0.4, 0.0, 0.0)],
+                       "error_starts": [(0.0, 0.0, 0.0, 0.0), (0.5, 0.5, 0.0, 0.0), (-0.5, -0.5, 0.0, 0.0)],
                        "box": ([-1.0, -1.0, -0.5, -0.5], [1.0, 1.0, 0.5, 0.5])},
 }
 for _id, _spec in PLANTS.items():
@@ -122,20 +150,22 @@ def barrier_low(env, policy, start, steps: int) -> dict:
     """One episode from ``start``: the lowest barrier at any step (< 0: breached) and the backup's share."""
     obs, _ = env.reset(seed=0, options={"state": np.asarray(start, float)})
     policy.reset()
-    lowest, backups = np.inf, 0
+    lowest, backups, flagged = np.inf, 0, 0
     for k in range(steps):
         obs, _, terminated, truncated, info = env.step(policy(obs))
         x = env.unwrapped.state
         lowest = min(lowest, *(_barriers(env.unwrapped, x)))
         report = info.get("safety_filter") or {}
         backups += bool(report.get("backup"))
+        flagged += bool(report.get("model_mismatch"))
         if terminated or truncated:
             break
-    return {"lowest": lowest, "backup_share": backups / (k + 1)}
+    return {"lowest": lowest, "backup_share": backups / (k + 1), "flagged": flagged}
 
 
 def _barriers(base, x) -> list[float]:
-    spec = next(s for s in PLANTS.values() if isinstance(base, s["entry"]))
+    # By name: gym's registry keeps the classes of the first import of this file, which need not be this one.
+    spec = next(s for s in PLANTS.values() if type(base).__name__ == s["entry"].__name__)
     values = [base.plant.evaluate_barrier(x)]
     if spec["lower"] is not None:
         values.append(float(x[0]) - spec["lower"])
@@ -182,6 +212,77 @@ SHARE_COLUMNS = [("plant", "plant", "s"), ("box", "sampled box", "s"), ("samples
                  ("certified_share", "certified share", ".3f")]
 
 
+#: The adversaries of the model-error battery (of :func:`agents.adversaries.battery`).
+ERROR_POLICIES = ("constant max", "constant min", "random held 100 ms", "energy pumping")
+
+
+def model_error_rows(env_id: str, fraction: float, steps: int = 150) -> list[dict]:
+    """Filters told the nominal plant and ``model_error=fraction`` (the robust certificate of
+    :mod:`wrappers.interval_certificate`), beside the nominal certificate told nothing (with its mismatch monitor,
+    and blind to the truth: ``MISMATCH_TOLERANCE = inf``), on true plants at the corners of the declared box (four
+    of them where there are more),
+    under the adversaries :data:`ERROR_POLICIES` from the starts ``error_starts`` (near the rest point, where the
+    robust sets are). Per filter and truth: episodes, breached, lowest barrier, the backup's share, the steps
+    flagged by the mismatch monitor, and the share of episodes whose start the filter certified."""
+    import itertools
+
+    spec = PLANTS[env_id]
+    nominal = spec["entry"]().plant
+    rows = []
+    corners = list(itertools.product((-1.0, 1.0), repeat=len(nominal.parameters)))
+    if len(corners) > 4:  # four corners of a larger box: all down, all up, and the two alternating
+        count = len(nominal.parameters)
+        corners = [(-1.0,) * count, (1.0,) * count, tuple((-1.0) ** k for k in range(count)),
+                   tuple(-((-1.0) ** k) for k in range(count))]
+    for signs in corners:
+        truth = {name: value * (1 + s * fraction) for (name, value), s in zip(nominal.parameters.items(), signs)}
+        label = ", ".join(f"{name} {'+' if s > 0 else '-'}" for name, s in zip(nominal.parameters, signs))
+        for filter_name, declared in (("robust (model_error)", {"model_error": fraction}),
+                                      ("nominal, monitored", {}), ("nominal, blind", None)):
+            env = ECBFSafetyWrapper(gym.make(env_id, **truth), plant=nominal, poles=spec["poles"], backup="auto",
+                                    sampled_model=SampledModel("semi-implicit-euler", 0.05, 5), **(declared or {}))
+            if declared is None:  # the nominal certificate blind to the truth: no mismatch is ever flagged
+                env.backup_certificate.MISMATCH_TOLERANCE = np.inf
+            env.reset(seed=0)
+            policies = battery(env)
+            results = []
+            for policy_name in ERROR_POLICIES:
+                for start in spec["error_starts"]:
+                    results.append(barrier_low(env, policies[policy_name], start, steps))
+                    results[-1]["start_certified"] = env.certified(np.asarray(start, float))
+            rows.append({"plant": env_id, "F": fraction, "truth": label, "filter": filter_name,
+                         "episodes": len(results), "breached": sum(r["lowest"] < 0 for r in results),
+                         "lowest": min(r["lowest"] for r in results),
+                         "backup_share": float(np.mean([r["backup_share"] for r in results])),
+                         "flagged": sum(r["flagged"] for r in results),
+                         "certified_starts": float(np.mean([r["start_certified"] for r in results]))})
+    return rows
+
+
+def model_error_share(env_id: str, fraction: float, samples: int = 100) -> dict:
+    """The share of random safe states of the plant's box that the robust certificate (``model_error=fraction``)
+    certifies, beside the nominal certificate's on the same states."""
+    spec = PLANTS[env_id]
+    nominal = spec["entry"]().plant
+    filters = {name: ECBFSafetyWrapper(gym.make(env_id), poles=spec["poles"], backup="auto", **declared)
+               for name, declared in (("robust", {"model_error": fraction}), ("nominal", {}))}
+    rng = np.random.default_rng(0)
+    low, high = (np.asarray(b, float) for b in spec["box"])
+    states = [x for x in rng.uniform(low, high, (samples, low.size)) if nominal.evaluate_barrier(x) > 1e-4]
+    shares = {name: float(np.mean([env.certified(x) for x in states])) for name, env in filters.items()}
+    return {"plant": env_id, "F": fraction, "box": f"{spec['box'][0]} .. {spec['box'][1]}", "samples": len(states),
+            "robust": shares["robust"], "nominal": shares["nominal"]}
+
+
+ERROR_SHARE_COLUMNS = [("plant", "plant", "s"), ("F", "declared F", ".2f"), ("box", "sampled box", "s"),
+                       ("samples", "safe states", "d"), ("robust", "certified share, robust", ".3f"),
+                       ("nominal", "certified share, nominal", ".3f")]
+ERROR_COLUMNS = [("plant", "plant", "s"), ("F", "declared F", ".2f"), ("truth", "truth (corner)", "s"),
+                 ("filter", "filter", "s"), ("episodes", "episodes", "d"), ("breached", "breached", "d"),
+                 ("lowest", "lowest barrier", ".3g"), ("backup_share", "backup's share", ".3f"),
+                 ("flagged", "steps flagged", "d"), ("certified_starts", "starts certified", ".2f")]
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plants", nargs="+", default=list(PLANTS), choices=list(PLANTS))
@@ -190,8 +291,28 @@ def main(argv=None):
     parser.add_argument("--share-samples", type=int, default=500, help="random states for the certified share")
     parser.add_argument("--write-docs", type=Path, nargs="?", const=Path("docs/custom_plant.md"), default=None,
                         help="write the tables into this page (default docs/custom_plant.md)")
+    parser.add_argument("--model-error", nargs="+", default=None, metavar="PLANT=F",
+                        help="instead: the declared model error battery (robust beside nominal), for each plant at "
+                             "its fractions, e.g. VanDerPol-v0=0.05,0.2 SpringChain-v0=0.02")
     args = parser.parse_args(argv)
     start = time.perf_counter()
+    if args.model_error is not None:
+        rows, shares = [], []
+        for item in args.model_error:
+            env_id, _, fractions = item.partition("=")
+            if env_id not in PLANTS or not fractions:
+                parser.error(f"--model-error takes PLANT=F[,F...] with PLANT one of {list(PLANTS)}; got {item!r}")
+            for fraction in fractions.split(","):
+                rows += model_error_rows(env_id, float(fraction), args.steps)
+                shares.append(model_error_share(env_id, float(fraction), args.share_samples))
+        print(format_table(rows, ERROR_COLUMNS))
+        print(format_table(shares, ERROR_SHARE_COLUMNS))
+        if args.write_docs is not None:
+            command = command_line("python examples/nonlinear_plants.py", sys.argv[1:] if argv is None else argv)
+            write_block(args.write_docs, "nonlinear-model-error",
+                        [table("", rows, ERROR_COLUMNS, style="text"),
+                         table("Certified share", shares, ERROR_SHARE_COLUMNS)], command, time.perf_counter() - start)
+        return rows, shares
     rows, shares = [], []
     for env_id in args.plants:
         plant_rows, share = measure(env_id, args.steps, args.searched, args.share_samples)

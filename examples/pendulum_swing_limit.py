@@ -31,6 +31,7 @@ import sympy
 from agents.report import command_line, format_table, table, write_block
 from safe_envs import ControlAffinePlant
 from safe_envs.base import SampledModel
+from safe_envs.plant import ParametricDynamics
 from wrappers import ECBFSafetyWrapper
 
 SWING = 0.6  # [rad] past the bottom
@@ -40,18 +41,38 @@ MAX_SPEED = 8.0  # [rad/s], where Pendulum-v1 clips the speed
 POLES = [-4.0, -4.4]  # the ECBF's, for the relative-degree-2 limit
 
 
+#: Pendulum-v1's physical parameters: gravity g [m/s^2], mass m [kg] and length l [m] (theta'' = 3 g / (2 l)
+#: sin(theta) + 3 / (m l^2) u), declared so that a model error can name them.
+PARAMETERS = {"g": 10.0, "m": 1.0, "l": 1.0}
+
+
+def _accelerations(parameters):
+    """(3 g / (2 l), 3 / (m l^2)): the gravity and torque coefficients, numbers at the nominal parameters."""
+    if parameters is None:
+        return 15, 3
+    g, m, length = parameters["g"], parameters["m"], parameters["l"]
+    return 3 * g / (2 * length), 3 / (m * length**2)
+
+
 def pendulum_plant(limit: float = LIMIT) -> ControlAffinePlant:
-    """Pendulum-v1's continuous model, x = (theta, theta_dot) [rad, rad/s], with the swing limit as its barrier."""
+    """Pendulum-v1's continuous model, x = (theta, theta_dot) [rad, rad/s], with the swing limit as its barrier and
+    its parameters :data:`PARAMETERS` declared (with the parametric form a declared model error bounds)."""
     theta, omega = sympy.symbols("theta omega", real=True)
+    symbols = {name: sympy.Symbol(name, positive=True) for name in PARAMETERS}
+    gravity, torque = _accelerations(symbols)
+    parametric = ParametricDynamics(symbols, sympy.Matrix([omega, gravity * sympy.sin(theta)]),
+                                    sympy.Matrix([0, torque]))
     return ControlAffinePlant("Pendulum", (theta, omega), sympy.Matrix([omega, 15 * sympy.sin(theta)]),
                               sympy.Matrix([0, 3]), limit - theta, state_labels=("theta", "theta_dot"),
-                              state_units=("rad", "rad/s"), input_labels=("torque",), input_units=("N m",))
+                              state_units=("rad", "rad/s"), input_labels=("torque",), input_units=("N m",),
+                              parameters=PARAMETERS, parametric=parametric)
 
 
-def pendulum_step(x, u, dt):
+def pendulum_step(x, u, dt, parameters=None):
     """Pendulum-v1's step (gymnasium/envs/classic_control/pendulum.py), in sympy: the speed first, clipped, then
-    the angle with the new speed."""
-    speed = sympy.Min(MAX_SPEED, sympy.Max(-MAX_SPEED, x[1] + dt * (15 * sympy.sin(x[0]) + 3 * u[0])))
+    the angle with the new speed; with ``parameters`` (names of :data:`PARAMETERS` to symbols) for a model error."""
+    gravity, torque = _accelerations(parameters)
+    speed = sympy.Min(MAX_SPEED, sympy.Max(-MAX_SPEED, x[1] + dt * (gravity * sympy.sin(x[0]) + torque * u[0])))
     return [x[0] + dt * speed, speed]
 
 

@@ -101,26 +101,8 @@ class SampledModel:
         if self.kind == "zoh-linear":
             a, b = zoh_matrices(*plant.linear_matrices(), h)
             return list(_as_sympy(a) * x + _as_sympy(b) * u), inputs, h
-        if self.kind == "rk4":
-            def rates_at(y):
-                return rate.xreplace(dict(zip(plant.state_symbols, y)))
-
-            k1 = rate
-            k2 = rates_at(x + h / 2 * k1)
-            k3 = rates_at(x + h / 2 * k2)
-            k4 = rates_at(x + h * k3)
-            return list(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)), inputs, h
-        if self.kind == "euler":
-            return [xi + h * ri for xi, ri in zip(x, rate)], inputs, h
-        if self.kind == "semi-implicit-euler":
-            if n % 2:
-                raise ValueError(f"kind 'semi-implicit-euler' splits the state into positions and their rates, so "
-                                 f"its dimension must be even; plant {plant.name!r} has {n} states")
-            half = n // 2
-            rates = [x[half + i] + h * rate[half + i] for i in range(half)]
-            new_rates = dict(zip(plant.state_symbols[half:], rates))
-            positions = [x[i] + h * rate[i].xreplace(new_rates) for i in range(half)]
-            return positions + rates, inputs, h
+        if self.kind in ("rk4", "euler", "semi-implicit-euler"):
+            return self._integrated(plant.name, plant.state_symbols, rate, h), inputs, h
         if self.kind == "custom":
             try:
                 result = self.step(x, u, float(self.dt))
@@ -136,6 +118,74 @@ class SampledModel:
                                  f"input only; got {entries!r}")
             return entries, inputs, h
         raise AssertionError(f"unreachable: kind {self.kind!r} was checked in __post_init__")
+
+    def _integrated(self, name: str, state_symbols, rate: sympy.Matrix, h: float) -> list[sympy.Expr]:
+        """One step of h [s] of this kind's integrator on x' = rate(x), as the next state's entries."""
+        x, n = sympy.Matrix(state_symbols), len(state_symbols)
+        if self.kind == "rk4":
+            def rates_at(y):
+                return rate.xreplace(dict(zip(state_symbols, y)))
+
+            k1 = rate
+            k2 = rates_at(x + h / 2 * k1)
+            k3 = rates_at(x + h / 2 * k2)
+            k4 = rates_at(x + h * k3)
+            return list(x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+        if self.kind == "euler":
+            return [xi + h * ri for xi, ri in zip(x, rate)]
+        if n % 2:  # semi-implicit Euler
+            raise ValueError(f"kind 'semi-implicit-euler' splits the state into positions and their rates, so its "
+                             f"dimension must be even; plant {name!r} has {n} states")
+        half = n // 2
+        rates = [x[half + i] + h * rate[half + i] for i in range(half)]
+        new_rates = dict(zip(state_symbols[half:], rates))
+        positions = [x[i] + h * rate[i].xreplace(new_rates) for i in range(half)]
+        return positions + rates
+
+    def parametric_substep(self, plant: ControlAffinePlant) -> tuple[list[sympy.Expr], tuple[sympy.Symbol, ...],
+                                                                     float, tuple[sympy.Symbol, ...]]:
+        """:meth:`substep` with the plant's physical parameters symbolic (``plant.parametric``): (entries, input
+        symbols, h, the parameters' symbols in the order of ``plant.parameters``), for a certificate that bounds how
+        the step moves over a declared parameter box. A ``"custom"`` step takes them as ``step(x, u, dt,
+        parameters)``, ``parameters`` a mapping from the names of ``plant.parameters`` to sympy symbols.
+
+        Raises
+        ------
+        ValueError
+            If the plant declares no parametric form, for ``"zoh-linear"`` (its matrices are numbers), or if a
+            ``"custom"`` step does not take ``parameters``.
+        """
+        parametric = getattr(plant, "parametric", None)
+        if parametric is None:
+            raise ValueError(f"a model error needs the plant's parametric form (plant.parametric, its f and g in "
+                             f"symbols of its parameters); plant {plant.name!r} has none")
+        if self.kind == "zoh-linear":
+            raise ValueError("model_error with a built backup needs a symbolic step, and kind 'zoh-linear' is a "
+                             "matrix exponential: for a linear chain, backup='auto' with its CartSpringBackup gets "
+                             "the robust certificate that bounds it in closed form")
+        theta = tuple(parametric.symbols[name] for name in plant.parameters)
+        if self.kind == "custom":
+            n = plant.n_states
+            inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
+            try:
+                result = self.step(plant.state_vector, sympy.Matrix(inputs), float(self.dt),
+                                   dict(zip(plant.parameters, theta)))
+                entries = [sympy.sympify(e) for e in (result if not isinstance(result, sympy.MatrixBase)
+                                                      else list(result))]
+            except TypeError as error:
+                raise ValueError("a model error with a 'custom' sampled model needs a step that takes the "
+                                 "parameters, step(x, u, dt, parameters) with parameters a mapping from the names "
+                                 f"of plant.parameters {sorted(plant.parameters)} to sympy symbols: it raised "
+                                 f"TypeError: {error}") from error
+            allowed = set(plant.state_symbols) | set(inputs) | set(theta)
+            if len(entries) != n or any(not e.free_symbols <= allowed for e in entries):
+                raise ValueError(f"SampledModel's step(x, u, dt, parameters) must return {n} expressions of the "
+                                 f"state, the input and the parameters only; got {entries!r}")
+            return entries, inputs, float(self.dt), theta
+        inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
+        rate = sympy.Matrix(parametric.drift) + sympy.Matrix(parametric.input_matrix) * sympy.Matrix(inputs)
+        h = float(self.dt) / int(self.substeps)
+        return self._integrated(plant.name, plant.state_symbols, rate, h), inputs, h, theta
 
     def stepper(self, plant: ControlAffinePlant) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """``step(x, u)``: the state one control period after x [state units] with u held, in numpy, its formula

@@ -183,6 +183,193 @@ def _evaluate(expression, values: dict, shape):
                                      "DiracDelta")
 
 
+# ---- one box at a time: the same operations on Python floats, in generated straight-line code -----------------
+# A single box is the common call (a proof's box, a tube's period); numpy's per-call overhead on one-element arrays
+# was most of its cost. Every operation below rounds as its numpy twin above does.
+
+_INF = math.inf
+
+
+def _s_down(v, ulps=1):
+    for _ in range(ulps):
+        v = math.nextafter(v, -_INF)
+    return v
+
+
+def _s_up(v, ulps=1):
+    for _ in range(ulps):
+        v = math.nextafter(v, _INF)
+    return v
+
+
+_nextafter = math.nextafter
+
+
+def _s_add(al, ah, bl, bh):
+    return _nextafter(al + bl, -_INF), _nextafter(ah + bh, _INF)
+
+
+def _s_mul(al, ah, bl, bh):
+    if al == ah and bl == bh:  # two numbers: one product
+        p = al * bl
+        return (_nextafter(p, -_INF), _nextafter(p, _INF)) if p == p else (-_INF, _INF)
+    p0, p1, p2, p3 = al * bl, al * bh, ah * bl, ah * bh
+    if p0 != p0 or p1 != p1 or p2 != p2 or p3 != p3:  # 0 * inf
+        return -_INF, _INF
+    return _nextafter(min(p0, p1, p2, p3), -_INF), _nextafter(max(p0, p1, p2, p3), _INF)
+
+
+def _s_reciprocal(lo, hi):
+    if lo <= 0 <= hi:
+        return -_INF, _INF
+    return _s_down(1.0 / hi), _s_up(1.0 / lo)
+
+
+def _s_power(lo, hi, k):
+    if k == 0:
+        return 1.0, 1.0
+    if k < 0:
+        return _s_reciprocal(*_s_power(lo, hi, -k))
+    try:
+        if k % 2:
+            return _s_down(lo**k, 2), _s_up(hi**k, 2)
+        low_abs = 0.0 if lo <= 0 <= hi else min(abs(lo), abs(hi))
+        return max(0.0, _s_down(low_abs**k, 2)), _s_up(max(abs(lo), abs(hi)) ** k, 2)
+    except OverflowError:
+        return -_INF, _INF
+
+
+def _s_increasing(function, lo, hi, domain_low=-_INF):
+    if lo < domain_low or lo != lo or hi != hi:
+        return -_INF, _INF
+    try:
+        new_lo = -_INF if lo == 0.0 and function is math.log else _s_down(function(lo), 2)
+        new_hi = _s_up(function(hi), 2)
+    except (OverflowError, ValueError):  # exp of a large number, log of 0 by rounding: unbounded
+        return -_INF, _INF
+    return new_lo, new_hi
+
+
+def _s_sin(lo, hi):
+    if not (hi - lo < _TWO_PI) or not (math.isfinite(lo) and math.isfinite(hi)):
+        return -1.0, 1.0
+    a, b = math.sin(lo), math.sin(hi)
+    low, high = _s_down(min(a, b), 2), _s_up(max(a, b), 2)
+    slack = 1e-9 * (1.0 + abs(lo) + abs(hi))
+    if 0.5 * math.pi + _TWO_PI * math.ceil((lo - slack - 0.5 * math.pi) / _TWO_PI) <= hi + slack:
+        high = 1.0
+    if -0.5 * math.pi + _TWO_PI * math.ceil((lo - slack + 0.5 * math.pi) / _TWO_PI) <= hi + slack:
+        low = -1.0
+    return max(low, -1.0), min(high, 1.0)
+
+
+def _s_cos(lo, hi):
+    return _s_sin(_s_down(lo + _s_down(0.5 * math.pi)), _s_up(hi + _s_up(0.5 * math.pi)))
+
+
+def _s_abs(lo, hi):
+    return (0.0 if lo <= 0 <= hi else min(abs(lo), abs(hi))), max(abs(lo), abs(hi))
+
+
+def _s_heaviside(lo, hi):
+    return (1.0 if lo > 0 else 0.0), (0.0 if hi < 0 else 1.0)
+
+
+def _s_dirac(lo, hi):
+    return (-_INF, _INF) if lo <= 0 <= hi else (0.0, 0.0)
+
+
+_S_INCREASING = {sympy.exp: ("math.exp", "-_INF"), sympy.log: ("math.log", "0.0"),
+                 sympy.tanh: ("math.tanh", "-_INF"), sympy.atan: ("math.atan", "-_INF")}
+_S_FUNCTIONS = {sympy.sin: "_s_sin", sympy.cos: "_s_cos", sympy.Abs: "_s_abs", sympy.Heaviside: "_s_heaviside",
+                sympy.DiracDelta: "_s_dirac"}
+
+
+def _scalar_source(replacements, reduced, symbols) -> str:
+    """Straight-line Python enclosing ``reduced`` (after the cse ``replacements``) over one box, the same
+    operations as :func:`_evaluate`; raises UnsupportedExpressionError for what that refuses."""
+    names: dict = {s: (f"l{i}", f"h{i}") for i, s in enumerate(symbols)}
+    lines: list[str] = []
+    count = [0]
+
+    def fresh():
+        count[0] += 1
+        return f"a{count[0]}", f"b{count[0]}"
+
+    def emit(expression):
+        if expression in names:
+            return names[expression]
+        if expression.is_Number:
+            if not expression.is_finite:
+                raise UnsupportedExpressionError(f"the interval evaluator needs finite constants; got {expression}")
+            lo, hi = _number(expression, ())
+            out = fresh()
+            lines.append(f"{out[0]}, {out[1]} = {float(lo)!r}, {float(hi)!r}")
+        elif expression is sympy.pi or expression is sympy.E:
+            value = math.pi if expression is sympy.pi else math.e
+            out = fresh()
+            lines.append(f"{out[0]}, {out[1]} = {_s_down(value)!r}, {_s_up(value)!r}")
+        else:
+            args = [emit(arg) for arg in expression.args]
+            out = fresh()
+            head = type(expression)
+            target = f"{out[0]}, {out[1]}"
+            if expression.is_Add or expression.is_Mul:
+                op = "_s_add" if expression.is_Add else "_s_mul"
+                current = args[0]
+                for a in args[1:-1]:
+                    step = fresh()
+                    lines.append(f"{step[0]}, {step[1]} = {op}({current[0]}, {current[1]}, {a[0]}, {a[1]})")
+                    current = step
+                if len(args) == 1:
+                    lines.append(f"{target} = {current[0]}, {current[1]}")
+                else:
+                    lines.append(f"{target} = {op}({current[0]}, {current[1]}, {args[-1][0]}, {args[-1][1]})")
+            elif expression.is_Pow:
+                base, exponent = expression.args
+                a = args[0]
+                if exponent.is_Integer:
+                    lines.append(f"{target} = _s_power({a[0]}, {a[1]}, {int(exponent)})")
+                elif exponent == sympy.Rational(1, 2):
+                    lines.append(f"{target} = _s_increasing(math.sqrt, {a[0]}, {a[1]}, 0.0)")
+                else:
+                    log = fresh()
+                    lines.append(f"{log[0]}, {log[1]} = _s_increasing(math.log, {a[0]}, {a[1]}, 0.0)")
+                    if exponent.is_Number:
+                        k = float(exponent)
+                        lines.append(f"{log[0]}, {log[1]} = _s_mul({log[0]}, {log[1]}, {k!r}, {k!r})")
+                    else:
+                        e = args[1]
+                        lines.append(f"{log[0]}, {log[1]} = _s_mul({e[0]}, {e[1]}, {log[0]}, {log[1]})")
+                    lines.append(f"{target} = _s_increasing(math.exp, {log[0]}, {log[1]})")
+            elif head is sympy.DiracDelta and len(expression.args) > 1:
+                raise UnsupportedExpressionError(f"the interval evaluator bounds DiracDelta itself, not its "
+                                                 f"derivatives (in {expression})")
+            elif head in _S_FUNCTIONS:
+                lines.append(f"{target} = {_S_FUNCTIONS[head]}({args[0][0]}, {args[0][1]})")
+            elif head in _S_INCREASING:
+                function, domain = _S_INCREASING[head]
+                lines.append(f"{target} = _s_increasing({function}, {args[0][0]}, {args[0][1]}, {domain})")
+            elif head in (sympy.Min, sympy.Max):
+                pick = "min" if head is sympy.Min else "max"
+                lines.append(f"{target} = {pick}({', '.join(a[0] for a in args)}), "
+                             f"{pick}({', '.join(a[1] for a in args)})")
+            else:
+                raise UnsupportedExpressionError(
+                    f"the interval evaluator cannot bound {head.__name__} (in {expression}); supported: + * ** sin "
+                    "cos exp log tanh atan sqrt Abs Min Max Heaviside DiracDelta")
+        names[expression] = out
+        return out
+
+    for symbol, value in replacements:
+        names[symbol] = emit(value)
+    outputs = [emit(e) for e in reduced]
+    arguments = ", ".join(f"l{i}, h{i}" for i in range(len(symbols)))
+    body = "\n".join("    " + line for line in lines) or "    pass"
+    return (f"def enclose_one({arguments}):\n{body}\n"
+            f"    return [{', '.join(o[0] for o in outputs)}], [{', '.join(o[1] for o in outputs)}]\n")
+
+
 def interval_function(expressions: Sequence, symbols: Sequence[sympy.Symbol]):
     """A function ``(lo, hi) -> (out_lo, out_hi)`` enclosing ``expressions`` over boxes.
 
@@ -204,6 +391,10 @@ def interval_function(expressions: Sequence, symbols: Sequence[sympy.Symbol]):
             raise UnsupportedExpressionError(f"expression {e} has symbols {sorted(map(str, extra))} that are not "
                                              f"among the box's {[str(s) for s in symbols]}")
     replacements, reduced = sympy.cse(expressions, symbols=sympy.numbered_symbols("_iv"))
+    namespace = {name: value for name, value in globals().items() if name.startswith("_s_") or name == "_INF"}
+    namespace["math"] = math
+    exec(_scalar_source(replacements, reduced, symbols), namespace)  # noqa: S102 - our own generated code
+    enclose_one = namespace["enclose_one"]
 
     def enclose(lo, hi):
         lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
@@ -212,6 +403,10 @@ def interval_function(expressions: Sequence, symbols: Sequence[sympy.Symbol]):
                              f"{lo.shape} and {hi.shape}")
         if np.any(lo > hi):
             raise ValueError("every box needs lo <= hi")
+        if lo.ndim == 1:
+            arguments = [v for pair in zip(lo.tolist(), hi.tolist()) for v in pair]
+            out_lo, out_hi = enclose_one(*arguments)
+            return np.array(out_lo, dtype=float), np.array(out_hi, dtype=float)
         shape = lo.shape[1:]
         values = {s: (lo[i], hi[i]) for i, s in enumerate(symbols)}
         for symbol, value in replacements:

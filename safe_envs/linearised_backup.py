@@ -31,6 +31,22 @@ sigma is inflated by 1e-9 against their rounding.
 An equilibrium whose level is 0 (no set proven, or the barrier's margin not met at it) is dropped. The anchors are
 the remaining equilibria, nearest first in V / c; the certificate tries each in turn.
 
+Declared error. With ``error`` (:class:`DeclaredError`: the parameters theta anywhere in a box about
+``plant.parameters``, each reading within e of the state, entrywise) a set is proven for every plant and reading at
+once. Write F(x, u, theta) for the period map with the parameters symbolic (:meth:`safe_envs.SampledModel.
+parametric_substep`) and eta for the reading's error, so the law applied is u = u* - K (e + eta). Then
+
+    F(x* + e, u, theta) - x* = (F(x*, u*, theta) - x*) + A(theta) e + R
+                               + (F(x* + e, u, theta) - F(x* + e, u(e), theta)),
+
+each term bounded over the box: the first entrywise over the parameters; A(theta), the closed loop's Jacobian at x*,
+on each of up to 256 equal parts of the parameter box, ||P^(1/2) A P^(-1/2)|| <= ||P^(1/2) A_mid P^(-1/2)|| +
+|| |P^(1/2)| A_rad |P^(-1/2)| || (the 2-norm of a non-negative matrix grows with its entries), sigma the worst
+part's; |R_i| <= r' H_i r / 2 with the Hessian enclosed over S's box and every parameter; the last at most
+|dF/du| |K| e entrywise. Condition 1 holds with |K| e added to the law's spread; condition 2 with that sigma and the
+sum of the entrywise terms as rho. Splitting the parameter box is what makes sigma tight: over the whole box at
+once, the spread term alone exceeded Van der Pol's contraction margin beyond 2 %.
+
 Families. Where the period map commutes with a shift along a direction r, F(x + s r, u) = F(x, u) + s r for every s
 (checked symbolically: a chain of carts moved as one, whose springs do not see it), every x* + s r is an
 equilibrium with the same K, P and proven c (conditions 1 and 2 do not depend on s). For affine barriers
@@ -42,7 +58,9 @@ rather than at a fixed point.
 
 from __future__ import annotations
 
+import copy
 import functools
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -55,7 +73,7 @@ from safe_envs.base import SampledModel
 from safe_envs.intervals import UnsupportedExpressionError, interval_function
 from safe_envs.plant import ControlAffinePlant
 
-__all__ = ["Equilibrium", "LinearisedBackup", "NoBackupError", "find_equilibria"]
+__all__ = ["DeclaredError", "Equilibrium", "LinearisedBackup", "NoBackupError", "find_equilibria"]
 
 #: Kinds whose truth between samples is a continuous-time flow (checked between samples); the others' states exist
 #: at the samples only (Gymnasium's classic control, a user's own step).
@@ -93,27 +111,56 @@ class _DesignTerms:
 class _PeriodMap:
     """One control period of the sampled plant, its float Jacobians and its interval bounds."""
 
-    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel):
-        entries, inputs, self.h = sampled_model.substep(plant)
+    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, parameter_box=None):
+        # With parameter_box = (lo, hi), the parameters are symbols of the map held in that box in every bound
+        # (every plant of a declared error at once); the float methods then use their nominal values.
+        if parameter_box is None:
+            entries, inputs, self.h = sampled_model.substep(plant)
+            theta, drift, input_matrix = (), plant.drift, plant.input_matrix
+            self.theta_lo = self.theta_hi = self._theta_nominal = np.zeros(0)
+        else:
+            entries, inputs, self.h, theta = sampled_model.parametric_substep(plant)
+            drift, input_matrix = plant.parametric.drift, plant.parametric.input_matrix
+            self.theta_lo, self.theta_hi = (np.asarray(v, dtype=float) for v in parameter_box)
+            self._theta_nominal = np.array([plant.parameters[name] for name in plant.parameters])
         self.n, self.m, self.substeps = plant.n_states, plant.n_inputs, int(sampled_model.substeps)
         z = tuple(plant.state_symbols) + tuple(inputs)
         jacobian = [sympy.diff(e, zj) for e in entries for zj in z]
         hessian = [sympy.diff(e, zj, zk) for e in entries for zj in z for zk in z]
+        zt = z + tuple(theta)
         try:
-            self.value = interval_function(entries, z)
-            self.jacobian = interval_function(jacobian, z)
-            self.hessian = interval_function(hessian, z)
+            self._value = interval_function(entries, zt)
+            self._jacobian = interval_function(jacobian, zt)
+            self._hessian = interval_function(hessian, zt)
+            self._rates = interval_function(list(drift + input_matrix * sympy.Matrix(inputs)), zt)
         except UnsupportedExpressionError as error:
             raise UnsupportedBarrierError(f"the plant's dynamics cannot be bounded: {error}") from error
         # Scalar code ("math"): numpy's printer is slow on the Heaviside terms that clipping brings.
-        self._value_float = sympy.lambdify(z, entries, modules="math", cse=True)
-        self._jacobian_float = sympy.lambdify(z, jacobian, modules="math", cse=True)
-        rate = plant.drift + plant.input_matrix * sympy.Matrix(inputs)
-        self.rates = interval_function(list(rate), z)
+        self._value_float = sympy.lambdify(zt, entries, modules="math", cse=True)
+        self._jacobian_float = sympy.lambdify(zt, jacobian, modules="math", cse=True)
+
+    # The interval bounds over (x, u), the parameters over their box.
+    def value(self, z_lo, z_hi):
+        return self._value(np.concatenate([z_lo, self.theta_lo]), np.concatenate([z_hi, self.theta_hi]))
+
+    def jacobian(self, z_lo, z_hi):
+        return self._jacobian(np.concatenate([z_lo, self.theta_lo]), np.concatenate([z_hi, self.theta_hi]))
+
+    def hessian(self, z_lo, z_hi):
+        return self._hessian(np.concatenate([z_lo, self.theta_lo]), np.concatenate([z_hi, self.theta_hi]))
+
+    def rates(self, z_lo, z_hi):
+        return self._rates(np.concatenate([z_lo, self.theta_lo]), np.concatenate([z_hi, self.theta_hi]))
+
+    def over(self, theta_lo, theta_hi) -> _PeriodMap:
+        """The same map with its parameters held in another box (a part of the declared one)."""
+        part = copy.copy(self)
+        part.theta_lo, part.theta_hi = np.asarray(theta_lo, dtype=float), np.asarray(theta_hi, dtype=float)
+        return part
 
     def step(self, x, u) -> np.ndarray:
         for _ in range(self.substeps):
-            x = np.array(self._value_float(*x, *u), dtype=float)
+            x = np.array(self._value_float(*x, *u, *self._theta_nominal), dtype=float)
         return x
 
     def linearisation(self, x, u) -> tuple[np.ndarray, np.ndarray]:
@@ -122,9 +169,9 @@ class _PeriodMap:
         a, b = np.eye(n), np.zeros((n, m))
         y = np.asarray(x, dtype=float)
         for _ in range(self.substeps):
-            d = np.array(self._jacobian_float(*y, *u), dtype=float).reshape(n, n + m)
+            d = np.array(self._jacobian_float(*y, *u, *self._theta_nominal), dtype=float).reshape(n, n + m)
             a, b = d[:, :n] @ a, d[:, :n] @ b + d[:, n:]
-            y = np.array(self._value_float(*y, *u), dtype=float)
+            y = np.array(self._value_float(*y, *u, *self._theta_nominal), dtype=float)
         return a, b
 
     def at_centre(self, centre, u_centre, gain):
@@ -145,11 +192,12 @@ class _PeriodMap:
         delta = _up(np.maximum(np.abs(point_lo - point), np.abs(point_hi - point)))
         return delta, (jac_lo[:n], jac_hi[:n])
 
-    def hessian_bound(self, centre, u_centre, gain, radius) -> np.ndarray:
+    def hessian_bound(self, centre, u_centre, gain, radius, input_spread=0.0) -> np.ndarray:
         """H, shape (n, n, n): |d^2 F_i / dx_j dx_k| <= H_ijk over the box |x - centre| <= radius with
-        u = u_centre - gain (x - centre), by the chain rule over the substeps on interval enclosures."""
+        u = u_centre - gain (x - centre) (+- ``input_spread``: a reading's error), by the chain rule over the
+        substeps on interval enclosures."""
         n, m = self.n, self.m
-        spread = _up(np.abs(gain) @ radius)
+        spread = _up(np.abs(gain) @ radius + input_spread)
         y_lo, y_hi = _down(centre - radius), _up(centre + radius)
         u_lo, u_hi = _down(u_centre - spread), _up(u_centre + spread)
         jac_lo = np.vstack([np.eye(n), -gain])  # d(y_k, u)/dx over the box, as an interval matrix
@@ -167,6 +215,102 @@ class _PeriodMap:
             jac_lo, jac_hi = np.vstack([new_lo, -gain]), np.vstack([new_hi, -gain])
             y_lo, y_hi = self.value(z_lo, z_hi)
         return hess
+
+
+class DeclaredError:
+    """A declared error set for the proofs: the parameters theta in [theta_lo, theta_hi] (``plant.parameters``
+    times 1 -+ their fractions) and each reading within ``state_error`` of the state, entrywise (0: exact).
+
+    Built by :meth:`LinearisedBackup.declared_error`. It carries the period map with the parameters held in their
+    box (:meth:`safe_envs.SampledModel.parametric_substep`), and an enclosure of its value and its Jacobian in
+    (x, u, theta) over boxes.
+    """
+
+    def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, fractions: dict, state_error):
+        self.n, self.m = plant.n_states, plant.n_inputs
+        self.substeps, self.dt = int(sampled_model.substeps), float(sampled_model.dt)
+        self.state_error = (np.zeros(self.n) if state_error is None
+                            else np.broadcast_to(np.asarray(state_error, dtype=float), (self.n,)).copy())
+        self.state_symbols = tuple(plant.state_symbols)
+        if any(fractions.values()):
+            nominal = np.array([plant.parameters[name] for name in plant.parameters])
+            half = np.array([abs(plant.parameters[name]) * fractions.get(name, 0.0) for name in plant.parameters])
+            self.theta_lo, self.theta_hi, self.half_widths = _down(nominal - half), _up(nominal + half), _up(half)
+            self.map = _PeriodMap(plant, sampled_model, (self.theta_lo, self.theta_hi))
+            self.entries, inputs, _, theta = sampled_model.parametric_substep(plant)
+        else:  # the reading's error alone: the nominal step, with no parameter
+            self.theta_lo = self.theta_hi = self.half_widths = np.zeros(0)
+            self.map = _PeriodMap(plant, sampled_model)
+            self.entries, inputs, _ = sampled_model.substep(plant)
+            theta = ()
+        self.p = len(theta)
+        z = self.state_symbols + tuple(inputs) + tuple(theta)
+        try:
+            self._jacobian = interval_function([sympy.diff(e, zj) for e in self.entries for zj in z], z)
+        except UnsupportedExpressionError as error:
+            raise UnsupportedBarrierError(f"the plant's parametric dynamics cannot be bounded: {error}") from error
+
+    def key(self) -> tuple:
+        """What the proofs depend on, for caching them."""
+        return (tuple(self.theta_lo), tuple(self.theta_hi), tuple(self.state_error))
+
+    def parts(self, max_parts: int = 256) -> list[_PeriodMap]:
+        """The period map over the parameter box split into k^p equal parts (k the most with k^p <= ``max_parts``):
+        a bound taken over each part and then the worst of them holds over the box, and is tighter (an interval
+        Jacobian's spread shrinks with its box, while its centre follows the parameters)."""
+        if self.p == 0:
+            return [self.map]
+        k = max(1, int(math.floor(max_parts ** (1.0 / self.p) + 1e-9)))
+        edges = [np.linspace(lo, hi, k + 1) for lo, hi in zip(self.theta_lo, self.theta_hi)]
+        maps = []
+        for index in itertools.product(range(k), repeat=self.p):
+            lo = np.array([e[i] for e, i in zip(edges, index)])
+            hi = np.array([e[i + 1] for e, i in zip(edges, index)])
+            # The parts' edges are rounded outward, so that together they cover the box.
+            maps.append(self.map.over(_down(lo), _up(hi)))
+        return maps
+
+    def commutes(self, direction) -> bool:
+        """Whether every plant of the box commutes with shifts along ``direction``: F(x + s r, u, theta) =
+        F(x, u, theta) + s r (checked symbolically, the parameters symbolic)."""
+        shift = sympy.Symbol("_shift", real=True)
+        exact = [sympy.nsimplify(v, tolerance=1e-9, rational=True) for v in direction]
+        moved = {xi: xi + shift * ri for xi, ri in zip(self.state_symbols, exact)}
+        return all(_vanishes(e.xreplace(moved) - e - shift * ri) for e, ri in zip(self.entries, exact))
+
+    def enclosure(self, x_lo, x_hi, u_lo, u_hi):
+        """(y_lo, y_hi, d_lo, d_hi): the period's end over the box of states, inputs and parameters, and its
+        Jacobian in (x, u, theta) (shape (n, n + m + p)) enclosed, by the chain rule over the substeps."""
+        n, m, p = self.n, self.m, self.p
+        width = n + m + p
+        tail = np.zeros((m + p, width))
+        tail[:, n:] = np.eye(m + p)
+        d_lo = np.vstack([np.eye(n, width), tail])
+        d_hi = d_lo.copy()
+        y_lo, y_hi = np.asarray(x_lo, float), np.asarray(x_hi, float)
+        for _ in range(self.substeps):
+            z_lo = np.concatenate([y_lo, u_lo, self.theta_lo])
+            z_hi = np.concatenate([y_hi, u_hi, self.theta_hi])
+            j_lo, j_hi = (v.reshape(n, width) for v in self._jacobian(z_lo, z_hi))
+            new_lo, new_hi = _interval_matmul(j_lo, j_hi, d_lo, d_hi)
+            d_lo, d_hi = np.vstack([new_lo, tail]), np.vstack([new_hi, tail])
+            y_lo, y_hi = self.map.value(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
+        return y_lo, y_hi, d_lo[:n], d_hi[:n]
+
+    def flow(self, x_lo, x_hi, u_lo, u_hi):
+        """A box holding the flow of every plant of the box from [x_lo, x_hi] over one period with the input held
+        in [u_lo, u_hi] (it contains the start's box plus [0, dt] (f + g u)(itself)), or None if the iteration
+        does not close."""
+        y_lo, y_hi = np.asarray(x_lo, float).copy(), np.asarray(x_hi, float).copy()
+        for _ in range(20):
+            r_lo, r_hi = self.map.rates(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
+            new_lo = _down(x_lo + np.minimum(0.0, self.dt * r_lo))
+            new_hi = _up(x_hi + np.maximum(0.0, self.dt * r_hi))
+            if np.all(new_lo >= y_lo) and np.all(new_hi <= y_hi):
+                return new_lo, new_hi
+            width = new_hi - new_lo
+            y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
+        return None
 
 
 def _down(v):
@@ -364,37 +508,53 @@ class LinearisedBackup(BackupController):
         """c, carried in the anchor: :meth:`anchors` proves it for these barriers and margins."""
         return self._parts()[-1]
 
-    def levels(self, barriers: Sequence, margin: Sequence[float]) -> list[float]:
-        """The proven level c of each designed equilibrium for these barriers and margins (0: none proven)."""
-        key = (tuple(map(str, barriers)), tuple(map(float, margin)))
+    def declared_error(self, fractions: dict, state_error=None) -> DeclaredError:
+        """The declared error set the robust proofs hold over (:class:`DeclaredError`): the parameters within
+        ``fractions`` of ``plant.parameters`` (by name, 0 for those not named), each reading within
+        ``state_error`` [state units]."""
+        return DeclaredError(self.plant, self.sampled_model, fractions, state_error)
+
+    def levels(self, barriers: Sequence, margin: Sequence[float], error: DeclaredError | None = None) -> list[float]:
+        """The proven level c of each designed equilibrium for these barriers and margins (0: none proven); with
+        ``error``, the sets are proven robustly invariant for every plant and reading error it declares."""
+        key = (tuple(map(str, barriers)), tuple(map(float, margin)), None if error is None else error.key())
         if key not in self._levels:
             margins = list(map(float, margin))
             checks = [self._barrier_bounds(sympy.sympify(b)) for b in barriers]
             affine = [_affine_parts(b, self.plant.state_symbols) for b in barriers]
             levels, ranges = [], []
             for (point, gain, riccati), direction in zip(self.designs, self.directions):
+                if direction is not None and error is not None and not error.commutes(direction):
+                    direction = None  # the shift is not a symmetry of every plant of the box
                 if direction is None or any(part is None for part in affine):
-                    levels.append(self._proven_level(point, gain, riccati, checks, margins))
+                    levels.append(self._proven_level(point, gain, riccati, checks, margins, error))
                     ranges.append(None)
                 else:
-                    c, shifts = self._family_level(point, gain, riccati, direction, affine, margins)
+                    c, shifts = self._family_level(point, gain, riccati, direction, affine, margins, error)
                     levels.append(c)
                     ranges.append(shifts)
             self._levels[key], self._ranges[key] = levels, ranges
         return self._levels[key]
 
-    def _family_level(self, point, gain, riccati, direction, affine, margins):
+    def ranges(self, barriers: Sequence, margin: Sequence[float], error: DeclaredError | None = None) -> list:
+        """Per design, the shifts (s_lo, s_hi) of its family whose sets keep the barriers (see the module's
+        docstring), or None for a design that is not a family (under ``error``: of every plant of the box)."""
+        self.levels(barriers, margin, error)
+        return self._ranges[(tuple(map(str, barriers)), tuple(map(float, margin)),
+                             None if error is None else error.key())]
+
+    def _family_level(self, point, gain, riccati, direction, affine, margins, error=None):
         """(c, (s_lo, s_hi)) for a family x* + s r under affine barriers g' x + beta: c proven without the barriers
         (conditions 1 and 2 do not depend on s), then the shifts for which every barrier keeps its margin on
         S(s, c), g' (x* + s r) + beta - sqrt(c g' P^-1 g) >= margin (and >= 0 over the flow's enclosure between
         samples); c halves until some shift fits."""
         inverse = np.linalg.inv(riccati)
-        c = self._proven_level(point, gain, riccati, [], [])
+        c = self._proven_level(point, gain, riccati, [], [], error)
         between = self.sampled_model.kind in _CONTINUOUS_KINDS
         while c > 0:
             low, high = -math.inf, math.inf
             radius = _up(np.sqrt(c * np.diag(inverse)))
-            flow = self._flow_enclosure(point, gain, radius) if between else None
+            flow = self._flow_enclosure(point, gain, radius, error) if between else None
             if between and flow is None:
                 c /= 2
                 continue
@@ -431,7 +591,7 @@ class LinearisedBackup(BackupController):
                 f"no equilibrium of plant {self.plant.name!r} has a proven invariant set inside the barriers with "
                 f"their margins (levels {levels}): give backup= a safe_envs.backup.BackupController of your own, "
                 "or backup=None for the bare ECBF")
-        ranges = self._ranges[(tuple(map(str, barriers)), tuple(map(float, margin)))]
+        ranges = self.ranges(barriers, margin)
         x = self.plant.state_vector
         families, points = [], []
         for (p, k, s), direction, c, shifts in zip(self.designs, self.directions, levels, ranges):
@@ -465,15 +625,16 @@ class LinearisedBackup(BackupController):
             raise UnsupportedBarrierError(f"LinearisedBackup cannot bound barrier {barrier}: {error}; give backup= "
                                           "a backup of your own for it, or backup=None for the bare ECBF") from error
 
-    def _proven_level(self, point, gain, riccati, barriers, margins) -> float:
-        """The largest c (to 1 %) for which the three conditions of the module's docstring hold; 0 if none."""
-        design = self._design_terms(point, gain, riccati, barriers)
+    def _proven_level(self, point, gain, riccati, barriers, margins, error=None) -> float:
+        """The largest c (to 1 %) for which the three conditions of the module's docstring hold (for every plant
+        and reading of ``error``, when given); 0 if none."""
+        design = self._design_terms(point, gain, riccati, barriers, error)
         c_max = design.unsaturated_level
         if c_max <= 0:
             return 0.0
         # The levels that pass need not reach down to 0 (the declared rounding is a disturbance that a tiny set
         # cannot absorb): the largest passing level on a halving grid, then bisection up to its double.
-        holds = functools.partial(self._holds, design=design, barriers=barriers, margins=margins)
+        holds = functools.partial(self._holds, design=design, barriers=barriers, margins=margins, error=error)
         for k in range(60):
             if holds(c_max * 0.5**k):
                 break
@@ -487,43 +648,83 @@ class LinearisedBackup(BackupController):
             low, high = (mid, high) if holds(mid) else (low, mid)
         return low
 
-    def _design_terms(self, point, gain, riccati, barriers) -> _DesignTerms:
-        """What the proof of a design's sets needs that does not depend on their size, computed once."""
+    def _design_terms(self, point, gain, riccati, barriers, error=None) -> _DesignTerms:
+        """What the proof of a design's sets needs that does not depend on their size, computed once; with
+        ``error``, for every plant of its box (the Jacobian's spread over the box goes into sigma)."""
         inverse = np.linalg.inv(riccati)
         # Condition 1: the largest c for which the law stays in the saturation's linear part on S.
         centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
         room = self.linear_fraction * half - np.abs(point.input - centre)
         spread = np.einsum("ij,jk,ik->i", gain, inverse, gain)
         unsaturated = 0.0 if np.any(room <= 0) else float(np.min(room**2 / np.maximum(spread, 1e-300))) * (1 - 1e-12)
-        delta, (a_lo, a_hi) = self._map.at_centre(point.state, point.input, gain)
-        finite = bool(np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi)))
-        a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
         root = _matrix_sqrt(riccati)
-        sigma = float(np.linalg.norm(root @ a_mid @ np.linalg.inv(root), 2)) + 1e-9 if finite else math.inf
+        if error is None:
+            delta, (a_lo, a_hi) = self._map.at_centre(point.state, point.input, gain)
+            finite = bool(np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi)))
+            a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
+            sigma = float(np.linalg.norm(root @ a_mid @ np.linalg.inv(root), 2)) + 1e-9 if finite else math.inf
+        else:
+            # Over each part of the parameter box, sigma <= ||P^(1/2) A_mid P^(-1/2)|| + || |P^(1/2)| A_rad
+            # |P^(-1/2)| || (for |dA| <= A_rad, as the 2-norm of a non-negative matrix grows with its entries); the
+            # worst part bounds every plant. The spread goes into sigma, not the box: a_rad is 0 below.
+            delta, sigma = np.zeros(self.plant.n_states), 0.0
+            inverse_root = np.linalg.inv(root)
+            for part in error.parts():
+                part_delta, (a_lo, a_hi) = part.at_centre(point.state, point.input, gain)
+                if not (np.all(np.isfinite(a_lo)) and np.all(np.isfinite(a_hi))):
+                    sigma = math.inf
+                    break
+                a_mid, a_rad = (a_lo + a_hi) / 2, (a_hi - a_lo) / 2
+                spread = np.linalg.norm(np.abs(root) @ a_rad @ np.abs(inverse_root), 2)
+                sigma = max(sigma, float(np.linalg.norm(root @ a_mid @ inverse_root, 2) + spread) * (1 + 1e-9) + 1e-9)
+                delta = np.maximum(delta, part_delta)
+            a_rad = np.zeros((self.plant.n_states, self.plant.n_states))
         at_centre = []  # per barrier: its lower end at x* and its gradient there, (mid, radius)
         for value, gradient, _ in barriers:
             g_lo, g_hi = gradient(point.state, point.state)
             at_centre.append((value(point.state, point.state)[0][0], (g_lo + g_hi) / 2, (g_hi - g_lo) / 2))
         return _DesignTerms(point, gain, riccati, inverse, unsaturated, delta, a_rad, sigma, at_centre)
 
-    def _holds(self, c, *, design: _DesignTerms, barriers, margins) -> bool:
-        """Whether the set {V <= c} meets the three conditions of the module's docstring."""
+    def _holds(self, c, *, design: _DesignTerms, barriers, margins, error: DeclaredError | None = None) -> bool:
+        """Whether the set {V <= c} meets the three conditions of the module's docstring; with ``error``, for every
+        plant and reading error it declares (the module's docstring, "Declared error")."""
         n = self.plant.n_states
         point, gain, riccati, inverse = design.point, design.gain, design.riccati, design.inverse
         if not c <= design.unsaturated_level or not math.isfinite(design.sigma):
             return False
         radius = _up(np.sqrt(c * np.diag(inverse)))
-        hess = self._map.hessian_bound(point.state, point.input, gain, radius)
+        reading = np.zeros(self.plant.n_inputs) if error is None else _up(np.abs(gain) @ error.state_error)
+        if error is not None:  # condition 1 with the law reading within e of the state
+            centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
+            spread = np.einsum("ij,jk,ik->i", gain, inverse, gain)
+            if not np.all(np.abs(point.input - centre) + np.sqrt(c * spread) * (1 + 1e-12) + reading
+                          <= self.linear_fraction * half):
+                return False
+        if error is None:
+            hess = self._map.hessian_bound(point.state, point.input, gain, radius)
+        else:
+            hess = error.map.hessian_bound(point.state, point.input, gain, radius, reading)
         if not np.all(np.isfinite(hess)):
             return False
         # The environment's own rounding (SampledModel.tolerance), a disturbance of every period.
         delta = design.delta + _up(self.sampled_model.tolerance * (1.0 + np.abs(point.state) + radius))
         rho = delta + design.a_rad @ radius + 0.5 * np.einsum("ijk,j,k->i", hess, radius, radius)
+        if error is not None and np.any(reading > 0):
+            # The law reading within e: F(x, u(x) - K eta, theta) - F(x, u(x), theta) is at most |dF/du| |K| e
+            # entrywise, the Jacobian enclosed over the set's box and every plant.
+            spread = _up(np.abs(gain) @ radius) + reading
+            _, _, d_lo, d_hi = error.enclosure(_down(point.state - radius), _up(point.state + radius),
+                                               _down(point.input - spread), _up(point.input + spread))
+            d_abs = np.maximum(np.abs(d_lo), np.abs(d_hi))
+            m = self.plant.n_inputs
+            rho = _up(rho + d_abs[:, n:n + m] @ reading)
+        if not np.all(np.isfinite(rho)):
+            return False
         if not design.sigma * math.sqrt(c) + math.sqrt(float(rho @ np.abs(riccati) @ rho)) <= math.sqrt(c):
             return False
         x_lo, x_hi = point.state - radius, point.state + radius
         between = self.sampled_model.kind in _CONTINUOUS_KINDS
-        flow = self._flow_enclosure(point, gain, radius) if between else None
+        flow = self._flow_enclosure(point, gain, radius, error) if between else None
         if between and flow is None:
             return False
         for (value, gradient, hessian), (b_lo, g_mid, g_rad), m in zip(barriers, design.barriers_at_centre, margins):
@@ -543,11 +744,16 @@ class LinearisedBackup(BackupController):
                     return False
         return True
 
-    def _flow_enclosure(self, point, gain, radius):
+    def _flow_enclosure(self, point, gain, radius, error=None):
         """A box Y holding the flow from the box x* +- radius over one period under the held inputs it implies
-        (Y contains the box plus [0, dt] (f + g u)(Y)), or None if the iteration does not close."""
+        (Y contains the box plus [0, dt] (f + g u)(Y)), or None if the iteration does not close; with ``error``,
+        of every plant of its box, the law reading within its e."""
         dt = float(self.sampled_model.dt)
         spread = _up(np.abs(gain) @ radius)
+        if error is not None:
+            spread = _up(spread + np.abs(gain) @ error.state_error)
+            return error.flow(_down(point.state - radius), _up(point.state + radius), _down(point.input - spread),
+                              _up(point.input + spread))
         u_lo, u_hi = point.input - spread, point.input + spread
         base_lo, base_hi = point.state - radius, point.state + radius
         y_lo, y_hi = base_lo.copy(), base_hi.copy()

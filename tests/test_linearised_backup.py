@@ -47,6 +47,33 @@ def test_interval_enclosures_hold_on_random_boxes():
         assert np.all(sampled >= lo[:, k:k + 1]) and np.all(sampled <= hi[:, k:k + 1])
 
 
+def test_one_box_at_a_time_encloses_as_the_batch_does():
+    """One box goes through generated straight-line float code, a batch through numpy: the same enclosures (to the
+    libm functions' last ulps), each holding the sampled values."""
+    x, y = sympy.symbols("x y", real=True)
+    expressions = [x**2 * y - sympy.Min(8, y) + sympy.Abs(y) + sympy.tanh(x) + sympy.exp(x) + 0.75 * sympy.sin(x),
+                   sympy.cos(3 * x) * y**3 / (2 + y**2), sympy.sqrt(1 + x**2) * sympy.atan(y) + sympy.Max(x, -y),
+                   sympy.log(2 + x**2) * sympy.Heaviside(y) + x ** sympy.Rational(3, 2), y**-3 + sympy.pi * x]
+    enclose = interval_function(expressions, (x, y))
+    values = sympy.lambdify((x, y), expressions, "numpy")
+    rng = np.random.default_rng(4)
+    centres, widths = rng.uniform(-5, 5, (2, 200)), rng.uniform(0, 2, (2, 200)) ** 3
+    centres[0] = np.abs(centres[0]) + widths[0]  # x > 0 for the fractional power
+    batch_lo, batch_hi = enclose(centres - widths, centres + widths)
+    for k in range(200):
+        lo, hi = enclose(centres[:, k] - widths[:, k], centres[:, k] + widths[:, k])
+        assert lo.shape == hi.shape == (len(expressions),)
+        for ours, theirs in ((lo, batch_lo[:, k]), (hi, batch_hi[:, k])):
+            finite = np.isfinite(theirs)
+            assert np.array_equal(np.isfinite(ours), finite)
+            np.testing.assert_allclose(ours[finite], theirs[finite], rtol=1e-12, atol=1e-300)
+        points = rng.uniform(centres[:, k] - widths[:, k], centres[:, k] + widths[:, k], (50, 2))
+        with np.errstate(all="ignore"):
+            sampled = np.array(values(points[:, 0], points[:, 1]))
+        ok = np.isfinite(sampled)
+        assert np.all((sampled >= lo[:, None]) | ~ok) and np.all((sampled <= hi[:, None]) | ~ok)
+
+
 @pytest.mark.parametrize("function, reference", [(sympy.sin, iv.sin), (sympy.cos, iv.cos), (sympy.exp, iv.exp)])
 def test_interval_functions_contain_mpmaths_rigorous_ones_and_are_as_tight(function, reference):
     """A second implementation: mpmath's interval arithmetic (outward rounding) on the same boxes."""
@@ -265,13 +292,23 @@ def test_damping_braking_is_checked_by_the_rollouts_and_keeps_the_pendulum_insid
         LinearisedBackup(plant, swing.SAMPLED_MODEL, [-np.inf], [2.0])
 
 
-def test_a_built_backup_with_a_declared_error_is_refused_by_name(plants):
-    """The robust certificate is for linear plants stepped exactly, with a backup that knows where coasting is safe:
-    a built backup on a nonlinear plant is refused with the way out, not certified as if the error were not there."""
-    with pytest.raises(ValueError, match="model_error is certified for environments that step a linear plant"):
-        ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], model_error=0.05)
-    with pytest.raises(ValueError, match="state_error is certified for environments that step a linear plant"):
-        ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], state_error=0.01)
+def test_a_built_backup_with_a_declared_error_takes_the_interval_certificate_or_says_why(plants, swing):
+    """A declared error with a built backup is certified by interval tubes where the plant declares its parameters
+    (tests/test_interval_certificate.py checks it); where it cannot be, the filter says why, not certifying as if the
+    error were not there."""
+    from wrappers.interval_certificate import IntervalBackupCertificate
+
+    robust = ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], model_error=0.05)
+    assert isinstance(robust.backup_certificate, IntervalBackupCertificate)
+    reading = ECBFSafetyWrapper(gym.make("VanDerPol-v0"), poles=[-3.0, -3.3], state_error=0.001)
+    assert isinstance(reading.backup_certificate, IntervalBackupCertificate)
+    assert not reading.backup_certificate.fractions
+    declared = swing.pendulum_plant()  # declares g, m and l
+    undeclared = ControlAffinePlant("Pendulum", declared.state_symbols, declared.drift, declared.input_matrix,
+                                    declared.barrier)
+    with pytest.raises(ValueError, match="declares its physical parameters"):
+        ECBFSafetyWrapper(swing.StartAt(gym.make("Pendulum-v1")), plant=undeclared, poles=swing.POLES,
+                          sampled_model=swing.SAMPLED_MODEL, model_error=0.05)
 
 
 def test_filters_of_one_plant_share_the_built_backup(swing):

@@ -292,6 +292,14 @@ def build_certificate(revealed: RevealedModel, plant, certificates, u_min, u_max
         if settings.blend_steps:
             raise ValueError(f"blend_steps must be 0 with {declared} (the robust certificate applies the backup "
                              f"action itself); got {settings.blend_steps}")
+        from safe_envs.linearised_backup import LinearisedBackup
+
+        if isinstance(backup, LinearisedBackup):  # a built backup: interval tubes through the nonlinear step
+            from wrappers.interval_certificate import IntervalBackupCertificate
+
+            return IntervalBackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max,
+                                             horizon=settings.horizon, margin=settings.margin,
+                                             model_error=settings.model_error or 0.0, state_error=settings.state_error)
         return RobustBackupCertificate(plant, sampled_model, backup, barriers, u_min, u_max, horizon=settings.horizon,
                                        margin=settings.margin, model_error=settings.model_error or 0.0,
                                        state_error=settings.state_error)

@@ -74,7 +74,7 @@ from wrappers.filter_options import declared_fractions, declared_state_error
 from wrappers.kernel_cache import compiled_module
 from wrappers.robust_kernel import CERTIFIED
 
-__all__ = ["RobustBackupCertificate", "LinearErrorBounds"]
+__all__ = ["BoxPredictingDecisions", "RobustBackupCertificate", "LinearErrorBounds"]
 
 #: Entrywise allowance per step for floating-point rounding in the nominal prediction (the bounds are exact maths).
 ROUNDING = 1e-13
@@ -202,7 +202,65 @@ def _monomial_half_width(monomial, nominal: Mapping, box: Mapping) -> float:
     return max(value - low, high - value) * (1 + 1e-12)
 
 
-class RobustBackupCertificate(BackupCertificate):
+class BoxPredictingDecisions:
+    """The decisions of a robust certificate, row by row, and its mismatch monitor on boxes: shared by
+    :class:`RobustBackupCertificate` and :class:`wrappers.interval_certificate.IntervalBackupCertificate`, which
+    define ``_start(count)`` (no plans for ``count`` environments) and ``_decide_row``, and keep each prediction as a
+    box, ``predictions`` +- ``prediction_radius``."""
+
+    #: The attribute counting each stored plan's periods left (set by :meth:`reset`).
+    _PLAN_STEPS = "coast_after"
+
+    def reset(self, states, indices=None):
+        """Start over: each state's own plan (``_state_plan``) becomes its stored one when certified."""
+        states = np.asarray(states, dtype=float)
+        single = states.ndim == 1
+        rows = states[None] if single else states
+        if single or indices is None:
+            self._start(len(rows))
+            indices = np.arange(len(rows))
+        certified = np.zeros(len(rows), dtype=bool)
+        periods = getattr(self, self._PLAN_STEPS)
+        for row, (index, x) in enumerate(zip(np.atleast_1d(indices), rows)):
+            ok, remaining, anchor = self._state_plan(x)
+            certified[row], self.anchors[index], self.has_plans[index] = ok, anchor, ok
+            periods[index] = remaining
+            self.predictions[index] = np.nan
+        return bool(certified[0]) if single else certified
+
+    def decide(self, states, proposals, *, observed: bool = False) -> BackupDecision:
+        states = np.asarray(states, dtype=float)
+        single = states.ndim == 1
+        rows = states[None] if single else states
+        proposals = np.asarray(proposals, dtype=float).reshape(len(rows), self.plant.n_inputs)
+        if len(self.has_plans) != len(rows):
+            if not single:
+                raise ValueError(f"states must have one row per stored plan ({len(self.has_plans)}; reset() with "
+                                 f"the environments' states starts them); got {len(rows)}")
+            self._start(1)
+        mismatch = self._mismatched(rows) if observed else np.zeros(len(rows), dtype=bool)
+        fields = [self._decide_row(i, x, p, bool(mismatch[i]), observed) for i, (x, p) in
+                  enumerate(zip(rows, proposals))]
+        u, backup, certified, invalid, steps, share = (np.array(column) for column in zip(*fields))
+        if single:
+            return BackupDecision(u[0], bool(backup[0]), bool(certified[0]), bool(invalid[0]), int(steps[0]),
+                                  float(share[0]), bool(mismatch[0]))
+        return BackupDecision(u, backup, certified, invalid, steps, share, mismatch)
+
+    def _allowed_deviation(self) -> np.ndarray:
+        """The box of next states of every plant of the declared box from every state the reading allows, the next
+        reading's error, and rounding."""
+        return self.prediction_radius + self._eps + self.MISMATCH_TOLERANCE * (1.0 + np.abs(self.predictions))
+
+    def _mismatch_message(self, states: np.ndarray, row: int) -> str:
+        return (f"the measured state {states[row]} is outside the set {self.predictions[row]} +- "
+                f"{self.prediction_radius[row]} that every plant of the declared model_error predicts (environment "
+                f"{row}): the plant is not in the box, and the guarantee is void; the backup is applied from the "
+                "measured state until a proposal is certified again (info['safety_filter']['model_mismatch']; shown "
+                "once)")
+
+
+class RobustBackupCertificate(BoxPredictingDecisions, BackupCertificate):
     """A :class:`BackupCertificate` whose plans are certified for every plant of a declared parameter box.
 
     Parameters are those of :class:`BackupCertificate`, and:
@@ -392,47 +450,13 @@ class RobustBackupCertificate(BackupCertificate):
                 return True, int(steps) + 1, anchor
         return first
 
-    def reset(self, states, indices=None):
-        states = np.asarray(states, dtype=float)
-        single = states.ndim == 1
-        rows = states[None] if single else states
-        if single or indices is None:
-            count = len(rows)
-            self.anchors = np.zeros((count, self.anchors.shape[1]))
-            self.has_plans = np.zeros(count, dtype=bool)
-            self.predictions = np.full((count, self.plant.n_states), np.nan)
-            self.prediction_radius = np.zeros((count, self.plant.n_states))
-            self.coast_after = np.zeros(count, dtype=np.int64)
-            indices = np.arange(count)
-        certified = np.zeros(len(rows), dtype=bool)
-        for row, (index, x) in enumerate(zip(np.atleast_1d(indices), rows)):
-            ok, remaining, anchor = self._state_plan(x)
-            certified[row], self.anchors[index], self.has_plans[index] = ok, anchor, ok
-            self.coast_after[index] = remaining
-            self.predictions[index] = np.nan
-        return bool(certified[0]) if single else certified
-
-    def decide(self, states, proposals, *, observed: bool = False) -> BackupDecision:
-        states = np.asarray(states, dtype=float)
-        single = states.ndim == 1
-        rows = states[None] if single else states
-        proposals = np.asarray(proposals, dtype=float).reshape(len(rows), self.plant.n_inputs)
-        if len(self.has_plans) != len(rows):
-            if not single:
-                raise ValueError(f"states must have one row per stored plan ({len(self.has_plans)}; reset() with "
-                                 f"the environments' states starts them); got {len(rows)}")
-            self.anchors, self.has_plans = np.zeros((1, self.anchors.shape[1])), np.zeros(1, dtype=bool)
-            self.predictions = np.full((1, self.plant.n_states), np.nan)
-            self.prediction_radius = np.zeros((1, self.plant.n_states))
-            self.coast_after = np.zeros(1, dtype=np.int64)
-        mismatch = self._mismatched(rows) if observed else np.zeros(len(rows), dtype=bool)
-        fields = [self._decide_row(i, x, p, bool(mismatch[i]), observed) for i, (x, p) in
-                  enumerate(zip(rows, proposals))]
-        u, backup, certified, invalid, steps, share = (np.array(column) for column in zip(*fields))
-        if single:
-            return BackupDecision(u[0], bool(backup[0]), bool(certified[0]), bool(invalid[0]), int(steps[0]),
-                                  float(share[0]), bool(mismatch[0]))
-        return BackupDecision(u, backup, certified, invalid, steps, share, mismatch)
+    def _start(self, count: int) -> None:
+        """No plans, predictions or coasts for ``count`` environments."""
+        self.anchors = np.zeros((count, self.anchors.shape[1]))
+        self.has_plans = np.zeros(count, dtype=bool)
+        self.predictions = np.full((count, self.plant.n_states), np.nan)
+        self.prediction_radius = np.zeros((count, self.plant.n_states))
+        self.coast_after = np.zeros(count, dtype=np.int64)
 
     def _decide_row(self, i, x, proposal, mismatch, observed):
         had_plan = bool(self.has_plans[i])
@@ -466,15 +490,3 @@ class RobustBackupCertificate(BackupCertificate):
                 self._winv_diag)
             self.predictions[i], self.prediction_radius[i] = centre + xstar, radius
         return result
-
-    def _allowed_deviation(self) -> np.ndarray:
-        """The box of next states of every plant of the declared box from every state the reading allows, the next
-        reading's error, and rounding."""
-        return self.prediction_radius + self._eps + self.MISMATCH_TOLERANCE * (1.0 + np.abs(self.predictions))
-
-    def _mismatch_message(self, states: np.ndarray, row: int) -> str:
-        return (f"the measured state {states[row]} is outside the set {self.predictions[row]} +- "
-                f"{self.prediction_radius[row]} that every plant of the declared model_error predicts (environment "
-                f"{row}): the plant is not in the box, and the guarantee is void; the backup is applied from the "
-                "measured state until a proposal is certified again (info['safety_filter']['model_mismatch']; shown "
-                "once)")
