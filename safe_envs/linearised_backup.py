@@ -125,14 +125,26 @@ class _PeriodMap:
             self._theta_nominal = np.array([plant.parameters[name] for name in plant.parameters])
         self.n, self.m, self.substeps = plant.n_states, plant.n_inputs, int(sampled_model.substeps)
         z = tuple(plant.state_symbols) + tuple(inputs)
+        zt = z + tuple(theta)
+        rate = drift + input_matrix * sympy.Matrix(inputs)
+        if sampled_model.kind == "rk4":
+            # Stage by stage from the rate's own derivatives: the RK4 step written out is four nested copies of
+            # the dynamics (157,786 operations on the arm), whose second derivatives sympy would not finish.
+            stages = _StagewiseRK4(rate, plant.state_symbols, inputs, theta, self.h)
+            self._value, self._jacobian, self._hessian = stages.value, stages.jacobian, stages.hessian
+            self._value_float, self._jacobian_float = stages.value_float, stages.jacobian_float
+            try:
+                self._rates = interval_function(list(rate), zt)
+            except UnsupportedExpressionError as error:
+                raise UnsupportedBarrierError(f"the plant's dynamics cannot be bounded: {error}") from error
+            return
         jacobian = [sympy.diff(e, zj) for e in entries for zj in z]
         hessian = [sympy.diff(e, zj, zk) for e in entries for zj in z for zk in z]
-        zt = z + tuple(theta)
         try:
             self._value = interval_function(entries, zt)
             self._jacobian = interval_function(jacobian, zt)
             self._hessian = interval_function(hessian, zt)
-            self._rates = interval_function(list(drift + input_matrix * sympy.Matrix(inputs)), zt)
+            self._rates = interval_function(list(rate), zt)
         except UnsupportedExpressionError as error:
             raise UnsupportedBarrierError(f"the plant's dynamics cannot be bounded: {error}") from error
         # Scalar code ("math"): numpy's printer is slow on the Heaviside terms that clipping brings.
@@ -245,6 +257,13 @@ class DeclaredError:
             theta = ()
         self.p = len(theta)
         z = self.state_symbols + tuple(inputs) + tuple(theta)
+        if sampled_model.kind == "rk4":  # stage by stage, as _PeriodMap does, now in (x, u, theta)
+            drift, matrix = (plant.parametric.drift, plant.parametric.input_matrix) if self.p else (plant.drift,
+                                                                                                    plant.input_matrix)
+            stages = _StagewiseRK4(drift + matrix * sympy.Matrix(inputs), self.state_symbols, inputs, theta,
+                                   float(sampled_model.dt) / self.substeps, parameters_too=True)
+            self._jacobian = stages.jacobian
+            return
         try:
             self._jacobian = interval_function([sympy.diff(e, zj) for e in self.entries for zj in z], z)
         except UnsupportedExpressionError as error:
@@ -313,6 +332,149 @@ class DeclaredError:
         return None
 
 
+class _StagewiseRK4:
+    """One classical RK4 step y = x + h/6 (k1 + 2 k2 + 2 k3 + k4) of x' = rate(x, u, theta), bounded over boxes stage
+    by stage from the rate's own interval Jacobian and Hessian (the chain rule through the stages), with the float
+    step and Jacobian beside. The functions take boxes over (x, u, theta) and return flattened enclosures, as
+    :func:`safe_envs.intervals.interval_function` does: the value (n), the Jacobian in (x, u) (n (n + m)) or, with
+    ``parameters_too``, in (x, u, theta), and the Hessian in (x, u) (n (n + m)^2). Products of intervals are taken in
+    midpoint-radius form, each sum's rounding bounded."""
+
+    _STAGES = ((0.0, 1.0), (0.5, 2.0), (0.5, 2.0), (1.0, 1.0))  # (the stage's step from x, its weight)
+
+    def __init__(self, rate, state_symbols, inputs, theta, h: float, parameters_too: bool = False):
+        self.n, self.m, self.p, self.h = len(state_symbols), len(inputs), len(theta), float(h)
+        by = tuple(state_symbols) + tuple(inputs) + (tuple(theta) if parameters_too else ())
+        zt = tuple(state_symbols) + tuple(inputs) + tuple(theta)
+        self.width = len(by)
+        try:
+            self._rate = interval_function(list(rate), zt)
+            self._rate_jacobian = interval_function([sympy.diff(e, v) for e in rate for v in by], zt)
+            self._rate_hessian = None if parameters_too else interval_function(
+                [sympy.diff(e, v, w) for e in rate for v in by for w in by], zt)
+        except UnsupportedExpressionError as error:
+            raise UnsupportedBarrierError(f"the plant's dynamics cannot be bounded: {error}") from error
+        self._rate_float = sympy.lambdify(zt, list(rate), modules="math", cse=True)
+        self._rate_jacobian_float = sympy.lambdify(zt, [sympy.diff(e, v) for e in rate for v in by], modules="math",
+                                                   cse=True)
+        self._last = None  # the last box's bounds: value, Jacobian and Hessian are asked for one box in turn
+
+    def _bounds(self, z_lo, z_hi):
+        key = (z_lo.tobytes(), z_hi.tobytes())
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        n, h, w = self.n, self.h, self.width
+        rest_lo, rest_hi = z_lo[n:], z_hi[n:]
+        x = _midpoint_radius(z_lo[:n], z_hi[:n])
+        identity = (np.eye(n, w), np.zeros((n, w)))
+        tail = np.zeros((w - n, w))
+        tail[:, n:] = np.eye(w - n)
+        tail = (tail, np.zeros_like(tail))
+        second = self._rate_hessian is not None
+        k = dk = hk = None
+        total = None
+        for step, weight in self._STAGES:
+            if k is None:
+                y, dy, hy = x, identity, (np.zeros((n, w, w)), np.zeros((n, w, w)))
+            else:
+                y, dy = _mr_add(x, k, step * h), _mr_add(identity, dk, step * h)
+                hy = _mr_scale(hk, step * h) if second else None
+            y_lo, y_hi = _from_midpoint_radius(*y)
+            box = (np.concatenate([y_lo, rest_lo]), np.concatenate([y_hi, rest_hi]))
+            k = _midpoint_radius(*self._rate(*box))
+            jr = _midpoint_radius(*(v.reshape(n, w) for v in self._rate_jacobian(*box)))
+            dp = (np.vstack([dy[0], tail[0]]), np.vstack([dy[1], tail[1]]))
+            dk = _mr_product("ij,jk->ik", jr, dp)
+            if second:
+                hr = _midpoint_radius(*(v.reshape(n, w, w) for v in self._rate_hessian(*box)))
+                curvature = _mr_product("ikl,lq->ikq", _mr_product("ijl,jk->ikl", hr, dp), dp)
+                hk = _mr_add(curvature, _mr_product("ij,jkl->ikl", (jr[0][:, :n], jr[1][:, :n]), hy))
+            if total is None:
+                total = [_mr_scale(k, weight), _mr_scale(dk, weight), _mr_scale(hk, weight) if second else None]
+            else:
+                total = [_mr_add(total[0], k, weight), _mr_add(total[1], dk, weight),
+                         _mr_add(total[2], hk, weight) if second else None]
+        value = _from_midpoint_radius(*_mr_add(x, total[0], h / 6))
+        jacobian = _from_midpoint_radius(*_mr_add(identity, total[1], h / 6))
+        hessian = _from_midpoint_radius(*_mr_scale(total[2], h / 6)) if second else None
+        self._last = (key, (value, jacobian, hessian))
+        return self._last[1]
+
+    def value(self, z_lo, z_hi):
+        return self._bounds(np.asarray(z_lo, float), np.asarray(z_hi, float))[0]
+
+    def jacobian(self, z_lo, z_hi):
+        lo, hi = self._bounds(np.asarray(z_lo, float), np.asarray(z_hi, float))[1]
+        return lo.ravel(), hi.ravel()
+
+    def hessian(self, z_lo, z_hi):
+        lo, hi = self._bounds(np.asarray(z_lo, float), np.asarray(z_hi, float))[2]
+        return lo.ravel(), hi.ravel()
+
+    def value_float(self, *z):
+        """The RK4 step at z = (x, u, theta), as a list."""
+        n, h = self.n, self.h
+        x, rest = np.array(z[:n], dtype=float), z[n:]
+        k1 = np.array(self._rate_float(*x, *rest))
+        k2 = np.array(self._rate_float(*(x + 0.5 * h * k1), *rest))
+        k3 = np.array(self._rate_float(*(x + 0.5 * h * k2), *rest))
+        k4 = np.array(self._rate_float(*(x + h * k3), *rest))
+        return list(x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4))
+
+    def jacobian_float(self, *z):
+        """The RK4 step's Jacobian in (x, u) at z, flattened, by the chain rule through the stages."""
+        n, h, w = self.n, self.h, self.width
+        x, rest = np.array(z[:n], dtype=float), z[n:]
+        identity, tail = np.eye(n, w), np.eye(w)[n:]
+        k = dk = None
+        total_dk = np.zeros((n, w))
+        for step, weight in self._STAGES:
+            y, dy = (x, identity) if k is None else (x + step * h * k, identity + step * h * dk)
+            k = np.array(self._rate_float(*y, *rest))
+            dk = np.array(self._rate_jacobian_float(*y, *rest)).reshape(n, w) @ np.vstack([dy, tail])
+            total_dk += weight * dk
+        return list((identity + (h / 6.0) * total_dk).ravel())
+
+
+def _midpoint_radius(lo, hi):
+    """(m, r) with [lo, hi] inside [m - r, m + r]."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    with np.errstate(invalid="ignore"):
+        middle = np.where(finite, (lo + hi) / 2, 0.0)
+        return middle, np.where(finite, _up(np.maximum(hi - middle, middle - lo)), np.inf)
+
+
+def _from_midpoint_radius(middle, radius):
+    return _down(middle - radius), _up(middle + radius)
+
+
+_EPS = np.finfo(float).eps
+
+
+def _mr_scale(a, factor: float):
+    middle = factor * a[0]
+    return middle, _up(abs(factor) * a[1] + _EPS * np.abs(middle))
+
+
+def _mr_add(a, b, factor: float = 1.0):
+    """a + factor b, with the rounding of the products and the sum bounded."""
+    middle = a[0] + factor * b[0]
+    spread = a[1] + abs(factor) * b[1]
+    return middle, _up(spread + 4 * _EPS * (np.abs(a[0]) + abs(factor) * np.abs(b[0]) + spread))
+
+
+def _mr_product(spec: str, a, b):
+    """einsum(spec) of two midpoint-radius intervals: every product of their members lies within it (the products'
+    and the sums' rounding bounded by a multiple of eps times the sum of magnitudes)."""
+    middle = np.einsum(spec, a[0], b[0])
+    spread = (np.einsum(spec, np.abs(a[0]), b[1]) + np.einsum(spec, a[1], np.abs(b[0]))
+              + np.einsum(spec, a[1], b[1]))
+    magnitude = np.einsum(spec, np.abs(a[0]) + a[1], np.abs(b[0]) + b[1])
+    terms = max(a[0].shape[-1], b[0].shape[0], 1)
+    return middle, _up(spread + 4 * (terms + 2) * _EPS * magnitude)
+
+
 def _down(v):
     return np.nextafter(v, -np.inf)
 
@@ -331,28 +493,38 @@ def _interval_matmul(a_lo, a_hi, b_lo, b_hi):
 
 
 def find_equilibria(plant: ControlAffinePlant, sampled_model: SampledModel, seeds=None, search_box: float = math.pi,
-                    n_seeds: int = 64, seed: int = 0, tolerance: float = 1e-10, _period=None) -> list[Equilibrium]:
+                    n_seeds: int = 64, seed: int = 0, tolerance: float = 1e-10, _period=None,
+                    inputs: tuple | None = None) -> list[Equilibrium]:
     """The plant's unforced rest points, F(x, 0) = x, found by least squares (scipy) from ``seeds`` (default
     the origin and ``n_seeds`` points drawn uniformly in [-search_box, search_box]^n), without repeats (within
-    1e-3 in every entry)."""
+    1e-3 in every entry). With ``inputs = (u_lo, u_hi)``, forced ones, F(x, u) = x with the input held in that box
+    (solved for x and u together; a seed's input is drawn in the box)."""
     from scipy.optimize import least_squares
 
     period = _PeriodMap(plant, sampled_model) if _period is None else _period
-    u = np.zeros(plant.n_inputs)
+    n, m = plant.n_states, plant.n_inputs
+    rng = np.random.default_rng(seed)
     if seeds is None:
-        rng = np.random.default_rng(seed)
-        seeds = np.vstack([np.zeros(plant.n_states), rng.uniform(-search_box, search_box,
-                                                                 (n_seeds, plant.n_states))])
-    found: list[np.ndarray] = []
+        seeds = np.vstack([np.zeros(n), rng.uniform(-search_box, search_box, (n_seeds, n))])
+    found: list[tuple[np.ndarray, np.ndarray]] = []
     for start in np.atleast_2d(np.asarray(seeds, dtype=float)):
-        result = least_squares(lambda x: (period.step(x, u) - x) / period.h, start, xtol=1e-15, ftol=1e-15,
-                               gtol=1e-15)
-        x = result.x
+        if inputs is None:
+            u = np.zeros(m)
+            x = least_squares(lambda y: (period.step(y, u) - y) / period.h, start, xtol=1e-15, ftol=1e-15,
+                              gtol=1e-15).x
+        else:
+            u_lo, u_hi = (np.asarray(v, dtype=float) for v in inputs)
+            guess = np.concatenate([start, rng.uniform(u_lo, u_hi)])
+            solution = least_squares(lambda z: (period.step(z[:n], z[n:]) - z[:n]) / period.h, guess,
+                                     bounds=(np.concatenate([np.full(n, -np.inf), u_lo]),
+                                             np.concatenate([np.full(n, np.inf), u_hi])),
+                                     method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+            x, u = solution[:n], solution[n:]
         # Repeats within 1e-3 are one (a continuum of rest points, a chain's position, gives one per seed).
         if np.max(np.abs(period.step(x, u) - x)) / period.h <= tolerance and all(
-                np.max(np.abs(x - other)) > 1e-3 for other in found):
-            found.append(x)
-    return [Equilibrium(x, u.copy()) for x in found]
+                np.max(np.abs(x - other)) > 1e-3 for other, _ in found):
+            found.append((x, u.copy()))
+    return [Equilibrium(x, u) for x, u in found]
 
 
 class LinearisedBackup(BackupController):
@@ -368,15 +540,22 @@ class LinearisedBackup(BackupController):
     u_min, u_max : array_like, shape (m,)
         The finite action bounds.
     equilibria : sequence of Equilibrium or of (state, input) pairs, optional
-        The rest points to hold; default :func:`find_equilibria` (the unforced ones).
+        The rest points to hold; default :func:`find_equilibria`, the unforced ones, or, where none of them is inside
+        the plant's barrier, the forced ones inside it (held by an input within the saturation's linear part).
     state_weight, input_weight : float or array_like
-        LQR weights: Q = diag(state_weight), R = diag(input_weight) (scalars: times the identity).
+        LQR weights: Q = diag(state_weight), R = diag(input_weight) (scalars: times the identity). By default each
+        equilibrium gets two designs, R = I and Bryson's rule (1 / half-width^2 of each input's box, so that a full
+        input costs what a unit state error does), and keeps the one whose proven set, before any barrier, is the
+        larger in volume. Neither suits every plant: with R = I the arm's 600 N m LQR contracts by 1.8e-6 a 0.5 ms
+        period, too little to prove any set against rounding (Bryson's: 1.2e-4, and its upright sets are proven);
+        on the cart Bryson's rule certified 0.320 of the sampled states where R = I certifies 0.950
+        (scripts/compare_backups.py).
     horizon : float
         Default rollout horizon [s] of a certificate.
     linear_fraction : float
         See :func:`safe_envs.backup.soft_saturation`.
     max_anchors : int
-        At most this many equilibria are kept (nearest the origin first).
+        At most this many equilibria are kept (nearest the origin first; forced ones, the most clearance first).
     braking : {"lqr", "damping"}
         The law outside the proven sets (see :meth:`braking_law`). Measured by the certified share of random safe
         states (200 draws; the pendulum's theta in [pi - 1.5, pi + 0.6] rad and its rate in [-3, 3] rad/s, the others in
@@ -393,7 +572,7 @@ class LinearisedBackup(BackupController):
     """
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, u_min, u_max, equilibria=None,
-                 state_weight=1.0, input_weight=1.0, horizon: float = 10.0, linear_fraction: float = 0.5,
+                 state_weight=1.0, input_weight=None, horizon: float = 10.0, linear_fraction: float = 0.5,
                  max_anchors: int = 8, braking: str = "lqr", damping: float = 10.0):
         import control  # python-control for the Riccati equation; a heavy import
 
@@ -414,25 +593,51 @@ class LinearisedBackup(BackupController):
             raise ValueError(f"damping must be a positive finite gain; got {damping!r}")
         self.braking, self.damping = braking, float(damping)
         q = np.diag(np.broadcast_to(np.asarray(state_weight, dtype=float), (n,)))
-        r = np.diag(np.broadcast_to(np.asarray(input_weight, dtype=float), (m,)))
-        weights = np.concatenate([np.diag(q), np.diag(r)])
+        if input_weight is None:  # the identity and Bryson's rule, each equilibrium keeping the better (below)
+            candidates = [np.ones(m), 1.0 / ((self.u_max - self.u_min) / 2) ** 2]
+            if np.allclose(candidates[0], candidates[1], rtol=1e-12):
+                candidates = candidates[:1]
+        else:
+            candidates = [np.broadcast_to(np.asarray(input_weight, dtype=float), (m,))]
+        input_weights = [np.diag(c) for c in candidates]
+        weights = np.concatenate([np.diag(q), *[np.diag(r) for r in input_weights]])
         if not (np.all(np.isfinite(weights)) and np.all(weights > 0)):
             raise ValueError(f"state_weight and input_weight must be positive and finite; got {state_weight!r} and "
                              f"{input_weight!r}")
         self._map = _PeriodMap(plant, sampled_model)
         if equilibria is None:
             equilibria = find_equilibria(plant, sampled_model, _period=self._map)
+            if not any(plant.evaluate_barrier(e.state) > 0 for e in equilibria):
+                # No unforced rest point is safe (an arm hanging below its limit): rest points held by an input,
+                # within the saturation's linear part less a tenth of it (room for the law), the safe ones first.
+                centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
+                room = 0.9 * self.linear_fraction * half
+                forced = find_equilibria(plant, sampled_model, _period=self._map, inputs=(centre - room, centre + room))
+                equilibria = [e for e in forced if plant.evaluate_barrier(e.state) > 0]
+                self._forced = True  # ordered by clearance below
         points = [e if isinstance(e, Equilibrium) else Equilibrium(np.asarray(e[0], float), np.asarray(e[1], float))
                   for e in equilibria]
-        points.sort(key=lambda e: float(np.linalg.norm(e.state)))
+        if getattr(self, "_forced", False):
+            points.sort(key=lambda e: -plant.evaluate_barrier(e.state))  # the most clearance first
+        else:
+            points.sort(key=lambda e: float(np.linalg.norm(e.state)))
         self.designs = []  # (equilibrium, K, P) of each stabilisable equilibrium
         for point in points[:max_anchors]:
             a, b = self._map.linearisation(point.state, point.input)
-            try:
-                gain, riccati, _ = control.dlqr(a, b, q, r)
-            except (ValueError, np.linalg.LinAlgError, control.ControlArgument):
-                continue
-            self.designs.append((point, np.asarray(gain, float), np.asarray(riccati, float)))
+            options = []
+            for r in input_weights:
+                try:
+                    gain, riccati, _ = control.dlqr(a, b, q, r)
+                except (ValueError, np.linalg.LinAlgError, control.ControlArgument):
+                    continue
+                options.append((np.asarray(gain, float), np.asarray(riccati, float)))
+            if len(options) > 1:
+                # The design whose proven set (unsaturated and invariant, before any barrier) is the larger, by
+                # log volume n/2 log c - 1/2 log det P: R = I suits a cart's few newtons, Bryson's rule the arm's
+                # 600 N m, where R = I's LQR contracts too slowly to prove any set against rounding.
+                options.sort(key=lambda option: -self._log_volume(point, *option))
+            if options:
+                self.designs.append((point, *options[0]))
         self.directions = self._families()
         if not self.designs:
             raise NoBackupError(f"no equilibrium of plant {plant.name!r} is stabilisable through its linearisation "
@@ -443,6 +648,14 @@ class LinearisedBackup(BackupController):
         self._ranges: dict = {}
         # Constant anchors are ordered by the certificate; a family's anchor follows the state, and comes first.
         self.nearest_first = not any(d is not None for d in self.directions)
+
+    def _log_volume(self, point, gain, riccati) -> float:
+        """log of the volume (up to a constant) of the design's largest proven set without barriers; -inf if none."""
+        c = self._proven_level(point, gain, riccati, [], [])
+        if c <= 0:
+            return -math.inf
+        sign, log_det = np.linalg.slogdet(riccati)
+        return 0.5 * len(point.state) * math.log(c) - 0.5 * log_det if sign > 0 else -math.inf
 
     def _families(self) -> list:
         """For each design, the direction r along which it is one of a family of equilibria x* + s r with the same

@@ -2,10 +2,9 @@
 
 For each environment and backup: the backup's share of steps under the adversary battery
 (:func:`agents.adversaries.battery`) from the default start, the lowest barrier reached (< 0: breached), and the
-share of random safe states the certificate vouches for. ``--write-docs`` writes the table into docs/safety.md.
-
-The arm is left out by default: its builder would bound the Hessian of the RK4 step of an 8-state model
-symbolically, which takes longer than this script is meant to.
+share of random safe states the certificate vouches for (CartSpring-v0: a box of positions and speeds;
+ElasticTwoLink-v0: any link pose, the motors near the angles that hold it against gravity, speeds within 1 rad/s).
+``--write-docs`` writes the table into docs/safety.md.
 """
 
 from __future__ import annotations
@@ -23,8 +22,22 @@ from agents.adversaries import battery
 from agents.report import command_line, format_table, table, write_block
 from wrappers import ECBFSafetyWrapper
 
-#: Per environment: the box the random states for the certified share are drawn from [state units].
-BOXES = {"CartSpring-v0": ([0.0, 0.0, 0.0, -0.5, -0.5, -0.5], [3.15, 3.15, 3.15, 0.5, 0.5, 0.5])}
+
+def _cart_states(base, rng, count: int) -> np.ndarray:
+    """Positions in [0, 3.15] m, speeds within 0.5 m/s."""
+    return rng.uniform([0.0] * 3 + [-0.5] * 3, [3.15] * 3 + [0.5] * 3, (count, 6))
+
+
+def _arm_states(base, rng, count: int) -> np.ndarray:
+    """Link angles anywhere, the motors within about 0.02 rad of the angles that hold the links still, speeds within
+    1 rad/s."""
+    links = rng.uniform(-np.pi, np.pi, (count, 2))
+    motors = np.array([base.backup.rest_motor_angles(q) for q in links]) + rng.normal(0.0, 0.02, (count, 2))
+    return np.concatenate([links, motors, rng.uniform(-1.0, 1.0, (count, 4))], axis=1)
+
+
+#: Per environment: how the random states for the certified share are drawn.
+SAMPLERS = {"CartSpring-v0": _cart_states, "ElasticTwoLink-v0": _arm_states}
 
 
 def compare(env_id: str, steps: int, samples: int) -> list[dict]:
@@ -45,8 +58,7 @@ def compare(env_id: str, steps: int, samples: int) -> list[dict]:
                 if terminated or truncated:
                     break
             shares.append(backups / (k + 1))
-        low, high = (np.asarray(b, float) for b in BOXES[env_id])
-        states = np.random.default_rng(0).uniform(low, high, (samples, low.size))
+        states = SAMPLERS[env_id](env.unwrapped, np.random.default_rng(0), samples)
         safe = [x for x in states if env.unwrapped.plant.evaluate_barrier(x) > 1e-4]
         rows.append({"env": env_id, "backup": type(env.backup_certificate.backup).__name__,
                      "policies": len(policies), "backup_share": float(np.mean(shares)),
@@ -63,7 +75,7 @@ COLUMNS = [("env", "environment", "s"), ("backup", "backup", "s"), ("policies", 
 
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", nargs="+", default=list(BOXES), choices=list(BOXES))
+    parser.add_argument("--envs", nargs="+", default=list(SAMPLERS), choices=list(SAMPLERS))
     parser.add_argument("--steps", type=int, default=1500, help="steps per episode")
     parser.add_argument("--samples", type=int, default=200, help="random states for the certified share")
     parser.add_argument("--write-docs", type=Path, nargs="?", const=Path("docs/safety.md"), default=None,

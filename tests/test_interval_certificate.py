@@ -179,13 +179,13 @@ def test_monitor_flags_a_truth_outside_the_declared_box():
     assert flagged >= 1
 
 
-def test_declared_errors_the_built_backup_cannot_carry_are_refused():
+def test_declared_errors_the_built_backup_cannot_carry_are_refused(van_der_pol_backup):
     plant = nl.spring_chain_plant()
     with pytest.raises(NoBackupError, match="model_error=0.2"):
         IntervalBackupCertificate(plant, STEPPING, LinearisedBackup(plant, STEPPING, [-1.0], [1.0]), [plant.barrier],
                                   [-1.0], [1.0], model_error=0.2)
     vdp = nl.van_der_pol_plant()
-    damping = LinearisedBackup(vdp, STEPPING, [-1.0], [1.0], braking="damping")
+    damping = LinearisedBackup(vdp, STEPPING, [-1.0], [1.0], braking="damping", equilibria=[(np.zeros(2), [0.0])])
     with pytest.raises(ValueError, match="braking by its LQR"):
         IntervalBackupCertificate(vdp, STEPPING, damping, [vdp.barrier], [-1.0], [1.0], model_error=0.1)
     with pytest.raises(ValueError, match="backup='auto' with its CartSpringBackup"):
@@ -193,8 +193,8 @@ def test_declared_errors_the_built_backup_cannot_carry_are_refused():
             warnings.simplefilter("ignore")
             ECBFSafetyWrapper(gym.make("CartSpring-v0"), backup="linearised", model_error=0.05)
     with pytest.raises(ValueError, match="model_error names unknown parameters"):
-        IntervalBackupCertificate(vdp, STEPPING, LinearisedBackup(vdp, STEPPING, [-1.0], [1.0]), [vdp.barrier],
-                                  [-1.0], [1.0], model_error={"mass": 0.1})
+        IntervalBackupCertificate(vdp, STEPPING, van_der_pol_backup, [vdp.barrier], [-1.0], [1.0],
+                                  model_error={"mass": 0.1})
 
 
 @pytest.mark.slow
@@ -296,11 +296,15 @@ def test_the_chains_refusal_at_twenty_percent_is_the_plants_not_the_bounds():
     point, gain, riccati = backup.designs[0]
     root = _matrix_sqrt(riccati)
 
+    nominal = np.array(list(plant.parameters.values()))
+    parametric = _PeriodMap(plant, STEPPING, (nominal, nominal))  # compiled once; each corner's floats below
+
     def worst(fraction):
         norms = []
         for signs in itertools.product((-1.0, 1.0), repeat=4):
-            truth = {k: v * (1 + s * fraction) for (k, v), s in zip(plant.parameters.items(), signs)}
-            a, b = _PeriodMap(nl.spring_chain_plant(1.0, **truth), STEPPING).linearisation(point.state, point.input)
+            corner = parametric.over(nominal * (1 + fraction * np.array(signs)), nominal)
+            corner._theta_nominal = nominal * (1 + fraction * np.array(signs))  # its float step at the corner
+            a, b = corner.linearisation(point.state, point.input)
             norms.append(np.linalg.norm(root @ (a - b @ gain) @ np.linalg.inv(root), 2))
         return max(norms)
 

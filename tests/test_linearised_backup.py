@@ -321,3 +321,86 @@ def test_filters_of_one_plant_share_the_built_backup(swing):
     same = _built_backup(swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-2.0]), np.array([2.0]))
     other = _built_backup(swing.pendulum_plant(), swing.SAMPLED_MODEL, np.array([-1.5]), np.array([1.5]))
     assert same is first.backup_certificate.backup and other is not same
+
+
+def test_rk4_bounds_stage_by_stage_hold_the_step_and_match_the_written_out_step():
+    """The RK4 step is bounded stage by stage from the rate's derivatives: its value, Jacobian and Hessian enclose
+    those of the step written out in sympy (evaluated at sampled points), and are within 2 % of the written-out
+    step's own interval bounds on the same boxes."""
+    from safe_envs.intervals import interval_function
+    from safe_envs.linearised_backup import _StagewiseRK4
+
+    p, v, u = sympy.symbols("p v u", real=True)
+    rate = sympy.Matrix([v, (1 - p**2) * v - p + u])
+    entries, inputs, h = SampledModel("rk4", 0.05).substep(
+        ControlAffinePlant("VdP", (p, v), sympy.Matrix([v, (1 - p**2) * v - p]), sympy.Matrix([0, 1]), 1 - p))
+    z = (p, v, inputs[0])
+    rate = rate.xreplace({u: inputs[0]})
+    stages = _StagewiseRK4(rate, (p, v), inputs, (), h)
+    written = [sympy.lambdify(z, e) for e in (entries, [sympy.diff(e, a) for e in entries for a in z],
+                                               [sympy.diff(e, a, b) for e in entries for a in z for b in z])]
+    written_bounds = [interval_function(e, z) for e in (entries, [sympy.diff(e, a) for e in entries for a in z],
+                                                        [sympy.diff(e, a, b) for e in entries for a in z for b in z])]
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        centre, radius = rng.uniform(-1, 1, 3), rng.uniform(0, 0.3, 3)
+        lo, hi = centre - radius, centre + radius
+        ours = [stages.value(lo, hi), stages.jacobian(lo, hi), stages.hessian(lo, hi)]
+        for (o_lo, o_hi), function, theirs in zip(ours, written, written_bounds):
+            for point in rng.uniform(lo, hi, (100, 3)):
+                exact = np.asarray(function(*point), dtype=float).ravel()
+                assert np.all(exact >= o_lo - 1e-12) and np.all(exact <= o_hi + 1e-12)
+            t_lo, t_hi = theirs(lo, hi)
+            assert np.max(o_hi - o_lo) <= 1.02 * np.max(t_hi - t_lo)
+        np.testing.assert_allclose(stages.value_float(*centre), np.asarray(written[0](*centre), float), rtol=1e-13)
+        np.testing.assert_allclose(stages.jacobian_float(*centre), np.asarray(written[1](*centre), float).ravel(),
+                                   rtol=1e-12, atol=1e-14)
+
+
+def test_forced_rest_points_where_no_unforced_one_is_safe(swing):
+    """A limit the hanging pendulum breaks (theta >= pi + 0.1): the builder falls back to rest points held by a
+    torque within the saturation's linear part, each a true rest point of the step, inside the limit, with a set
+    proven for it."""
+    declared = swing.pendulum_plant()
+    theta = declared.state_symbols[0]
+    plant = ControlAffinePlant("Pendulum", declared.state_symbols, declared.drift, declared.input_matrix,
+                               theta - (math.pi + 0.1))
+    backup = LinearisedBackup(plant, swing.SAMPLED_MODEL, [-2.0], [2.0])
+    assert backup.designs
+    step = swing.SAMPLED_MODEL.stepper(plant)
+    for point, _, _ in backup.designs:
+        assert plant.evaluate_barrier(point.state) > 0 and 0 < abs(point.input[0]) <= 0.9 * 0.5 * 2.0
+        np.testing.assert_allclose(step(point.state, point.input), point.state, atol=1e-12)
+    assert all(level > 0 for level in backup.levels([plant.barrier], [1e-4]))
+    # Without the fallback there is nothing to hold: the unforced rest points all break the limit.
+    from safe_envs.linearised_backup import find_equilibria
+
+    assert not any(plant.evaluate_barrier(e.state) > 0 for e in find_equilibria(plant, swing.SAMPLED_MODEL))
+
+
+@pytest.mark.slow  # the arm's builder: about 5 s
+def test_the_arms_built_backup_proves_its_upright_sets_and_they_hold_under_its_rk4():
+    """ElasticTwoLink-v0's RK4 step bounded stage by stage, with Bryson's input weights: the upright rest points get
+    proven sets, and points sampled on and in each set step back into it under the environment's own RK4."""
+    import safe_envs  # noqa: F401 - registers the environments
+    from safe_envs.backup import soft_saturation
+
+    base = gym.make("ElasticTwoLink-v0").unwrapped
+    plant, model = base.plant, base.sampled_model
+    backup = LinearisedBackup(plant, model, base.action_space.low, base.action_space.high)
+    levels = backup.levels([plant.barrier], [1e-4])
+    proven = [(design, c) for design, c in zip(backup.designs, levels) if c > 0]
+    assert len(proven) >= 2
+    rng = np.random.default_rng(6)
+    for (point, gain, riccati), c in proven[:2]:
+        root = np.linalg.cholesky(np.linalg.inv(riccati))
+        worst = 0.0
+        for _ in range(100):
+            direction = rng.normal(size=8)
+            e = root @ (direction / np.linalg.norm(direction)) * np.sqrt(c) * rng.uniform(0.8, 1.0)
+            x = point.state + e
+            assert plant.evaluate_barrier(x) >= 1e-4
+            u = soft_saturation(point.input - gain @ e, base.action_space.low, base.action_space.high)
+            after = plant.rk4_step(x, u, model.dt, model.substeps) - point.state
+            worst = max(worst, float(after @ riccati @ after) / c)
+        assert worst <= 1.0
