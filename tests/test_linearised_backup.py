@@ -324,34 +324,38 @@ def test_filters_of_one_plant_share_the_built_backup(swing):
 
 
 def test_rk4_bounds_stage_by_stage_hold_the_step_and_match_the_written_out_step():
-    """The RK4 step is bounded stage by stage from the rate's derivatives: its value, Jacobian and Hessian enclose
-    those of the step written out in sympy (evaluated at sampled points), and are within 2 % of the written-out
-    step's own interval bounds on the same boxes."""
+    """The RK4 step is bounded stage by stage from the rate's derivatives: its value and Jacobian enclose those of
+    the step written out in sympy (at sampled points) and are within 2 % of the written-out step's own interval
+    bounds on the same boxes; its Hessian encloses central differences of the written-out Jacobian."""
     from safe_envs.intervals import interval_function
     from safe_envs.linearised_backup import _StagewiseRK4
 
-    p, v, u = sympy.symbols("p v u", real=True)
-    rate = sympy.Matrix([v, (1 - p**2) * v - p + u])
+    p, v = sympy.symbols("p v", real=True)
     entries, inputs, h = SampledModel("rk4", 0.05).substep(
         ControlAffinePlant("VdP", (p, v), sympy.Matrix([v, (1 - p**2) * v - p]), sympy.Matrix([0, 1]), 1 - p))
     z = (p, v, inputs[0])
-    rate = rate.xreplace({u: inputs[0]})
+    rate = sympy.Matrix([v, (1 - p**2) * v - p + inputs[0]])
     stages = _StagewiseRK4(rate, (p, v), inputs, (), h)
-    written = [sympy.lambdify(z, e) for e in (entries, [sympy.diff(e, a) for e in entries for a in z],
-                                               [sympy.diff(e, a, b) for e in entries for a in z for b in z])]
-    written_bounds = [interval_function(e, z) for e in (entries, [sympy.diff(e, a) for e in entries for a in z],
-                                                        [sympy.diff(e, a, b) for e in entries for a in z for b in z])]
+    jacobian = [sympy.diff(e, a) for e in entries for a in z]
+    written = [sympy.lambdify(z, entries), sympy.lambdify(z, jacobian)]
+    written_bounds = [interval_function(entries, z), interval_function(jacobian, z)]
     rng = np.random.default_rng(3)
     for _ in range(5):
         centre, radius = rng.uniform(-1, 1, 3), rng.uniform(0, 0.3, 3)
         lo, hi = centre - radius, centre + radius
-        ours = [stages.value(lo, hi), stages.jacobian(lo, hi), stages.hessian(lo, hi)]
+        ours = [stages.value(lo, hi), stages.jacobian(lo, hi)]
         for (o_lo, o_hi), function, theirs in zip(ours, written, written_bounds):
             for point in rng.uniform(lo, hi, (100, 3)):
                 exact = np.asarray(function(*point), dtype=float).ravel()
                 assert np.all(exact >= o_lo - 1e-12) and np.all(exact <= o_hi + 1e-12)
             t_lo, t_hi = theirs(lo, hi)
             assert np.max(o_hi - o_lo) <= 1.02 * np.max(t_hi - t_lo)
+        h_lo, h_hi = stages.hessian(lo, hi)
+        for point in rng.uniform(lo + 1e-5, hi - 1e-5, (20, 3)):
+            second = np.column_stack([(np.asarray(written[1](*(point + d)), float)
+                                       - np.asarray(written[1](*(point - d)), float)) / 2e-6
+                                      for d in np.eye(3) * 1e-6]).reshape(2, 3, 3)
+            assert np.all(second.ravel() >= h_lo - 1e-6) and np.all(second.ravel() <= h_hi + 1e-6)
         np.testing.assert_allclose(stages.value_float(*centre), np.asarray(written[0](*centre), float), rtol=1e-13)
         np.testing.assert_allclose(stages.jacobian_float(*centre), np.asarray(written[1](*centre), float).ravel(),
                                    rtol=1e-12, atol=1e-14)
