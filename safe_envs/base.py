@@ -93,8 +93,7 @@ class SampledModel:
             If ``"zoh-linear"`` meets a nonlinear plant, ``"semi-implicit-euler"`` an odd state dimension, or if a
             ``"custom"`` step does not return n sympy expressions of the state and the input.
         """
-        n, m = plant.n_states, plant.n_inputs
-        inputs = sympy.symbols(f"_u0:{m}", real=True)
+        inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
         x, u = plant.state_vector, sympy.Matrix(inputs)
         h = float(self.dt) / int(self.substeps)
         rate = plant.drift + plant.input_matrix * u
@@ -104,20 +103,37 @@ class SampledModel:
         if self.kind in ("rk4", "euler", "semi-implicit-euler"):
             return self._integrated(plant.name, plant.state_symbols, rate, h), inputs, h
         if self.kind == "custom":
-            try:
-                result = self.step(x, u, float(self.dt))
-                entries = [sympy.sympify(e) for e in (result if not isinstance(result, sympy.MatrixBase)
-                                                      else list(result))]
-            except (TypeError, ValueError, AttributeError, sympy.SympifyError) as error:
-                raise ValueError(f"SampledModel's step(x, u, dt) must return the next state as {n} sympy "
-                                 f"expressions of x and u (use sympy's functions, not numpy's): it raised "
-                                 f"{type(error).__name__}: {error}") from error
-            allowed = set(plant.state_symbols) | set(inputs)
-            if len(entries) != n or any(not e.free_symbols <= allowed for e in entries):
-                raise ValueError(f"SampledModel's step(x, u, dt) must return {n} expressions of the state and the "
-                                 f"input only; got {entries!r}")
-            return entries, inputs, h
+            return self._custom_entries(plant, inputs), inputs, h
         raise AssertionError(f"unreachable: kind {self.kind!r} was checked in __post_init__")
+
+    def _custom_entries(self, plant: ControlAffinePlant, inputs, parameters: dict | None = None) -> list:
+        """The ``"custom"`` step's next state on sympy symbols, ``step(x, u, dt)`` or, with ``parameters`` (names to
+        symbols), ``step(x, u, dt, parameters)``; checked to be n expressions of the state, the input and those
+        parameters only."""
+        n, signature = plant.n_states, "step(x, u, dt)" if parameters is None else "step(x, u, dt, parameters)"
+        arguments = (plant.state_vector, sympy.Matrix(inputs), float(self.dt)) + (() if parameters is None
+                                                                                  else (parameters,))
+        try:
+            result = self.step(*arguments)
+            entries = [sympy.sympify(e) for e in (result if not isinstance(result, sympy.MatrixBase)
+                                                  else list(result))]
+        except TypeError as error:
+            if parameters is not None:  # most likely a step that takes no parameters
+                raise ValueError(f"a model error with a 'custom' sampled model needs a step that takes the "
+                                 f"parameters, {signature} with parameters a mapping from the names of "
+                                 f"plant.parameters {sorted(plant.parameters)} to sympy symbols: it raised "
+                                 f"TypeError: {error}") from error
+            raise ValueError(f"SampledModel's {signature} must return the next state as {n} sympy expressions of x "
+                             f"and u (use sympy's functions, not numpy's): it raised TypeError: {error}") from error
+        except (ValueError, AttributeError, sympy.SympifyError) as error:
+            raise ValueError(f"SampledModel's {signature} must return the next state as {n} sympy expressions of x "
+                             f"and u (use sympy's functions, not numpy's): it raised {type(error).__name__}: "
+                             f"{error}") from error
+        allowed = set(plant.state_symbols) | set(inputs) | set((parameters or {}).values())
+        if len(entries) != n or any(not e.free_symbols <= allowed for e in entries):
+            raise ValueError(f"SampledModel's {signature} must return {n} expressions of the state, the input"
+                             f"{'' if parameters is None else ' and the parameters'} only; got {entries!r}")
+        return entries
 
     def _integrated(self, name: str, state_symbols, rate: sympy.Matrix, h: float) -> list[sympy.Expr]:
         """One step of h [s] of this kind's integrator on x' = rate(x), as the next state's entries."""
@@ -164,25 +180,10 @@ class SampledModel:
                              "matrix exponential: for a linear chain, backup='auto' with its CartSpringBackup gets "
                              "the robust certificate that bounds it in closed form")
         theta = tuple(parametric.symbols[name] for name in plant.parameters)
-        if self.kind == "custom":
-            n = plant.n_states
-            inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
-            try:
-                result = self.step(plant.state_vector, sympy.Matrix(inputs), float(self.dt),
-                                   dict(zip(plant.parameters, theta)))
-                entries = [sympy.sympify(e) for e in (result if not isinstance(result, sympy.MatrixBase)
-                                                      else list(result))]
-            except TypeError as error:
-                raise ValueError("a model error with a 'custom' sampled model needs a step that takes the "
-                                 "parameters, step(x, u, dt, parameters) with parameters a mapping from the names "
-                                 f"of plant.parameters {sorted(plant.parameters)} to sympy symbols: it raised "
-                                 f"TypeError: {error}") from error
-            allowed = set(plant.state_symbols) | set(inputs) | set(theta)
-            if len(entries) != n or any(not e.free_symbols <= allowed for e in entries):
-                raise ValueError(f"SampledModel's step(x, u, dt, parameters) must return {n} expressions of the "
-                                 f"state, the input and the parameters only; got {entries!r}")
-            return entries, inputs, float(self.dt), theta
         inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
+        if self.kind == "custom":
+            entries = self._custom_entries(plant, inputs, dict(zip(plant.parameters, theta)))
+            return entries, inputs, float(self.dt), theta
         rate = sympy.Matrix(parametric.drift) + sympy.Matrix(parametric.input_matrix) * sympy.Matrix(inputs)
         h = float(self.dt) / int(self.substeps)
         return self._integrated(plant.name, plant.state_symbols, rate, h), inputs, h, theta

@@ -115,8 +115,8 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
         self._checks = [backup._barrier_bounds(b) for b in self.barriers]
         self._between = sampled_model.kind in ("rk4", "zoh-linear")
         self._model = backup._map  # the nominal step, in floats, for the tubes' centres
-        self.prediction_radius = np.zeros((0, plant.n_states))
-        self.remaining = np.zeros(0, dtype=np.int64)
+        self._metrics: dict = {}  # by P's bytes: see _metric
+        self._start(0)
 
     # -- boxes ---------------------------------------------------------------------------------------------------
 
@@ -238,6 +238,15 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
 
     # -- plans ---------------------------------------------------------------------------------------------------
 
+    def _metric(self, riccati: np.ndarray) -> tuple:
+        """(P^(1/2), P^(-1/2), the box holding the unit ball of P) of a design's metric: computed once per design
+        (a family's members share theirs), not at every tube."""
+        key = riccati.tobytes()
+        if key not in self._metrics:
+            root = _matrix_sqrt(riccati)
+            self._metrics[key] = (root, np.linalg.inv(root), np.sqrt(np.diag(np.linalg.inv(riccati))))
+        return self._metrics[key]
+
     def _tube(self, design, centre, radius, record: list | None = None) -> int | None:
         """Periods of the backup law until the set of states is inside ``design``'s set S, every sample on the way
         clearing the barriers; None if not within the horizon.
@@ -248,9 +257,7 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
         law turns the state, and the box keeps what the ball's shape does not. ``record``, a list: each sample's
         (centre, box radius, ball radius) is appended to it (the tests check true trajectories against them)."""
         x_star, riccati, c = design[0], design[3], design[4]
-        root = _matrix_sqrt(riccati)
-        inverse_root = np.linalg.inv(root)
-        ball_box = np.sqrt(np.diag(np.linalg.inv(riccati)))  # the box holding the unit ball of the metric
+        root, inverse_root, ball_box = self._metric(riccati)
         rho = math.sqrt(float(radius @ np.abs(riccati) @ radius))
         for j in range(self.max_steps + 1):
             if record is not None:  # (centre, box radius, ball radius) of every sample, for the tests
