@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import sympy
 
-from safe_envs.plant import ControlAffinePlant
+from safe_envs.plant import ControlAffinePlant, ParametricDynamics
 
 __all__ = ["ElasticTwoLinkParams", "arm_terms", "elastic_two_link_plant"]
 
@@ -125,11 +125,20 @@ def arm_terms(params: ElasticTwoLinkParams, th1, th2):
     as exact rationals: the entries (d11, d12, d22) of the inertia matrix D(theta) [kg m^2], the gravity torque
     G(theta) [N m] (a (2, 1) matrix) and the end-effector height p2y [m]. The one place these are written: the plant
     and its backup (:class:`safe_envs.backup.ElasticTwoLinkBackup`) both take them from here."""
-    p = params
-    num = sympy.nsimplify
-    l1, l2, m1, m2 = num(p.link_length_1), num(p.link_length_2), num(p.link_mass_1), num(p.link_mass_2)
-    c1, c2, i1, i2 = num(p.com_1), num(p.com_2), num(p.inertia_1), num(p.inertia_2)
-    g0 = num(p.gravity)
+    return _arm_terms(_exact(params), th1, th2)
+
+
+def _exact(params: ElasticTwoLinkParams) -> dict:
+    """The parameters by name (:data:`ARM_PARAMETER_NAMES`) as exact rationals, for the symbolic model."""
+    return {name: sympy.nsimplify(value) for name, value in arm_parameters(params).items()}
+
+
+def _arm_terms(values, th1, th2):
+    """:func:`arm_terms` for the parameters ``values`` by name: numbers, or symbols for the parametric form."""
+    v = values
+    l1, l2, m1, m2 = v["link_length_1"], v["link_length_2"], v["link_mass_1"], v["link_mass_2"]
+    c1, c2, i1, i2 = v["link_com_1"], v["link_com_2"], v["link_inertia_1"], v["link_inertia_2"]
+    g0 = v["gravity"]
     cos2 = sympy.cos(th2)
     d11 = m1 * c1**2 + i1 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * cos2) + i2
     d12 = m2 * (c2**2 + l1 * c2 * cos2) + i2
@@ -142,24 +151,14 @@ def arm_terms(params: ElasticTwoLinkParams, th1, th2):
     return (d11, d12, d22), gravity, p2y
 
 
-def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
-    """The symbolic model of eqs. (47)-(48): D(th) th'' + C(th, th') th' + G(th) = -k (th - th_m) - xi th',
-    J_m th_m'' = k (th - th_m) + tau.
-
-    Angles from the downward vertical (theta = 0 hangs down), theta2 relative to link 1. State
-    [theta1, theta2, theta_m1, theta_m2, dtheta1, dtheta2, dtheta_m1, dtheta_m2] [rad, rad/s]; inputs the motor
-    torques tau1, tau2 [N m]. Barrier B = p2y - p2y_min with p2y = -l1 cos th1 - l2 cos(th1 + th2); output
-    y = theta - theta_d.
-    """
-    p = params
-    th1, th2, tm1, tm2 = sympy.symbols("theta1 theta2 theta_m1 theta_m2", real=True)
-    w1, w2, wm1, wm2 = sympy.symbols("dtheta1 dtheta2 dtheta_m1 dtheta_m2", real=True)
-    num = sympy.nsimplify
-    l1, l2, m1, m2 = num(p.link_length_1), num(p.link_length_2), num(p.link_mass_1), num(p.link_mass_2)
-    c1, c2, i1, i2 = num(p.com_1), num(p.com_2), num(p.inertia_1), num(p.inertia_2)
-    jm, k, xi, g0 = num(p.motor_inertia), num(p.stiffness), num(p.damping), num(p.gravity)
-
-    (d11, d12, d22), gravity, p2y = arm_terms(p, th1, th2)
+def _arm_dynamics(state, values) -> tuple[sympy.Matrix, sympy.Matrix]:
+    """f(x) and g of eqs. (47)-(48) at the state symbols ``state`` for the parameters ``values`` by name (numbers,
+    or symbols for the parametric form): the one place they are written."""
+    th1, th2, tm1, tm2, w1, w2, wm1, wm2 = state
+    v = values
+    l1, c2, m2 = v["link_length_1"], v["link_com_2"], v["link_mass_2"]
+    jm, k, xi = v["motor_inertia"], v["stiffness"], v["damping"]
+    (d11, d12, d22), gravity, _ = _arm_terms(values, th1, th2)
     h = -m2 * l1 * c2 * sympy.sin(th2)
     coriolis = sympy.Matrix([[h * w2, h * (w1 + w2)], [-h * w1, 0]])
     theta, theta_m = sympy.Matrix([th1, th2]), sympy.Matrix([tm1, tm2])
@@ -173,19 +172,41 @@ def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
     drift = sympy.Matrix([dtheta, dtheta_m, link_acceleration, motor_acceleration])
     input_matrix = sympy.zeros(8, 2)
     input_matrix[6, 0] = input_matrix[7, 1] = 1 / jm
-    target = [num(t) if abs(t - np.pi) > 1e-15 else sympy.pi for t in p.theta_target]
+    return drift, input_matrix
+
+
+def elastic_two_link_plant(params: ElasticTwoLinkParams) -> ControlAffinePlant:
+    """The symbolic model of eqs. (47)-(48): D(th) th'' + C(th, th') th' + G(th) = -k (th - th_m) - xi th',
+    J_m th_m'' = k (th - th_m) + tau.
+
+    Angles from the downward vertical (theta = 0 hangs down), theta2 relative to link 1. State
+    [theta1, theta2, theta_m1, theta_m2, dtheta1, dtheta2, dtheta_m1, dtheta_m2] [rad, rad/s]; inputs the motor
+    torques tau1, tau2 [N m]. Barrier B = p2y - p2y_min with p2y = -l1 cos th1 - l2 cos(th1 + th2); output
+    y = theta - theta_d. The plant carries its parametric form (f and g in symbols of :data:`ARM_PARAMETER_NAMES`,
+    a centre of mass and an inertia each a parameter of its own), for a declared model error.
+    """
+    p = params
+    state = sympy.symbols("theta1 theta2 theta_m1 theta_m2 dtheta1 dtheta2 dtheta_m1 dtheta_m2", real=True)
+    th1, th2 = state[:2]
+    numbers = _exact(p)
+    drift, input_matrix = _arm_dynamics(state, numbers)
+    symbols = {name: sympy.Symbol(name, real=True) for name in ARM_PARAMETER_NAMES}
+    parametric = ParametricDynamics(symbols, *_arm_dynamics(state, symbols))
+    p2y = _arm_terms(numbers, th1, th2)[2]
+    target = [sympy.nsimplify(t) if abs(t - np.pi) > 1e-15 else sympy.pi for t in p.theta_target]
     return ControlAffinePlant(
         "ElasticTwoLink",
-        (th1, th2, tm1, tm2, w1, w2, wm1, wm2),
+        state,
         drift,
         input_matrix,
-        barrier=p2y - num(p.p2y_min),
+        barrier=p2y - sympy.nsimplify(p.p2y_min),
         output=sympy.Matrix([th1 - target[0], th2 - target[1]]),
         state_labels=["theta1", "theta2", "theta_m1", "theta_m2", "dtheta1", "dtheta2", "dtheta_m1", "dtheta_m2"],
         state_units=["rad"] * 4 + ["rad/s"] * 4,
         input_labels=["motor torque 1", "motor torque 2"],
         input_units=["N m", "N m"],
         parameters=arm_parameters(p),
+        parametric=parametric,
     )
 
 

@@ -79,6 +79,34 @@ def test_dynamics_match_an_independent_lagrangian(x):
     np.testing.assert_allclose(derivative[6:], motor, rtol=1e-12)
 
 
+def test_the_parametric_form_is_the_plant_at_other_parameters():
+    """The plant's f(x, theta), g(x, theta) at parameters off the defaults against the plant built with them, and
+    against the Lagrangian above at the defaults (what a declared model error on the arm bounds)."""
+    import sympy
+
+    plant = make().plant
+    parametric = plant.parametric
+    assert set(parametric.symbols) == set(plant.parameters)
+    names = list(parametric.symbols)
+    theta = [parametric.symbols[name] for name in names]
+    f = sympy.lambdify((*plant.state_symbols, *theta), list(parametric.drift))
+    g = sympy.lambdify((*plant.state_symbols, *theta), parametric.input_matrix)
+    rng = np.random.default_rng(4)
+    for trial in range(3):
+        values = {name: plant.parameters[name] * (1 + rng.uniform(-0.2, 0.2)) for name in names}
+        other = make(**values).plant
+        assert other.parameters == pytest.approx(values, rel=1e-15)
+        for x in random_states(3, seed=trial):
+            row = [values[name] for name in names]
+            np.testing.assert_allclose(np.ravel(f(*x, *row)), other.f(x), rtol=1e-11, atol=1e-11)
+            np.testing.assert_allclose(np.asarray(g(*x, *row), float), other.g(x), rtol=1e-12)
+    x, tau = random_states(1, seed=9)[0], np.array([1.5, -2.0])
+    nominal = [plant.parameters[name] for name in names]
+    link, motor = lagrangian_accelerations(x, tau)
+    rate = np.ravel(f(*x, *nominal)) + np.asarray(g(*x, *nominal), float) @ tau
+    np.testing.assert_allclose(rate[4:], np.concatenate([link, motor]), rtol=1e-10, atol=1e-9)
+
+
 def test_energy_is_conserved_without_damping_or_input():
     env = make(damping=0.0, dt=0.0005)
     x0 = np.array([0.5, -1.0, 0.4, -0.8, 1.0, -0.5, 0.0, 2.0])
