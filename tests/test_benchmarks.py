@@ -48,12 +48,14 @@ def results(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_sections_and_machine(results):
     assert set(bench.SECTIONS) <= set(results)
     assert positive_finite(results["machine"]["nproc"]) and results["machine"]["cpu"]
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_filter_cost(results):
     rows = results["filter"]["rows"]
     assert {row["env"] for row in rows} == {"CartSpring-v0", "ElasticTwoLink-v0"}
@@ -66,6 +68,7 @@ def test_filter_cost(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_certificate_cost(results):
     section = results["certificate"]
     assert {row["env"] for row in section["policies"]} == {"CartSpring-v0", "ElasticTwoLink-v0"}
@@ -79,6 +82,7 @@ def test_certificate_cost(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_env_step(results):
     rows = results["env"]["rows"]
     assert {(row["env"], row["baseline"]) for row in rows} == {("CartSpring-v0", "CartPole-v1"),
@@ -91,6 +95,7 @@ def test_env_step(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_growth(results):
     growth = results["growth"]
     assert [row["barriers"] for row in growth["barriers"]["rows"]] == [1, 2]
@@ -111,6 +116,7 @@ def test_growth(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_ppo_and_stability(results):
     ppo = results["ppo"]
     assert all(positive_finite(ppo[key]) for key in ("unfiltered_s", "filtered_s", "ratio"))
@@ -122,6 +128,7 @@ def test_ppo_and_stability(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_portability(results):
     portability = results["portability"]
     placements = {(row["mode"], row["placement"]) for row in portability["placement"]["rows"]}
@@ -139,6 +146,7 @@ def test_portability(results):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("benchmarks")  # with its shared fixture's run: no worker waits on another's
 def test_write_docs_puts_each_section_in_its_block(results, tmp_path):
     """--write-docs: every section's tables saved as its block's document beside the page and rendered into its
     block, the prose around kept, the numbers those of the JSON, raw."""

@@ -24,26 +24,35 @@ def make(**kwargs) -> ElasticTwoLinkEnv:
     return gym.make("ElasticTwoLink-v0", **kwargs).unwrapped
 
 
-def mass_matrix(theta):
-    c2 = np.cos(theta[1])
-    d11 = M1 * C1**2 + I1 + M2 * (L1**2 + C2**2 + 2 * L1 * C2 * c2) + I2
-    d12 = M2 * (C2**2 + L1 * C2 * c2) + I2
-    return np.array([[d11, d12], [d12, M2 * C2**2 + I2]])
+DEFAULTS = dict(link_length_1=L1, link_mass_1=M1, link_mass_2=M2, link_com_1=C1, link_com_2=C2, link_inertia_1=I1,
+                link_inertia_2=I2, motor_inertia=JM, stiffness=K, gravity=G0)
 
 
-def lagrangian_accelerations(x, tau, damping=XI):
-    """theta'' and theta_m'' from the Lagrangian written independently (velocity-product terms by hand)."""
-    theta, theta_m, w, wm = x[:2], x[2:4], x[4:6], x[6:8]
-    h = M2 * L1 * C2 * np.sin(theta[1])
+def mass_matrix(theta, p=DEFAULTS):
+    m1, m2, l1, c1, c2 = p["link_mass_1"], p["link_mass_2"], p["link_length_1"], p["link_com_1"], p["link_com_2"]
+    i1, i2 = p["link_inertia_1"], p["link_inertia_2"]
+    c = np.cos(theta[1])
+    d11 = m1 * c1**2 + i1 + m2 * (l1**2 + c2**2 + 2 * l1 * c2 * c) + i2
+    d12 = m2 * (c2**2 + l1 * c2 * c) + i2
+    return np.array([[d11, d12], [d12, m2 * c2**2 + i2]])
+
+
+def lagrangian_accelerations(x, tau, damping=XI, p=DEFAULTS):
+    """theta'' and theta_m'' from the Lagrangian written independently (velocity-product terms by hand), for the
+    parameters ``p`` by the environment's names."""
+    theta, theta_m, w = x[:2], x[2:4], x[4:6]
+    m1, m2, l1, c1, c2 = p["link_mass_1"], p["link_mass_2"], p["link_length_1"], p["link_com_1"], p["link_com_2"]
+    k, g0, jm = p["stiffness"], p["gravity"], p["motor_inertia"]
+    h = m2 * l1 * c2 * np.sin(theta[1])
     # Coriolis and centrifugal torques, from dD/dtheta2 = [[-2h, -h], [-h, 0]].
     velocity_terms = np.array([-h * (2 * w[0] * w[1] + w[1] ** 2), h * w[0] ** 2])
     gravity = np.array([
-        (M1 * C1 + M2 * L1) * G0 * np.sin(theta[0]) + M2 * C2 * G0 * np.sin(theta[0] + theta[1]),
-        M2 * C2 * G0 * np.sin(theta[0] + theta[1]),
+        (m1 * c1 + m2 * l1) * g0 * np.sin(theta[0]) + m2 * c2 * g0 * np.sin(theta[0] + theta[1]),
+        m2 * c2 * g0 * np.sin(theta[0] + theta[1]),
     ])
-    joint = -K * (theta - theta_m) - damping * w
-    link = np.linalg.solve(mass_matrix(theta), joint - velocity_terms - gravity)
-    motor = (K * (theta - theta_m) + tau) / JM
+    joint = -k * (theta - theta_m) - damping * w
+    link = np.linalg.solve(mass_matrix(theta, p), joint - velocity_terms - gravity)
+    motor = (k * (theta - theta_m) + tau) / jm
     return link, motor
 
 
@@ -80,8 +89,8 @@ def test_dynamics_match_an_independent_lagrangian(x):
 
 
 def test_the_parametric_form_is_the_plant_at_other_parameters():
-    """The plant's f(x, theta), g(x, theta) at parameters off the defaults against the plant built with them, and
-    against the Lagrangian above at the defaults (what a declared model error on the arm bounds)."""
+    """The plant's f(x, theta), g(x, theta) at parameters off the defaults against the plant built with them and
+    against the Lagrangian above (what a declared model error on the arm bounds)."""
     import sympy
 
     plant = make().plant
@@ -92,19 +101,21 @@ def test_the_parametric_form_is_the_plant_at_other_parameters():
     f = sympy.lambdify((*plant.state_symbols, *theta), list(parametric.drift))
     g = sympy.lambdify((*plant.state_symbols, *theta), parametric.input_matrix)
     rng = np.random.default_rng(4)
-    for trial in range(3):
-        values = {name: plant.parameters[name] * (1 + rng.uniform(-0.2, 0.2)) for name in names}
-        other = make(**values).plant
-        assert other.parameters == pytest.approx(values, rel=1e-15)
-        for x in random_states(3, seed=trial):
-            row = [values[name] for name in names]
-            np.testing.assert_allclose(np.ravel(f(*x, *row)), other.f(x), rtol=1e-11, atol=1e-11)
-            np.testing.assert_allclose(np.asarray(g(*x, *row), float), other.g(x), rtol=1e-12)
-    x, tau = random_states(1, seed=9)[0], np.array([1.5, -2.0])
-    nominal = [plant.parameters[name] for name in names]
-    link, motor = lagrangian_accelerations(x, tau)
-    rate = np.ravel(f(*x, *nominal)) + np.asarray(g(*x, *nominal), float) @ tau
-    np.testing.assert_allclose(rate[4:], np.concatenate([link, motor]), rtol=1e-10, atol=1e-9)
+    values = {name: plant.parameters[name] * (1 + rng.uniform(-0.2, 0.2)) for name in names}  # every one moved
+    other = make(**values).plant
+    assert other.parameters == pytest.approx(values, rel=1e-15)
+    for x in random_states(5, seed=1):
+        row = [values[name] for name in names]
+        np.testing.assert_allclose(np.ravel(f(*x, *row)), other.f(x), rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(g(*x, *row), float), other.g(x), rtol=1e-12)
+    # The formulas themselves, off the defaults (where the centres of mass, the inertias and the two masses differ,
+    # so that a swapped symbol shows), against the Lagrangian written independently above.
+    tau = np.array([1.5, -2.0])
+    for x in random_states(3, seed=9):
+        row = [values[name] for name in names]
+        link, motor = lagrangian_accelerations(x, tau, damping=values["damping"], p=values)
+        rate = np.ravel(f(*x, *row)) + np.asarray(g(*x, *row), float) @ tau
+        np.testing.assert_allclose(rate[4:], np.concatenate([link, motor]), rtol=1e-10, atol=1e-9)
 
 
 def test_energy_is_conserved_without_damping_or_input():

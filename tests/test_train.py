@@ -45,6 +45,7 @@ def report(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("train_report")  # with its shared fixture's run: no worker waits on another's
 def test_report_has_every_method_and_metric(report):
     data, out = report
     assert set(data["methods"]) == set(DEFAULT_METHODS)
@@ -65,6 +66,7 @@ def test_report_has_every_method_and_metric(report):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("train_report")  # with its shared fixture's run: no worker waits on another's
 def test_write_docs_puts_the_table_between_the_markers_from_its_document(report):
     data, out = report
     page = (out / "page.md").read_text()
@@ -83,6 +85,7 @@ def test_write_docs_puts_the_table_between_the_markers_from_its_document(report)
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("train_report")  # with its shared fixture's run: no worker waits on another's
 def test_report_invariants(report):
     """Each safety claim beside its negative control in the same run: the CLF-QP overshoots in evaluation (Fig. 3;
     at 6 s it already has), exploring PPO goes past the limit in training. (At this budget PPO's evaluation policy
@@ -651,6 +654,7 @@ def test_code_digest_follows_the_source(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("train_report")  # with its shared fixture's run: no worker waits on another's
 def test_train_resumes_from_the_jobs_an_earlier_run_kept(report, tmp_path):
     """train.py --resume on the fixture's kept jobs loads them all and reports the same methods; the page says so,
     gives the command without --resume and the jobs' own wall times (not this call's), and gets the figure it
