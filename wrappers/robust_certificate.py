@@ -29,7 +29,8 @@ of second order, is bounded in an energy norm |q|_W:
 
     |q_(j+1)|_W <= (||J_j||_W + sum_i h_i ||N_i^x||_W) |q_j|_W + |T_j|_W,
 
-T_j collecting R's terms, the products dtheta_i dtheta_l N_i S_l, the saturation's curvature (|sat''| <= c:
+T_j collecting R's terms, the products dtheta_i dtheta_l N_i S_l (entrywise within (sum_i h_i |N_i|) (sum_l h_l
+|S_l|)), the saturation's curvature (|sat''| <= c:
 |sat(y + d) - sat(y) - sat'(y) d| <= c d^2 / 2) and the sensitivity of B times the input's spread. Every barrier
 (affine) is bounded below over the set at each sample, and between samples by its chord less max|B''| dt^2 / 8.
 

@@ -262,7 +262,12 @@ def robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h,
         for k in range(n):
             t += gb[b, k] * z0[k] - abs(gb[b, k]) * eps[k]
         start_values[b] = t
-    e_box, start_abs = np.zeros(n), np.empty(n)
+    e_box, start_abs, first_box = np.zeros(n), np.empty(n), np.empty(n)
+    sens_abs = np.zeros((n, n))  # sum_i h_i |N_i^x|, entrywise
+    for i in range(p):
+        for k in range(n):
+            for c in range(n):
+                sens_abs[k, c] += h[i] * abs(sens_a[i, k, c])
     for k in range(n):
         start_abs[k] = abs(z0[k]) + eps[k]
     reading = np.empty(m)  # |K| eps: how far a reading error moves the backup's input argument
@@ -282,6 +287,11 @@ def robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h,
     box = qbox  # the entrywise bound of q is known after the first step only
     for j in range(max_steps):
         error_box(S, h, q, winv_diag, box, e_box)
+        for c in range(n):
+            t = 0.0
+            for other in range(rows):
+                t += h[other] * abs(S[other, c])
+            first_box[c] = t
         for k in range(n):
             start_abs[k] = abs(zbar[k]) + e_box[k]
         # the nominal backup input and how far the true one can be from it
@@ -310,12 +320,11 @@ def robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h,
                 t += abs(bd[k, c]) * (rho[c] + slope[c] * reading[c]) + rem_b[k, c] * (abs(u[c]) + du[c])
                 for i in range(p):
                     t += h[i] * abs(sens_b[i, k, c]) * du[c]
-            for i in range(p):
-                for other in range(rows):
-                    s = 0.0
-                    for c in range(n):
-                        s += sens_a[i, k, c] * S[other, c]
-                    t += h[i] * h[other] * abs(s)
+            # the products dtheta_i N_i^x (sum_l dtheta_l S_l): entrywise at most (sum_i h_i |N_i^x|) times the
+            # first-order part's box, sum_l h_l |S_l| (a fifth of the pairwise sums' cost, and their share of
+            # the step was two fifths; over the battery's states 0.3-0.5 % of the rollouts it certified fail)
+            for c in range(n):
+                t += sens_abs[k, c] * first_box[c]
             source[k] = t
         # the slope's norm bound: piecewise linear between grid points (the norm is convex in the slope)
         if slope_grid.shape[0] > 1:
