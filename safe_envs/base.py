@@ -181,11 +181,10 @@ class SampledModel:
                              "the robust certificate that bounds it in closed form")
         theta = tuple(parametric.symbols[name] for name in plant.parameters)
         inputs = sympy.symbols(f"_u0:{plant.n_inputs}", real=True)
-        if self.kind == "custom":
-            entries = self._custom_entries(plant, inputs, dict(zip(plant.parameters, theta)))
-            return entries, inputs, float(self.dt), theta
-        rate = sympy.Matrix(parametric.drift) + sympy.Matrix(parametric.input_matrix) * sympy.Matrix(inputs)
         h = float(self.dt) / int(self.substeps)
+        if self.kind == "custom":
+            return self._custom_entries(plant, inputs, dict(zip(plant.parameters, theta))), inputs, h, theta
+        rate = sympy.Matrix(parametric.drift) + sympy.Matrix(parametric.input_matrix) * sympy.Matrix(inputs)
         return self._integrated(plant.name, plant.state_symbols, rate, h), inputs, h, theta
 
     def stepper(self, plant: ControlAffinePlant) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -109,7 +109,8 @@ class _DesignTerms:
 
 
 class _PeriodMap:
-    """One control period of the sampled plant, its float Jacobians and its interval bounds."""
+    """One control period of the sampled plant, its float Jacobians and its interval bounds; ``entries``,
+    ``inputs`` and ``theta`` keep the symbolic substep it was built from (the parameters' symbols, or none)."""
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, parameter_box=None):
         # With parameter_box = (lo, hi), the parameters are symbols of the map held in that box in every bound
@@ -123,7 +124,9 @@ class _PeriodMap:
             drift, input_matrix = plant.parametric.drift, plant.parametric.input_matrix
             self.theta_lo, self.theta_hi = (np.asarray(v, dtype=float) for v in parameter_box)
             self._theta_nominal = np.array([plant.parameters[name] for name in plant.parameters])
+        self.entries, self.inputs, self.theta = entries, tuple(inputs), tuple(theta)
         self.n, self.m, self.substeps = plant.n_states, plant.n_inputs, int(sampled_model.substeps)
+        self.dt = float(sampled_model.dt)
         z = tuple(plant.state_symbols) + tuple(inputs)
         zt = z + tuple(theta)
         rate = drift + input_matrix * sympy.Matrix(inputs)
@@ -240,7 +243,7 @@ class DeclaredError:
 
     def __init__(self, plant: ControlAffinePlant, sampled_model: SampledModel, fractions: dict, state_error):
         self.n, self.m = plant.n_states, plant.n_inputs
-        self.substeps, self.dt = int(sampled_model.substeps), float(sampled_model.dt)
+        self.substeps = int(sampled_model.substeps)
         self.state_error = (np.zeros(self.n) if state_error is None
                             else np.broadcast_to(np.asarray(state_error, dtype=float), (self.n,)).copy())
         self.state_symbols = tuple(plant.state_symbols)
@@ -249,19 +252,17 @@ class DeclaredError:
             half = np.array([abs(plant.parameters[name]) * fractions.get(name, 0.0) for name in plant.parameters])
             self.theta_lo, self.theta_hi, self.half_widths = _down(nominal - half), _up(nominal + half), _up(half)
             self.map = _PeriodMap(plant, sampled_model, (self.theta_lo, self.theta_hi))
-            self.entries, inputs, _, theta = sampled_model.parametric_substep(plant)
         else:  # the reading's error alone: the nominal step, with no parameter
             self.theta_lo = self.theta_hi = self.half_widths = np.zeros(0)
             self.map = _PeriodMap(plant, sampled_model)
-            self.entries, inputs, _ = sampled_model.substep(plant)
-            theta = ()
+        self.entries, inputs, theta = self.map.entries, self.map.inputs, self.map.theta
         self.p = len(theta)
         z = self.state_symbols + tuple(inputs) + tuple(theta)
         if sampled_model.kind == "rk4":  # stage by stage, as _PeriodMap does, now in (x, u, theta)
             drift, matrix = (plant.parametric.drift, plant.parametric.input_matrix) if self.p else (plant.drift,
                                                                                                     plant.input_matrix)
             stages = _StagewiseRK4(drift + matrix * sympy.Matrix(inputs), self.state_symbols, inputs, theta,
-                                   float(sampled_model.dt) / self.substeps, parameters_too=True)
+                                   self.map.h, parameters_too=True)
             self._jacobian = stages.jacobian
             return
         try:
@@ -292,10 +293,7 @@ class DeclaredError:
     def commutes(self, direction) -> bool:
         """Whether every plant of the box commutes with shifts along ``direction``: F(x + s r, u, theta) =
         F(x, u, theta) + s r (checked symbolically, the parameters symbolic)."""
-        shift = sympy.Symbol("_shift", real=True)
-        exact = [sympy.nsimplify(v, tolerance=1e-9, rational=True) for v in direction]
-        moved = {xi: xi + shift * ri for xi, ri in zip(self.state_symbols, exact)}
-        return all(_vanishes(e.xreplace(moved) - e - shift * ri) for e, ri in zip(self.entries, exact))
+        return _commutes(self.entries, self.state_symbols, _exact_direction(direction))
 
     def enclosure(self, x_lo, x_hi, u_lo, u_hi):
         """(y_lo, y_hi, d_lo, d_hi): the period's end over the box of states, inputs and parameters, and its
@@ -317,19 +315,8 @@ class DeclaredError:
         return y_lo, y_hi, d_lo[:n], d_hi[:n]
 
     def flow(self, x_lo, x_hi, u_lo, u_hi):
-        """A box holding the flow of every plant of the box from [x_lo, x_hi] over one period with the input held
-        in [u_lo, u_hi] (it contains the start's box plus [0, dt] (f + g u)(itself)), or None if the iteration
-        does not close."""
-        y_lo, y_hi = np.asarray(x_lo, float).copy(), np.asarray(x_hi, float).copy()
-        for _ in range(20):
-            r_lo, r_hi = self.map.rates(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
-            new_lo = _down(x_lo + np.minimum(0.0, self.dt * r_lo))
-            new_hi = _up(x_hi + np.maximum(0.0, self.dt * r_hi))
-            if np.all(new_lo >= y_lo) and np.all(new_hi <= y_hi):
-                return new_lo, new_hi
-            width = new_hi - new_lo
-            y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
-        return None
+        """:func:`_flow_box` of every plant of the box (the parameters held in it)."""
+        return _flow_box(self.map, x_lo, x_hi, u_lo, u_hi)
 
 
 class _StagewiseRK4:
@@ -605,6 +592,7 @@ class LinearisedBackup(BackupController):
             raise ValueError(f"state_weight and input_weight must be positive and finite; got {state_weight!r} and "
                              f"{input_weight!r}")
         self._map = _PeriodMap(plant, sampled_model)
+        forced = False
         if equilibria is None:
             equilibria = find_equilibria(plant, sampled_model, _period=self._map)
             if not any(plant.evaluate_barrier(e.state) > 0 for e in equilibria):
@@ -612,12 +600,12 @@ class LinearisedBackup(BackupController):
                 # within the saturation's linear part less a tenth of it (room for the law), the safe ones first.
                 centre, half = (self.u_max + self.u_min) / 2, (self.u_max - self.u_min) / 2
                 room = 0.9 * self.linear_fraction * half
-                forced = find_equilibria(plant, sampled_model, _period=self._map, inputs=(centre - room, centre + room))
-                equilibria = [e for e in forced if plant.evaluate_barrier(e.state) > 0]
-                self._forced = True  # ordered by clearance below
+                held = find_equilibria(plant, sampled_model, _period=self._map, inputs=(centre - room, centre + room))
+                equilibria = [e for e in held if plant.evaluate_barrier(e.state) > 0]
+                forced = True  # ordered by clearance below
         points = [e if isinstance(e, Equilibrium) else Equilibrium(np.asarray(e[0], float), np.asarray(e[1], float))
                   for e in equilibria]
-        if getattr(self, "_forced", False):
+        if forced:
             points.sort(key=lambda e: -plant.evaluate_barrier(e.state))  # the most clearance first
         else:
             points.sort(key=lambda e: float(np.linalg.norm(e.state)))
@@ -661,9 +649,7 @@ class LinearisedBackup(BackupController):
         """For each design, the direction r along which it is one of a family of equilibria x* + s r with the same
         law (the period map commutes with the shift: F(x + s r, u) = F(x, u) + s r, checked symbolically), or
         None; designs on another's family line are dropped."""
-        entries, inputs, _ = self.sampled_model.substep(self.plant)
         x = self.plant.state_symbols
-        shift = sympy.Symbol("_shift", real=True)
         directions, kept = [], []
         for point, gain, riccati in self.designs:
             if any(d is not None and _on_line(point.state - p.state, d) for (p, _, _), d in zip(kept, directions)):
@@ -673,9 +659,8 @@ class LinearisedBackup(BackupController):
             direction = None
             if np.sum(singular < 1e-9) == 1:
                 r = rows[-1] / rows[-1][np.argmax(np.abs(rows[-1]))]
-                exact = [sympy.nsimplify(v, tolerance=1e-9, rational=True) for v in r]
-                moved = {xi: xi + shift * ri for xi, ri in zip(x, exact)}
-                if all(_vanishes(e.xreplace(moved) - e - shift * ri) for e, ri in zip(entries, exact)):
+                exact = _exact_direction(r)
+                if _commutes(self._map.entries, x, exact):
                     direction = np.array([float(v) for v in exact])
             kept.append((point, gain, riccati))
             directions.append(direction)
@@ -961,24 +946,43 @@ class LinearisedBackup(BackupController):
         """A box Y holding the flow from the box x* +- radius over one period under the held inputs it implies
         (Y contains the box plus [0, dt] (f + g u)(Y)), or None if the iteration does not close; with ``error``,
         of every plant of its box, the law reading within its e."""
-        dt = float(self.sampled_model.dt)
         spread = _up(np.abs(gain) @ radius)
         if error is not None:
             spread = _up(spread + np.abs(gain) @ error.state_error)
             return error.flow(_down(point.state - radius), _up(point.state + radius), _down(point.input - spread),
                               _up(point.input + spread))
-        u_lo, u_hi = point.input - spread, point.input + spread
-        base_lo, base_hi = point.state - radius, point.state + radius
-        y_lo, y_hi = base_lo.copy(), base_hi.copy()
-        for _ in range(20):
-            r_lo, r_hi = self._map.rates(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
-            new_lo = _down(base_lo + np.minimum(0.0, dt * r_lo))
-            new_hi = _up(base_hi + np.maximum(0.0, dt * r_hi))
-            if np.all(new_lo >= y_lo) and np.all(new_hi <= y_hi):
-                return new_lo, new_hi
-            width = new_hi - new_lo
-            y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
-        return None
+        return _flow_box(self._map, point.state - radius, point.state + radius, point.input - spread,
+                         point.input + spread)
+
+
+def _flow_box(period: _PeriodMap, x_lo, x_hi, u_lo, u_hi):
+    """A box Y holding the flow from the box [x_lo, x_hi] over one period (``period.dt``) with the input held in
+    [u_lo, u_hi], for every plant of ``period``'s parameter box: Y contains [x_lo, x_hi] + [0, dt] (f + g u)(Y),
+    found by widening a guess; None if the iteration does not close in 20 tries."""
+    x_lo, x_hi = np.asarray(x_lo, float), np.asarray(x_hi, float)
+    y_lo, y_hi = x_lo.copy(), x_hi.copy()
+    for _ in range(20):
+        r_lo, r_hi = period.rates(np.concatenate([y_lo, u_lo]), np.concatenate([y_hi, u_hi]))
+        new_lo = _down(x_lo + np.minimum(0.0, period.dt * r_lo))
+        new_hi = _up(x_hi + np.maximum(0.0, period.dt * r_hi))
+        if np.all(new_lo >= y_lo) and np.all(new_hi <= y_hi):
+            return new_lo, new_hi
+        width = new_hi - new_lo
+        y_lo, y_hi = new_lo - 0.1 * width, new_hi + 0.1 * width
+    return None
+
+
+def _exact_direction(direction) -> list:
+    """A direction's entries as rationals (to 1e-9), for the symbolic shift test of :func:`_commutes`."""
+    return [sympy.nsimplify(v, tolerance=1e-9, rational=True) for v in direction]
+
+
+def _commutes(entries, state_symbols, exact) -> bool:
+    """Whether the step ``entries`` commutes with shifts along ``exact`` (:func:`_exact_direction`):
+    F(x + s r, u) = F(x, u) + s r for every s, checked symbolically."""
+    shift = sympy.Symbol("_shift", real=True)
+    moved = {xi: xi + shift * ri for xi, ri in zip(state_symbols, exact)}
+    return all(_vanishes(e.xreplace(moved) - e - shift * ri) for e, ri in zip(entries, exact))
 
 
 def _vanishes(expression) -> bool:

@@ -320,14 +320,6 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
         ok, _, anchor = self._state_plan(np.asarray(state, dtype=float))
         return ok, anchor
 
-    _PLAN_STEPS = "remaining"  # the backup's periods left before the stored plan's set
-
-    def _start(self, count: int) -> None:
-        n = self.plant.n_states
-        self.anchors, self.has_plans = np.zeros((count, self.anchors.shape[1])), np.zeros(count, dtype=bool)
-        self.predictions, self.prediction_radius = np.full((count, n), np.nan), np.zeros((count, n))
-        self.remaining = np.zeros(count, dtype=np.int64)
-
     def _decide_row(self, i, x, proposal, mismatch, observed):
         had_plan = bool(self.has_plans[i])
         if mismatch:
@@ -335,7 +327,7 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
         ok, steps, anchor = (False, 0, None) if mismatch else self.robust_plan(
             x, proposal, self.anchors[i] if had_plan else None)
         if ok:
-            self.anchors[i], self.has_plans[i], self.remaining[i] = anchor, True, steps
+            self.anchors[i], self.has_plans[i], self.plan_periods[i] = anchor, True, steps
             u, result = proposal, (proposal, False, True, False, steps, 1.0)
         else:
             if not self.has_plans[i] and not had_plan:
@@ -346,7 +338,7 @@ class IntervalBackupCertificate(BoxPredictingDecisions, BackupCertificate):
                 self._warn_invalid(x)
                 u, result = proposal, (proposal, False, False, True, steps, 1.0)
             else:
-                self.remaining[i] = max(self.remaining[i] - 1, 0)
+                self.plan_periods[i] = max(self.plan_periods[i] - 1, 0)
                 result = (u, True, bool(self.has_plans[i]), False, steps, 0.0)
         if observed:
             box = self._step_box(x, self._eps, proposal=u)

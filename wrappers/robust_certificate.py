@@ -206,11 +206,15 @@ def _monomial_half_width(monomial, nominal: Mapping, box: Mapping) -> float:
 class BoxPredictingDecisions:
     """The decisions of a robust certificate, row by row, and its mismatch monitor on boxes: shared by
     :class:`RobustBackupCertificate` and :class:`wrappers.interval_certificate.IntervalBackupCertificate`, which
-    define ``_start(count)`` (no plans for ``count`` environments) and ``_decide_row``, and keep each prediction as a
-    box, ``predictions`` +- ``prediction_radius``."""
+    define ``_decide_row``, and keep each prediction as a box, ``predictions`` +- ``prediction_radius``, and each
+    stored plan's backup periods left in ``plan_periods`` (before its coast, or before its set)."""
 
-    #: The attribute counting each stored plan's periods left (set by :meth:`reset`).
-    _PLAN_STEPS = "coast_after"
+    def _start(self, count: int) -> None:
+        """No plans, predictions or periods for ``count`` environments."""
+        n = self.plant.n_states
+        self.anchors, self.has_plans = np.zeros((count, self.anchors.shape[1])), np.zeros(count, dtype=bool)
+        self.predictions, self.prediction_radius = np.full((count, n), np.nan), np.zeros((count, n))
+        self.plan_periods = np.zeros(count, dtype=np.int64)
 
     def reset(self, states, indices=None):
         """Start over: each state's own plan (``_state_plan``) becomes its stored one when certified."""
@@ -221,11 +225,10 @@ class BoxPredictingDecisions:
             self._start(len(rows))
             indices = np.arange(len(rows))
         certified = np.zeros(len(rows), dtype=bool)
-        periods = getattr(self, self._PLAN_STEPS)
         for row, (index, x) in enumerate(zip(np.atleast_1d(indices), rows)):
             ok, remaining, anchor = self._state_plan(x)
             certified[row], self.anchors[index], self.has_plans[index] = ok, anchor, ok
-            periods[index] = remaining
+            self.plan_periods[index] = remaining
             self.predictions[index] = np.nan
         return bool(certified[0]) if single else certified
 
@@ -326,8 +329,7 @@ class RobustBackupCertificate(BoxPredictingDecisions, BackupCertificate):
             self._fraction, self._curvature, self._w_abs, self._winv_diag, self._stretch_winv, self._pair_winv,
             self._slope_grid, self._slope_norms, self._coupling, self._gb, self._g_winv, self.margins, self._dip1,
             self._dip2, t.m_lo, t.m_hi, t.k_lo, t.k_hi, t.gamma, self._beta0, t.prefix, t.w_lo, t.w_hi)
-        self.coast_after = np.zeros(0, dtype=np.int64)
-        self.prediction_radius = np.zeros((0, plant.n_states))
+        self._start(0)
 
     def _parameter_box(self) -> dict:
         return {name: (value * (1 - self.fractions[name]), value * (1 + self.fractions[name]))
@@ -451,14 +453,6 @@ class RobustBackupCertificate(BoxPredictingDecisions, BackupCertificate):
                 return True, int(steps) + 1, anchor
         return first
 
-    def _start(self, count: int) -> None:
-        """No plans, predictions or coasts for ``count`` environments."""
-        self.anchors = np.zeros((count, self.anchors.shape[1]))
-        self.has_plans = np.zeros(count, dtype=bool)
-        self.predictions = np.full((count, self.plant.n_states), np.nan)
-        self.prediction_radius = np.zeros((count, self.plant.n_states))
-        self.coast_after = np.zeros(count, dtype=np.int64)
-
     def _decide_row(self, i, x, proposal, mismatch, observed):
         had_plan = bool(self.has_plans[i])
         if mismatch:
@@ -466,11 +460,11 @@ class RobustBackupCertificate(BoxPredictingDecisions, BackupCertificate):
         outcome, steps, anchor = (0, 0, None) if mismatch else self.robust_plan(
             x, proposal, self.anchors[i] if had_plan else None)
         if outcome == CERTIFIED:
-            self.anchors[i], self.has_plans[i], self.coast_after[i] = anchor, True, steps
+            self.anchors[i], self.has_plans[i], self.plan_periods[i] = anchor, True, steps
             u, result = proposal, (proposal, False, True, False, steps, 1.0)
         elif self.has_plans[i]:
-            u = self._plan_action(x, self.anchors[i], self.coast_after[i])
-            self.coast_after[i] = max(self.coast_after[i] - 1, 0)
+            u = self._plan_action(x, self.anchors[i], self.plan_periods[i])
+            self.plan_periods[i] = max(self.plan_periods[i] - 1, 0)
             result = (u, True, True, False, steps, 0.0)
         else:
             # No plan: the backup law from the state (uncertified), for the voided plan's anchor if one stood,

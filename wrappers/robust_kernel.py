@@ -321,8 +321,9 @@ def robust_rollout(z0, u0, xstar, beta, ad, bd, sens_a, sens_b, rem_a, rem_b, h,
                 for i in range(p):
                     t += h[i] * abs(sens_b[i, k, c]) * du[c]
             # the products dtheta_i N_i^x (sum_l dtheta_l S_l): entrywise at most (sum_i h_i |N_i^x|) times the
-            # first-order part's box, sum_l h_l |S_l| (a fifth of the pairwise sums' cost, and their share of
-            # the step was two fifths; over the battery's states 0.3-0.5 % of the rollouts it certified fail)
+            # first-order part's box, sum_l h_l |S_l|. Against the pairwise sums sum_i sum_l h_i h_l |N_i S_l|
+            # it costs a fifth (they took two fifths of a period) and certifies 0.3-0.5 % fewer of the rollouts
+            # from the battery's states
             for c in range(n):
                 t += sens_abs[k, c] * first_box[c]
             source[k] = t
