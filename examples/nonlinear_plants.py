@@ -240,7 +240,7 @@ def model_error_rows(env_id: str, fraction: float, steps: int = 150) -> list[dic
         for filter_name, declared in (("robust (model_error)", {"model_error": fraction}),
                                       ("nominal, monitored", {}), ("nominal, blind", None)):
             env = ECBFSafetyWrapper(gym.make(env_id, **truth), plant=nominal, poles=spec["poles"], backup="auto",
-                                    sampled_model=SampledModel("semi-implicit-euler", 0.05, 5), **(declared or {}))
+                                    **(declared or {}))  # the environment's own sampled model
             if declared is None:  # the nominal certificate blind to the truth: no mismatch is ever flagged
                 env.backup_certificate.MISMATCH_TOLERANCE = np.inf
             env.reset(seed=0)

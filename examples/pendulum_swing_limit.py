@@ -62,8 +62,9 @@ def pendulum_plant(limit: float = LIMIT) -> ControlAffinePlant:
     gravity, torque = _accelerations(symbols)
     parametric = ParametricDynamics(symbols, sympy.Matrix([omega, gravity * sympy.sin(theta)]),
                                     sympy.Matrix([0, torque]))
-    return ControlAffinePlant("Pendulum", (theta, omega), sympy.Matrix([omega, 15 * sympy.sin(theta)]),
-                              sympy.Matrix([0, 3]), limit - theta, state_labels=("theta", "theta_dot"),
+    nominal_gravity, nominal_torque = _accelerations(None)
+    return ControlAffinePlant("Pendulum", (theta, omega), sympy.Matrix([omega, nominal_gravity * sympy.sin(theta)]),
+                              sympy.Matrix([0, nominal_torque]), limit - theta, state_labels=("theta", "theta_dot"),
                               state_units=("rad", "rad/s"), input_labels=("torque",), input_units=("N m",),
                               parameters=PARAMETERS, parametric=parametric)
 
